@@ -1,5 +1,19 @@
+"""The ``poserefine`` command group. Each command lives in its own module and only parses arguments."""
+
+from __future__ import annotations
+
 import click
 
-@click.group()
-def cli():
-    """poserefine"""
+from .eval_cmd import eval_cmd
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
+@click.version_option(package_name="poserefine")
+def cli() -> None:
+    """Refine 6D object poses in RGB-D frames by differentiable rendering (Self6D), on a plain CPU.
+
+    Poses are model-to-camera in the OpenCV camera; files use BOP units (mm), the library uses metres.
+    """
+
+
+cli.add_command(eval_cmd)

@@ -1,0 +1,40 @@
+"""Shared CLI plumbing: turning library input errors into one-line messages and a non-zero exit code."""
+
+from __future__ import annotations
+
+import functools
+import sys
+import warnings
+
+import click
+
+from poserefine.errors import InputError
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    click.echo(f"warning: {message}", err=True)
+
+
+def handle_errors(fn):
+    """Decorator: report :class:`InputError` as ``error: <file>: <problem>`` on stderr and exit with code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        warnings.showwarning = _show_warning
+        try:
+            return fn(*args, **kwargs)
+        except InputError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+def parse_ids(text: str | None, what: str) -> list[int] | None:
+    """``"1,2,5"`` to ``[1, 2, 5]``; None stays None."""
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(what, f"expected comma-separated integers, got {text!r}") from None
