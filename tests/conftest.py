@@ -1,0 +1,25 @@
+"""Shared fixtures: the bundled real sample (samples/), never ../shared."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = REPO / "samples"
+YCBV = SAMPLES / "ycbv-real"
+LMO = SAMPLES / "lmo-unlabeled"
+FOAM_BRICK = 21
+
+
+@pytest.fixture(scope="session")
+def ycbv_root() -> Path:
+    return YCBV
+
+
+@pytest.fixture(scope="session")
+def ycbv():
+    from poserefine.bop import BopDataset
+
+    return BopDataset(YCBV, symmetric_obj_ids=(14, 21))
