@@ -32,7 +32,10 @@ def test_translation_only_error_is_exact_and_thresholded(ycbv):
     assert near["obj_8"]["mean_add_mm"] == pytest.approx(8.0, abs=1e-6)
     assert near["obj_8"]["mean_trans_err_mm"] == pytest.approx(8.0, abs=1e-6)
     assert near["mean"]["add_recall"] == 100.0
-    assert far["mean"]["add_recall"] == 0.0 and far["mean"]["recall_5deg5cm"] == 100.0
+    assert far["obj_8"]["add_recall"] == 0.0 and far["mean"]["recall_5deg5cm"] == 100.0
+    assert far["obj_8"]["mean_add_mm"] == pytest.approx(12.0, abs=1e-6)
+    # ADD-S lets points slide along the surface: below the 12 mm shift for the symmetric mug and brick
+    assert far["obj_14"]["mean_add_mm"] < 12.0 and far["obj_21"]["mean_add_mm"] < 12.0
 
 
 def test_rotation_error_reported_and_missing_estimates_count_as_failures(ycbv):
@@ -62,6 +65,9 @@ def test_eval_cli_prints_and_writes_table(tmp_path):
     assert out.exit_code == 0, out.output
     assert "ADD(-S) recall [%]" in out.output and "mean" in out.output
     assert "ADD-S objects: [14, 21]" in out.output
+    out = CliRunner().invoke(cli, ["eval", str(YCBV), str(path), "--symmetric", "none"])
+    assert out.exit_code == 0, out.output
+    assert "ADD-S objects: none" in out.output
     md = (tmp_path / "res_eval.md").read_text()
     assert "| ADD(-S) recall [%] | 0.0 | 0.0 | 0.0 | 0.0 |" in md
     assert (tmp_path / "res_eval.csv").read_text().startswith("metric,obj_8,obj_14,obj_21,mean")
