@@ -26,7 +26,7 @@ def test_exact_gt_scores_perfect(ycbv):
 
 
 def test_translation_only_error_is_exact_and_thresholded(ycbv):
-    # 8 mm off: below 0.1 x diameter for every object (diameters 103-125 mm); 12 mm: above for all
+    # 8 mm off: below 0.1 x diameter for every object (diameters 103-125 mm); 12 mm: above for obj 8 (114 mm)
     near = summarize(evaluate(ycbv, perturbed(ycbv, 0.0, np.array([0.0, 0.008, 0.0]))))
     far = summarize(evaluate(ycbv, perturbed(ycbv, 0.0, np.array([0.0, 0.0, 0.012]))))
     assert near["obj_8"]["mean_add_mm"] == pytest.approx(8.0, abs=1e-6)
@@ -60,7 +60,7 @@ def test_eval_cli_prints_and_writes_table(tmp_path):
 
     ycbv = BopDataset(YCBV)
     path = tmp_path / "res.csv"
-    write_results_csv(path, perturbed(ycbv, 0.0, np.array([0.0, 0.0, 0.012])))
+    write_results_csv(path, perturbed(ycbv, 0.0, np.array([0.0, 0.0, 0.013])))  # > 0.1 x every diameter
     out = CliRunner().invoke(cli, ["eval", str(YCBV), str(path), "--split", "test"])
     assert out.exit_code == 0, out.output
     assert "ADD(-S) recall [%]" in out.output and "mean" in out.output
