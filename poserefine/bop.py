@@ -24,6 +24,7 @@ from .errors import InputError, require_file
 from .io.files import atomic_write_text
 from .io.frame import Frame, load_depth, load_mask, load_rgb
 from .io.mesh import Mesh, load_mesh
+from .pose import Pose
 
 __all__ = [
     "Pose",
@@ -42,36 +43,6 @@ SYMMETRIC_OBJ_IDS: dict[str, tuple[int, ...]] = {
     "lmo": (10, 11),
     "ycbv": (1, 13, 14, 16, 18, 19, 20, 21),
 }
-
-
-@dataclass(frozen=True)
-class Pose:
-    """A model-to-camera pose: ``X_cam = R @ X_model + t``; ``t`` in metres, OpenCV camera."""
-
-    R: np.ndarray
-    t: np.ndarray
-
-    def __post_init__(self) -> None:
-        R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
-        t = np.asarray(self.t, dtype=np.float64).reshape(3)
-        object.__setattr__(self, "R", R)
-        object.__setattr__(self, "t", t)
-
-    def check(self, source: str | Path | None = None) -> "Pose":
-        """Raise :class:`InputError` for a NaN pose, a non-rotation R or an object behind the camera."""
-        if not (np.isfinite(self.R).all() and np.isfinite(self.t).all()):
-            raise InputError(source, "pose contains NaN or infinite values")
-        if abs(np.linalg.det(self.R) - 1.0) > 1e-3 or np.abs(self.R @ self.R.T - np.eye(3)).max() > 1e-3:
-            raise InputError(source, "R is not a rotation matrix (det != 1 or not orthonormal)")
-        if self.t[2] <= 0:
-            raise InputError(source, f"object is behind the camera (t_z = {self.t[2]:.4f} m)")
-        return self
-
-    def matrix(self) -> np.ndarray:
-        """``(4, 4)`` homogeneous model-to-camera transform (metres)."""
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.R, self.t
-        return T
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from poserefine.bop import BopDataset, Pose, PoseEstimate, parse_symmetric_spec, read_results_csv, select_estimate, write_results_csv
+from poserefine.bop import BopDataset, PoseEstimate, parse_symmetric_spec, read_results_csv, select_estimate, write_results_csv
 from poserefine.errors import InputError
+from poserefine.pose import Pose
 from poserefine.geometry import backproject_depth, project_points, transform_points
 from tests.conftest import FOAM_BRICK, YCBV
 
@@ -159,15 +160,6 @@ def test_missing_split_and_root(tmp_path):
         BopDataset(tmp_path / "nope")
     with pytest.raises(InputError, match="split 'val' not found"):
         BopDataset(YCBV, split="val")
-
-
-def test_pose_check():
-    with pytest.raises(InputError, match="NaN"):
-        Pose(np.eye(3), [np.nan, 0, 1]).check("init.csv")
-    with pytest.raises(InputError, match="behind the camera"):
-        Pose(np.eye(3), [0, 0, -0.5]).check("init.csv")
-    with pytest.raises(InputError, match="not a rotation"):
-        Pose(np.eye(3) * 2, [0, 0, 1]).check("init.csv")
 
 
 def test_symmetric_spec():

@@ -5,8 +5,9 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from poserefine.bop import Pose, PoseEstimate, read_results_csv, write_results_csv
+from poserefine.bop import PoseEstimate, write_results_csv
 from poserefine.cli.main import cli
+from poserefine.pose import Pose
 from poserefine.evaluation import evaluate, format_table, summarize
 from tests.conftest import YCBV
 
