@@ -27,14 +27,14 @@ def test_random_rotation_has_the_asked_angle():
 def test_perturbation_errors_fall_in_their_ranges_and_are_seeded():
     gt = Pose(np.eye(3), [0.05, 0.0, 0.6])
     errs = []
-    for seed in range(50):
+    for seed in range(400):
         p = perturb_pose(gt, np.random.default_rng(seed), rot_deg=(10, 20), trans_m=(0.01, 0.03))
         errs.append((rotation_error_deg(p.R, gt.R), translation_error(p.t, gt.t), abs(p.t[2] - gt.t[2]), abs(p.t[0] - gt.t[0])))
     errs = np.array(errs)
     assert errs[:, 0].min() >= 10 and errs[:, 0].max() <= 20
     assert errs[:, 1].min() >= 0.01 and errs[:, 1].max() <= 0.03
-    # z weighted twice as much as x and y
-    assert errs[:, 2].mean() > 1.5 * errs[:, 3].mean()
+    # z weighted by 2: E|dz| / E|dx| = 0.668 / 0.401 = 1.67 for a unit direction
+    assert errs[:, 2].mean() > 1.4 * errs[:, 3].mean()
     a = perturb_pose(gt, np.random.default_rng(7))
     b = perturb_pose(gt, np.random.default_rng(7))
     assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
