@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
 
 
@@ -16,4 +17,5 @@ def cli() -> None:
     """
 
 
-cli.add_command(eval_cmd)
+for command in (demo_cmd, eval_cmd):
+    cli.add_command(command)
