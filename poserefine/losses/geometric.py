@@ -1,0 +1,105 @@
+"""L_geom: symmetric chamfer distance between the observed and the rendered visible surfaces (Self6D Eq. 8).
+
+P^S = backproject(D^S, M^P, K) and P^R = backproject(D^R, M^R, K) in camera space (metres). Nearest neighbours are
+found without gradient (a SciPy KD-tree on CPU, a chunked ``cdist`` on other devices); the distances to them are
+differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap with a
+seeded generator, and an optional outlier threshold drops pairs farther apart than it (for noisy depth and imperfect
+masks).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ..geometry import backproject_depth
+
+__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss"]
+
+
+def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096) -> Tensor:
+    """Index into ``reference`` ``(M, 3)`` of the nearest point of every ``query`` ``(N, 3)`` point, no gradient."""
+    q, r = query.detach(), reference.detach()
+    if q.device.type == "cpu":
+        from scipy.spatial import cKDTree
+
+        _, idx = cKDTree(r.double().numpy()).query(q.double().numpy(), k=1)
+        return torch.from_numpy(idx).to(torch.long)
+    out = [torch.cdist(q[i : i + chunk], r).argmin(1) for i in range(0, len(q), chunk)]
+    return torch.cat(out)
+
+
+def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None) -> Tensor:
+    """Symmetric chamfer distance ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (metres, not squared).
+
+    Args:
+        a, b: ``(N, 3)`` and ``(M, 3)`` point clouds.
+        max_distance: if given, pairs farther apart are left out of each mean (outlier rejection).
+    """
+    if a.ndim != 2 or a.shape[1] != 3 or b.ndim != 2 or b.shape[1] != 3:
+        raise ValueError(f"point clouds must be (N, 3), got {tuple(a.shape)} and {tuple(b.shape)}")
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("chamfer distance of an empty point cloud")
+    total = a.new_zeros(())
+    for src, dst in ((a, b), (b, a)):
+        d = (src - dst[nearest_neighbors(src, dst)]).norm(dim=1)
+        if max_distance is not None:
+            keep = d < max_distance
+            d = d[keep] if keep.any() else d  # all outliers: keep them rather than return a zero loss
+        total = total + d.mean()
+    return total
+
+
+def _subsample(points: Tensor, cap: int, generator: torch.Generator) -> Tensor:
+    if len(points) <= cap:
+        return points
+    idx = torch.randperm(len(points), generator=generator)[:cap].to(points.device)
+    return points[idx]
+
+
+def geom_loss(
+    sensor_depth: Tensor,
+    target_mask: Tensor,
+    rendered_depth: Tensor,
+    rendered_mask: Tensor,
+    K: Tensor,
+    max_points: int = 2000,
+    max_distance: float | None = None,
+    seed: int = 0,
+) -> Tensor:
+    """Chamfer distance between back-projected sensor and rendered depth, ``(B,)`` metres.
+
+    Args:
+        sensor_depth: ``(B, H, W)`` D^S in metres (0 = invalid).
+        target_mask: ``(B, H, W)`` M^P.
+        rendered_depth: ``(B, H, W)`` D^R in metres (0 where empty), differentiable.
+        rendered_mask: ``(B, H, W)`` M^R (the hard mask).
+        K: ``(3, 3)`` or ``(B, 3, 3)`` intrinsics of these images (of the crop, for crops).
+        max_points: cap on each cloud (seeded subsampling).
+        max_distance: optional outlier threshold in metres.
+
+    An image whose sensor or rendered cloud is empty gets 0 (the mask term still acts on it).
+    """
+    B = sensor_depth.shape[0]
+    Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for i in range(B):
+        ps = backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5)
+        pr = backproject_depth(rendered_depth[i], Ks[i], rendered_mask[i] > 0.5)
+        if len(ps) == 0 or len(pr) == 0:
+            out.append(rendered_depth.new_zeros(()) + 0.0 * rendered_depth[i].sum())
+            continue
+        out.append(chamfer_distance(_subsample(ps, max_points, gen), _subsample(pr, max_points, gen), max_distance))
+    return torch.stack(out)
+
+
+class GeomLoss(nn.Module):
+    """Module form of :func:`geom_loss`."""
+
+    def __init__(self, max_points: int = 2000, max_distance: float | None = None, seed: int = 0):
+        super().__init__()
+        self.max_points, self.max_distance, self.seed = max_points, max_distance, seed
+
+    def forward(self, sensor_depth: Tensor, target_mask: Tensor, rendered_depth: Tensor, rendered_mask: Tensor, K: Tensor) -> Tensor:
+        return geom_loss(sensor_depth, target_mask, rendered_depth, rendered_mask, K, self.max_points, self.max_distance, self.seed)

@@ -1,0 +1,109 @@
+"""L_ms-ssim = 1 - MS-SSIM(I^S * M^P, I^R): the standard multi-scale SSIM (Wang, Simoncelli and Bovik 2003).
+
+Five dyadic levels (2x2 average pooling between them, odd sides padded by repeating the last row / column), an 11-tap Gaussian window with sigma 1.5 applied separably
+without padding ("valid", as in the reference implementation), K1 = 0.01, K2 = 0.03 for a data range of 1, and the
+level weights 0.0448, 0.2856, 0.3001, 0.2363, 0.1333: ``MS-SSIM = ssim_5^w5 * prod_{j<5} cs_j^wj`` with the maps
+averaged over each level's pixels. cs is clamped at a small positive value so the fractional powers keep finite
+gradients (the reference clamps at 0). Inputs must be at least 161 px on their short side (5 levels of an 11-tap
+window); the refiner's 256 x 256 crops are. As in Wang's reference code, the last level uses the mean of the full
+SSIM map (l * cs); as in the common PyTorch implementations, colour channels are scored separately and the final
+values averaged over channels.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss", "MSSSIMLoss"]
+
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+WINDOW_SIZE = 11
+WINDOW_SIGMA = 1.5
+K1, K2 = 0.01, 0.03
+
+
+def gaussian_window(size: int = WINDOW_SIZE, sigma: float = WINDOW_SIGMA, dtype=torch.float32, device=None) -> Tensor:
+    """Normalised 1D Gaussian, ``(size,)``."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
+    g = torch.exp(-(x * x) / (2.0 * sigma * sigma))
+    return g / g.sum()
+
+
+def _valid_filter_matrix(n: int, g: Tensor) -> Tensor:
+    """``(n, n - k + 1)`` banded matrix M such that ``x @ M`` is the 'valid' correlation of rows of x with g."""
+    k = g.numel()
+    m = g.new_zeros(n, n - k + 1)
+    idx = torch.arange(n - k + 1, device=g.device)
+    for i in range(k):
+        m[idx + i, idx] = g[i]
+    return m
+
+
+def _blur(x: Tensor, g: Tensor) -> Tensor:
+    # Separable 'valid' Gaussian as two matrix products: grouped convolutions are two orders of magnitude slower on
+    # CPU (oneDNN), and a 256 x 246 banded matrix product is cheap.
+    mw = _valid_filter_matrix(x.shape[-1], g)
+    mh = _valid_filter_matrix(x.shape[-2], g)
+    return mh.transpose(0, 1) @ (x @ mw)
+
+
+def _downsample(x: Tensor) -> Tensor:
+    """2x2 average pooling; an odd side first repeats its last row / column (no darkening zero padding)."""
+    h, w = x.shape[-2:]
+    if h % 2 or w % 2:
+        x = F.pad(x, (0, w % 2, 0, h % 2), mode="replicate")
+    return F.avg_pool2d(x, 2)
+
+
+def ssim_components(x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
+    """Mean SSIM (l * cs) and mean contrast-structure term cs per image and channel, ``(B, C)`` each."""
+    c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
+    # one batched blur of the five moments instead of five separate convolutions
+    stacked = _blur(torch.cat([x, y, x * x, y * y, x * y], 1), g)
+    mu_x, mu_y, xx, yy, xy = stacked.chunk(5, dim=1)
+    sxx, syy, sxy = xx - mu_x * mu_x, yy - mu_y * mu_y, xy - mu_x * mu_y
+    cs = (2 * sxy + c2) / (sxx + syy + c2)
+    lum = (2 * mu_x * mu_y + c1) / (mu_x * mu_x + mu_y * mu_y + c1)
+    return (lum * cs).mean((2, 3)), cs.mean((2, 3))
+
+
+def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, weights: tuple[float, ...] = MS_SSIM_WEIGHTS) -> Tensor:
+    """MS-SSIM of two image batches.
+
+    Args:
+        x, y: ``(B, C, H, W)`` in ``[0, data_range]``, ``min(H, W) >= (11 - 1) * 2**(levels - 1) + 1``.
+
+    Returns:
+        ``(B,)``, 1 for identical images.
+    """
+    if x.shape != y.shape or x.ndim != 4:
+        raise ValueError(f"x and y must both be (B, C, H, W), got {tuple(x.shape)} and {tuple(y.shape)}")
+    levels = len(weights)
+    min_side = (WINDOW_SIZE - 1) * 2 ** (levels - 1) + 1
+    if min(x.shape[-2:]) < min_side:
+        raise ValueError(f"MS-SSIM with {levels} levels needs images of at least {min_side} px, got {tuple(x.shape[-2:])}")
+    g = gaussian_window(dtype=x.dtype, device=x.device)
+    w = torch.tensor(weights, dtype=x.dtype, device=x.device)
+    cs_levels = []
+    for level in range(levels):
+        ssim_mean, cs = ssim_components(x, y, g, data_range)
+        cs_levels.append(cs)
+        if level < levels - 1:
+            x, y = _downsample(x), _downsample(y)
+    terms = torch.stack(cs_levels[:-1] + [ssim_mean], -1).clamp(min=1e-6)  # (B, C, levels)
+    return torch.prod(terms ** w, -1).mean(1)
+
+
+def ms_ssim_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+    """``1 - MS-SSIM(I^S * M^P, I^R)``, ``(B,)``; images ``(B, 3, H, W)`` in [0, 1], mask ``(B, H, W)``."""
+    masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
+    return 1.0 - ms_ssim(masked, rendered_rgb)
+
+
+class MSSSIMLoss(nn.Module):
+    """Module form of :func:`ms_ssim_loss`."""
+
+    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+        return ms_ssim_loss(sensor_rgb, rendered_rgb, target_mask)

@@ -1,0 +1,123 @@
+"""L_perceptual: distance of unit-normalised AlexNet features at its five ReLU layers (Zhang et al. 2018, LPIPS-style).
+
+``L = sum_l mean_j || phi_l(I^S * M^P)_j / |.| - phi_l(I^R)_j / |.| ||_2^2``, features normalised over channels.
+The network is the ImageNet AlexNet (torchvision's layout, re-declared here so torchvision is not needed). Weights come
+from a local file or, when online, torchvision's download URL through ``torch.hub``; when neither works the term is
+switched off with one warning: random features would give a meaningless loss.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "PerceptualLoss", "ALEXNET_URL", "WeightsMissingWarning"]
+
+ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class WeightsMissingWarning(UserWarning):
+    """Pretrained weights could not be loaded; the dependent part is disabled."""
+
+
+class AlexNetFeatures(nn.Module):
+    """AlexNet's convolutional trunk returning the five ReLU outputs (relu1 ... relu5).
+
+    Input ``(B, 3, H, W)`` RGB in [0, 1]; ImageNet normalisation is applied inside.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        # indices match torchvision's alexnet.features so its state dict loads as is
+        self.features = nn.Sequential(
+            nn.Conv2d(3, 64, 11, 4, 2), nn.ReLU(inplace=False), nn.MaxPool2d(3, 2),
+            nn.Conv2d(64, 192, 5, padding=2), nn.ReLU(inplace=False), nn.MaxPool2d(3, 2),
+            nn.Conv2d(192, 384, 3, padding=1), nn.ReLU(inplace=False),
+            nn.Conv2d(384, 256, 3, padding=1), nn.ReLU(inplace=False),
+            nn.Conv2d(256, 256, 3, padding=1), nn.ReLU(inplace=False),
+        )
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.taps = (1, 4, 7, 9, 11)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        x = (x - self.mean) / self.std
+        out = []
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in self.taps:
+                out.append(x)
+        return out
+
+
+def load_alexnet(weights: str | Path | None = None, allow_download: bool = True) -> AlexNetFeatures | None:
+    """The ImageNet AlexNet trunk, frozen, or None (with one :class:`WeightsMissingWarning`) when no weights load.
+
+    Args:
+        weights: a state-dict file (torchvision's ``alexnet-owt-*.pth`` or one with ``features.*`` keys). Defaults to
+            ``$POSEREFINE_ALEXNET`` if set, else torch hub's cache / download of :data:`ALEXNET_URL`.
+        allow_download: try the URL when no local file is given.
+    """
+    weights = weights or os.environ.get("POSEREFINE_ALEXNET")
+    try:
+        if weights is not None:
+            state = torch.load(Path(weights), map_location="cpu", weights_only=True)
+        elif allow_download:
+            state = torch.hub.load_state_dict_from_url(ALEXNET_URL, map_location="cpu", progress=False)
+        else:
+            raise FileNotFoundError("no AlexNet weights file given")
+        model = AlexNetFeatures()
+        feats = {k: v for k, v in state.items() if k.startswith("features.")}
+        missing, _ = model.load_state_dict(feats, strict=False)
+        if missing:
+            raise KeyError(f"weights lack {missing}")
+    except Exception as exc:  # offline, missing or corrupt file: the term must be off, never random
+        warnings.warn(
+            f"perceptual loss disabled: no ImageNet AlexNet weights ({type(exc).__name__}: {exc}). "
+            f"Give a file with --alexnet-weights or $POSEREFINE_ALEXNET (torchvision's {ALEXNET_URL.rsplit('/', 1)[1]}).",
+            WeightsMissingWarning,
+            stacklevel=2,
+        )
+        return None
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+def _unit(f: Tensor, eps: float = 1e-10) -> Tensor:
+    return f / (f.pow(2).sum(1, keepdim=True) + eps).sqrt()
+
+
+def perceptual_loss(net: AlexNetFeatures, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+    """``(B,)`` perceptual distance between ``I^S * M^P`` and ``I^R`` (both ``(B, 3, H, W)`` in [0, 1])."""
+    masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
+    feats = net(torch.cat([masked, rendered_rgb], 0))
+    total = 0.0
+    for f in feats:
+        a, b = _unit(f).chunk(2, 0)
+        total = total + (a - b).pow(2).sum(1).mean((1, 2))
+    return total
+
+
+class PerceptualLoss(nn.Module):
+    """Module form; ``available`` is False (and the loss 0) when no weights could be loaded."""
+
+    def __init__(self, weights: str | Path | None = None, allow_download: bool = True):
+        super().__init__()
+        self.net = load_alexnet(weights, allow_download)
+
+    @property
+    def available(self) -> bool:
+        return self.net is not None
+
+    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+        if self.net is None:
+            return sensor_rgb.new_zeros(sensor_rgb.shape[0])
+        return perceptual_loss(self.net, sensor_rgb, rendered_rgb, target_mask)

@@ -1,0 +1,125 @@
+"""L_self = L_mask + alpha L_ab + beta L_ms-ssim + gamma L_perceptual + eta L_geom (Self6D, supplement Table 6).
+
+The colour terms compare the sensor crop, masked by M^P, with the rendered crop; the mask term compares the rendered
+soft silhouette with M^P; the geometric term compares back-projected sensor depth inside M^P with back-projected
+rendered depth inside the rendered mask. Every term can be switched off; the geometric one is off without depth and
+the perceptual one without AlexNet weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import torch
+from torch import Tensor, nn
+
+from .color import ab_loss
+from .geometric import geom_loss
+from .mask import mask_loss
+from .msssim import ms_ssim_loss
+from .perceptual import PerceptualLoss
+
+__all__ = ["LossWeights", "SelfLoss", "TERMS"]
+
+TERMS = ("mask", "ab", "ms_ssim", "perceptual", "geom")
+
+
+@dataclass
+class LossWeights:
+    """Balance factors (the paper's alpha = 0.2, beta = 1.0, gamma = 0.15, eta = 100); 0 switches a term off."""
+
+    mask: float = 1.0
+    ab: float = 0.2
+    ms_ssim: float = 1.0
+    perceptual: float = 0.15
+    geom: float = 100.0
+
+    def without(self, *terms: str) -> "LossWeights":
+        """A copy with the named terms switched off."""
+        unknown = set(terms) - set(TERMS)
+        if unknown:
+            raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {TERMS}")
+        return LossWeights(**{f.name: 0.0 if f.name in terms else getattr(self, f.name) for f in fields(self)})
+
+    def only(self, *terms: str) -> "LossWeights":
+        """A copy with every term but the named ones switched off."""
+        return self.without(*[t for t in TERMS if t not in terms])
+
+
+@dataclass
+class LossInputs:
+    """What the loss compares, all for the same window (full image or crop) and batch ``B``.
+
+    sensor_rgb ``(B, 3, H, W)`` [0, 1]; target_mask ``(B, H, W)`` M^P; sensor_depth ``(B, H, W)`` metres or None;
+    rendered rgb / depth / soft and hard masks from the renderer; K ``(3, 3)`` or ``(B, 3, 3)`` of this window.
+    """
+
+    sensor_rgb: Tensor
+    target_mask: Tensor
+    rendered_rgb: Tensor
+    rendered_soft_mask: Tensor
+    rendered_hard_mask: Tensor
+    K: Tensor
+    sensor_depth: Tensor | None = None
+    rendered_depth: Tensor | None = None
+
+
+class SelfLoss(nn.Module):
+    """The self-supervised loss; returns the weighted total ``(B,)`` and each unweighted term ``(B,)``.
+
+    Args:
+        weights: balance factors; 0 disables a term (it is then not computed at all).
+        perceptual: a :class:`PerceptualLoss` (pass one to share the network); built on demand when the weight
+            is non-zero. When its weights are missing the term is reported as disabled.
+        geom_max_points, geom_max_distance: see :func:`geom_loss`.
+    """
+
+    def __init__(
+        self,
+        weights: LossWeights | None = None,
+        perceptual: PerceptualLoss | None = None,
+        geom_max_points: int = 2000,
+        geom_max_distance: float | None = None,
+    ):
+        super().__init__()
+        self.weights = weights or LossWeights()
+        self.perceptual = perceptual
+        if self.weights.perceptual > 0 and self.perceptual is None:
+            self.perceptual = PerceptualLoss()
+        self.geom_max_points = geom_max_points
+        self.geom_max_distance = geom_max_distance
+
+    def active_terms(self, has_depth: bool) -> tuple[str, ...]:
+        """The terms that contribute, given whether sensor depth is available."""
+        out = []
+        for term in TERMS:
+            if getattr(self.weights, term) <= 0:
+                continue
+            if term == "geom" and not has_depth:
+                continue
+            if term == "perceptual" and (self.perceptual is None or not self.perceptual.available):
+                continue
+            out.append(term)
+        return tuple(out)
+
+    def forward(self, x: LossInputs, seed: int = 0) -> tuple[Tensor, dict[str, Tensor]]:
+        has_depth = x.sensor_depth is not None and x.rendered_depth is not None
+        terms: dict[str, Tensor] = {}
+        for term in self.active_terms(has_depth):
+            if term == "mask":
+                terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask)
+            elif term == "ab":
+                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+            elif term == "ms_ssim":
+                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+            elif term == "perceptual":
+                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+            elif term == "geom":
+                terms[term] = geom_loss(
+                    x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
+                    self.geom_max_points, self.geom_max_distance, seed,
+                )
+        if not terms:
+            raise ValueError("every loss term is switched off")
+        total = sum(getattr(self.weights, k) * v for k, v in terms.items())
+        return total, terms

@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+import torch
+
+from poserefine.losses import chamfer_distance, geom_loss, nearest_neighbors
+
+
+def brute_chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    d = np.linalg.norm(a[:, None] - b[None], axis=2)
+    return d.min(1).mean() + d.min(0).mean()
+
+
+def test_chamfer_matches_brute_force():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(300, 3)), rng.normal(size=(200, 3)) + 0.1
+    got = chamfer_distance(torch.from_numpy(a), torch.from_numpy(b)).item()
+    assert got == pytest.approx(brute_chamfer(a, b), rel=1e-12)
+
+
+def test_chamfer_of_shifted_dense_cloud_is_twice_the_shift():
+    g = np.stack(np.meshgrid(np.linspace(0, 0.1, 40), np.linspace(0, 0.1, 40), indexing="ij"), -1).reshape(-1, 2)
+    plane = np.c_[g, np.full(len(g), 0.5)]
+    shifted = plane + [0, 0, 0.004]  # 4 mm off the plane, along its normal
+    assert chamfer_distance(torch.from_numpy(plane), torch.from_numpy(shifted)).item() == pytest.approx(0.008, rel=1e-9)
+
+
+def test_chamfer_gradcheck():
+    rng = np.random.default_rng(1)
+    a = torch.from_numpy(rng.normal(size=(30, 3))).requires_grad_(True)
+    b = torch.from_numpy(rng.normal(size=(25, 3))).requires_grad_(True)
+    assert torch.autograd.gradcheck(chamfer_distance, (a, b))
+
+
+def test_outlier_threshold_drops_far_pairs():
+    a = torch.zeros(10, 3)
+    b = torch.zeros(11, 3)
+    b[-1] = torch.tensor([1.0, 0, 0])  # one outlier 1 m away
+    assert chamfer_distance(a, b).item() == pytest.approx(1 / 11)
+    assert chamfer_distance(a, b, max_distance=0.05).item() == pytest.approx(0.0)
+
+
+def test_nearest_neighbors_cpu_matches_chunked_cdist():
+    rng = np.random.default_rng(2)
+    q, r = torch.from_numpy(rng.normal(size=(500, 3))), torch.from_numpy(rng.normal(size=(400, 3)))
+    assert torch.equal(nearest_neighbors(q, r), torch.cdist(q, r).argmin(1))
+
+
+def test_geom_loss_on_depth_images():
+    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+    sensor = torch.zeros(1, 64, 64)
+    sensor[0, 16:48, 16:48] = 0.6
+    mask = sensor > 0
+    rendered = torch.zeros(1, 64, 64, requires_grad=True)
+    with torch.no_grad():
+        rendered[0, 16:48, 16:48] = 0.605
+    loss = geom_loss(sensor, mask, rendered, mask, K, max_points=10_000)
+    # same pixels, 5 mm deeper: the points move along their rays, about 5 mm each way
+    assert loss.item() == pytest.approx(0.010, rel=0.02)
+    loss.sum().backward()
+    assert (rendered.grad[0, 16:48, 16:48] > 0).all()  # pull the render towards the camera
+    # an empty rendered mask gives 0 without error
+    assert geom_loss(sensor, mask, rendered.detach(), torch.zeros_like(mask), K).item() == 0.0
+
+
+def test_geom_loss_subsampling_is_seeded():
+    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+    rng = torch.Generator().manual_seed(0)
+    sensor = 0.5 + 0.05 * torch.rand(1, 64, 64, generator=rng)
+    rendered = 0.5 + 0.05 * torch.rand(1, 64, 64, generator=rng)
+    m = torch.ones(1, 64, 64, dtype=torch.bool)
+    a = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=3)
+    b = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=3)
+    c = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=4)
+    assert a.item() == b.item() and a.item() != c.item()

@@ -1,0 +1,74 @@
+import math
+
+import kornia
+import pytest
+import torch
+
+from poserefine.losses import ABLoss, MaskLoss, ab_loss, mask_loss, rgb_to_ab
+
+
+def test_mask_loss_matches_formula_by_hand():
+    target = torch.zeros(1, 4, 4)
+    target[0, :2, :2] = 1  # 4 positives, 12 negatives
+    soft = torch.full((1, 4, 4), 0.2)
+    soft[0, :2, :2] = 0.9
+    expected = -math.log(0.9) - math.log(1 - 0.2)
+    assert mask_loss(soft, target).item() == pytest.approx(expected, rel=1e-6)
+    # positives and negatives each averaged over their own count: a bigger background does not change the value
+    target_big = torch.zeros(1, 8, 8)
+    target_big[0, :2, :2] = 1
+    soft_big = torch.full((1, 8, 8), 0.2)
+    soft_big[0, :2, :2] = 0.9
+    assert mask_loss(soft_big, target_big).item() == pytest.approx(expected, rel=1e-6)
+    assert MaskLoss()(soft, target).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_mask_loss_is_finite_at_hard_values_and_rewards_overlap():
+    target = torch.zeros(1, 10, 10)
+    target[0, 2:6, 2:6] = 1
+    good = target.clone()
+    shifted = torch.roll(target, 2, dims=2)
+    assert torch.isfinite(mask_loss(shifted, target)).all()
+    assert mask_loss(good, target).item() < 1e-4 < mask_loss(shifted, target).item()
+
+
+def test_mask_loss_gradient_direction():
+    target = torch.zeros(1, 6, 6)
+    target[0, 1:3, 1:3] = 1
+    soft = torch.full((1, 6, 6), 0.5, requires_grad=True)
+    mask_loss(soft, target).sum().backward()
+    assert (soft.grad[0, 1:3, 1:3] < 0).all()  # raise probability inside M^P
+    assert (soft.grad[0, 4:, 4:] > 0).all()  # lower it outside
+
+
+def test_rgb_to_ab_neutral_is_zero_and_red_is_positive_a():
+    grey = torch.full((1, 3, 2, 2), 0.5)
+    black = torch.zeros(1, 3, 2, 2)
+    assert rgb_to_ab(grey).abs().max() < 1e-3 and rgb_to_ab(black).abs().max() < 1e-6
+    red = torch.zeros(1, 3, 1, 1)
+    red[:, 0] = 1
+    lab = kornia.color.rgb_to_lab(red)
+    assert torch.allclose(rgb_to_ab(red), lab[:, 1:] / 128)
+    assert rgb_to_ab(red)[0, 0].item() > 0.5
+
+
+def test_ab_loss_formula_and_lightness_invariance():
+    H = W = 8
+    mask = torch.zeros(1, H, W)
+    mask[0, 2:6, 2:6] = 1
+    colour = torch.tensor([0.6, 0.3, 0.2]).view(1, 3, 1, 1)
+    sensor = colour.expand(1, 3, H, W).clone()
+    rendered = torch.zeros(1, 3, H, W)
+    rendered[..., 2:6, 2:6] = colour
+    assert ab_loss(sensor, rendered, mask).item() == pytest.approx(0.0, abs=1e-6)
+    # darker render of the same hue: a, b shift far less than RGB does
+    darker = rendered * 0.8
+    l_dark = ab_loss(sensor, darker, mask).item()
+    other_hue = torch.zeros(1, 3, H, W)
+    other_hue[..., 2:6, 2:6] = torch.tensor([0.2, 0.3, 0.6]).view(1, 3, 1, 1)
+    l_hue = ab_loss(sensor, other_hue, mask).item()
+    assert l_dark < 0.25 * l_hue
+    # by hand: per-pixel L1 of (a, b) summed, divided by |N+| = 16
+    d = (rgb_to_ab(sensor) * mask[:, None] - rgb_to_ab(other_hue)).abs().sum() / 16
+    assert l_hue == pytest.approx(d.item(), rel=1e-6)
+    assert ABLoss()(sensor, other_hue, mask).item() == pytest.approx(l_hue, rel=1e-6)

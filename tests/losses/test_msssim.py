@@ -1,0 +1,84 @@
+"""MS-SSIM against an independent float64 NumPy/SciPy implementation written here from Wang et al. (2003)."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import correlate1d
+
+from poserefine.losses.msssim import MS_SSIM_WEIGHTS, ms_ssim, ms_ssim_loss
+
+
+def reference_ms_ssim(x: np.ndarray, y: np.ndarray) -> float:
+    """x, y: (C, H, W) float64 in [0, 1]. Per channel MS-SSIM, averaged over channels."""
+    r = np.arange(11) - 5.0
+    g = np.exp(-r**2 / (2 * 1.5**2))
+    g /= g.sum()
+    c1, c2 = 0.01**2, 0.03**2
+
+    def filt(img):  # 'valid' separable Gaussian filter
+        out = correlate1d(correlate1d(img, g, axis=0, mode="constant"), g, axis=1, mode="constant")
+        return out[5:-5, 5:-5]
+
+    def down(img):
+        h, w = img.shape
+        img = np.pad(img, ((0, h % 2), (0, w % 2)), mode="edge")
+        return img.reshape(img.shape[0] // 2, 2, img.shape[1] // 2, 2).mean((1, 3))
+
+    vals = []
+    for a, b in zip(x, y):
+        prod = 1.0
+        for level, wgt in enumerate(MS_SSIM_WEIGHTS):
+            mx, my = filt(a), filt(b)
+            sxx, syy, sxy = filt(a * a) - mx**2, filt(b * b) - my**2, filt(a * b) - mx * my
+            cs = (2 * sxy + c2) / (sxx + syy + c2)
+            if level < 4:
+                prod *= max(cs.mean(), 1e-6) ** wgt
+                a, b = down(a), down(b)
+            else:
+                lum = (2 * mx * my + c1) / (mx**2 + my**2 + c1)
+                prod *= max((lum * cs).mean(), 1e-6) ** wgt
+        vals.append(prod)
+    return float(np.mean(vals))
+
+
+@pytest.mark.parametrize("size", [(161, 161), (256, 256), (200, 171)])
+def test_matches_independent_reference(size):
+    rng = np.random.default_rng(0)
+    base = rng.random((3, *size))
+    # smooth-ish content plus noise so every level has structure
+    x = np.clip(base, 0, 1)
+    y = np.clip(0.7 * x + 0.3 * rng.random((3, *size)) + 0.05, 0, 1)
+    ours = ms_ssim(torch.from_numpy(x)[None], torch.from_numpy(y)[None]).item()
+    ref = reference_ms_ssim(x, y)
+    assert ours == pytest.approx(ref, rel=1e-9, abs=1e-12)
+    # float32, as the refiner uses it
+    ours32 = ms_ssim(torch.from_numpy(x).float()[None], torch.from_numpy(y).float()[None]).item()
+    assert ours32 == pytest.approx(ref, rel=1e-4)
+
+
+def test_identical_images_score_one_and_loss_zero():
+    x = torch.rand(2, 3, 256, 256)
+    assert torch.allclose(ms_ssim(x, x), torch.ones(2), atol=1e-6)
+    mask = torch.ones(2, 256, 256)
+    assert torch.allclose(ms_ssim_loss(x, x, mask), torch.zeros(2), atol=1e-6)
+
+
+def test_loss_grows_with_misalignment_and_has_finite_gradients():
+    x = torch.zeros(1, 3, 256, 256)
+    x[..., 80:170, 90:160] = torch.tensor([0.8, 0.2, 0.1]).view(1, 3, 1, 1)
+    mask = torch.ones(1, 256, 256)
+    losses = []
+    for shift in (0, 2, 6, 12):
+        y = torch.roll(x, shift, dims=-1).requires_grad_(True)
+        loss = ms_ssim_loss(x, y, mask)
+        loss.sum().backward()
+        assert torch.isfinite(y.grad).all()
+        losses.append(loss.item())
+    assert losses == sorted(losses) and losses[0] < 1e-6 and losses[-1] > 0.05
+
+
+def test_too_small_and_mismatched_inputs_raise():
+    with pytest.raises(ValueError, match="at least 161 px"):
+        ms_ssim(torch.rand(1, 3, 128, 256), torch.rand(1, 3, 128, 256))
+    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+        ms_ssim(torch.rand(1, 3, 256, 256), torch.rand(1, 3, 256, 200))

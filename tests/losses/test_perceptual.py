@@ -1,0 +1,56 @@
+import warnings
+
+import pytest
+import torch
+
+from poserefine.losses import AlexNetFeatures, PerceptualLoss, WeightsMissingWarning, load_alexnet, perceptual_loss
+
+
+def test_missing_weights_disable_the_term_with_a_warning(tmp_path):
+    with pytest.warns(WeightsMissingWarning, match="perceptual loss disabled"):
+        assert load_alexnet(tmp_path / "nope.pth") is None
+    with pytest.warns(WeightsMissingWarning):
+        loss = PerceptualLoss(tmp_path / "nope.pth")
+    assert not loss.available
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.equal(loss(x, x, torch.ones(2, 64, 64)), torch.zeros(2))
+
+
+def test_loads_a_torchvision_style_state_dict(tmp_path):
+    torch.manual_seed(0)
+    net = AlexNetFeatures()
+    # torchvision's file also holds classifier weights: they must be ignored
+    state = {k: v for k, v in net.state_dict().items()}
+    state["classifier.1.weight"] = torch.zeros(4096, 9216)
+    path = tmp_path / "alexnet-owt-test.pth"
+    torch.save(state, path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = load_alexnet(path)
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), net.state_dict().values()))
+    assert not any(p.requires_grad for p in loaded.parameters())
+    feats = loaded(torch.rand(1, 3, 128, 128))
+    assert [f.shape[1] for f in feats] == [64, 192, 384, 256, 256]
+
+
+def test_perceptual_value_identity_and_gradient(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "w.pth"
+    torch.save(AlexNetFeatures().state_dict(), path)
+    net = load_alexnet(path)
+    x = torch.rand(1, 3, 128, 128)
+    mask = torch.ones(1, 128, 128)
+    assert perceptual_loss(net, x, x, mask).item() == pytest.approx(0.0, abs=1e-6)
+    y = torch.rand(1, 3, 128, 128, requires_grad=True)
+    loss = perceptual_loss(net, x, y, mask)
+    # each layer's unit vectors differ by at most 2 in norm: 0 <= loss <= 4 per layer
+    assert 0.0 < loss.item() <= 20.0
+    loss.sum().backward()
+    assert y.grad.abs().sum() > 0
+
+
+def test_bad_weights_file(tmp_path):
+    path = tmp_path / "bad.pth"
+    torch.save({"features.0.weight": torch.zeros(1)}, path)
+    with pytest.warns(WeightsMissingWarning):
+        assert load_alexnet(path) is None
