@@ -28,7 +28,7 @@ from torch import Tensor
 
 from ..geometry import project_points, transform_points
 
-__all__ = ["rasterize", "Raycaster", "resolve_backend", "bbox_pixels", "signed_area", "Backend", "DEFAULT_NEAR"]
+__all__ = ["rasterize", "Raycaster", "resolve_backend", "bbox_pixels", "signed_area", "take_rows", "Backend", "DEFAULT_NEAR"]
 
 Backend = Literal["auto", "torch", "open3d"]
 
@@ -70,9 +70,15 @@ def bbox_pixels(u0: Tensor, u1: Tensor, v0: Tensor, v1: Tensor) -> tuple[Tensor,
     total = int(n.sum())
     item = torch.repeat_interleave(torch.arange(len(n), device=n.device), n, output_size=total)
     start = torch.cumsum(n, 0) - n
-    local = torch.arange(total, device=n.device) - start[item]
-    nxi = nx[item]
-    return item, u0[item] + local % nxi, v0[item] + torch.div(local, nxi, rounding_mode="floor")
+    local = torch.arange(total, device=n.device) - take_rows(start, item)
+    nxi = take_rows(nx, item)
+    return item, take_rows(u0, item) + local % nxi, take_rows(v0, item) + torch.div(local, nxi, rounding_mode="floor")
+
+
+def take_rows(x: Tensor, index: Tensor) -> Tensor:
+    """``x[index]`` along dim 0 for an integer index of any shape; ``index_select`` is several times faster than
+    advanced indexing for row gathers on CPU, and its backward is a plain ``index_add``."""
+    return x.index_select(0, index.reshape(-1)).reshape(*index.shape, *x.shape[1:])
 
 
 def _chunks(counts: Tensor, max_pairs: int) -> list[tuple[int, int]]:
@@ -118,8 +124,8 @@ def _rasterize_torch(
     xy = project_points(verts_cam, K)
     z = verts_cam[..., 2]
     flat = (torch.arange(B, device=dev)[:, None, None] * V + faces[None]).reshape(-1)
-    tri = xy.reshape(B * V, 2)[flat].reshape(B * F, 3, 2)
-    tz = z.reshape(B * V)[flat].reshape(B * F, 3)
+    tri = take_rows(xy.reshape(B * V, 2), flat).reshape(B * F, 3, 2)
+    tz = take_rows(z.reshape(B * V), flat).reshape(B * F, 3)
     area = signed_area(tri)
     keep = (tz.min(1).values > near) & (area != 0)
     if cull_backfaces:
@@ -133,21 +139,21 @@ def _rasterize_torch(
     v1 = (torch.floor(hi[:, 1] - 0.5) + 1).clamp(0, height)
     keep &= (u1 > u0) & (v1 > v0)
     idx = torch.nonzero(keep).squeeze(1)
-    u0, u1, v0, v1 = (a[idx].long() for a in (u0, u1, v0, v1))
-    tri, tz, sgn = tri[idx], tz[idx], torch.sign(area[idx])
+    u0, u1, v0, v1 = (take_rows(a, idx).long() for a in (u0, u1, v0, v1))
+    tri, tz, sgn = take_rows(tri, idx), take_rows(tz, idx), torch.sign(take_rows(area, idx))
     counts = (u1 - u0) * (v1 - v0)
 
     zbuf = torch.full((B * height * width,), _INT64_MAX, dtype=torch.int64, device=dev)
     for s, e in _chunks(counts, _MAX_PAIRS):
         item, u, v = bbox_pixels(u0[s:e], u1[s:e], v0[s:e], v1[s:e])
         item_g = item + s
-        t_ = tri[item_g]
+        t_ = take_rows(tri, item_g)
         ef = _edge_functions(t_, u.to(t_.dtype) + 0.5, v.to(t_.dtype) + 0.5)
         inside = ((ef * sgn[item_g, None]) >= 0).all(1)
         ef, item_g, u, v = ef[inside], item_g[inside], u[inside], v[inside]
         # perspective-correct depth: 1/z is affine in screen space
-        zpix = ef.sum(1) / (ef / tz[item_g]).sum(1)
-        bf = idx[item_g]
+        zpix = ef.sum(1) / (ef / take_rows(tz, item_g)).sum(1)
+        bf = take_rows(idx, item_g)
         b, f = torch.div(bf, F, rounding_mode="floor"), bf % F
         key = (zpix.float().view(torch.int32).long() << 32) | f
         zbuf.scatter_reduce_(0, (b * height + v) * width + u, key, reduce="amin")

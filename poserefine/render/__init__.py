@@ -1,0 +1,67 @@
+"""Differentiable mesh renderer (DIB-R semantics as used by Self6D), CPU-first, CUDA-capable.
+
+Approach, in the nvdiffrast spirit of a few orthogonal primitives:
+
+1. :func:`rasterize` -- **visibility, not differentiable.** For every pixel centre ``(u + 0.5, v + 0.5)`` of the
+   output window, the nearest front-facing face (z-buffer, back faces culled; faces are CCW from outside, and a face
+   is front-facing when its outward normal points to the camera; in the y-down image its projection is clockwise).
+   Two backends give the same answer: Open3D/Embree ray casting against a model-frame scene built once per mesh (rays
+   moved into the model frame, so a new pose needs no rebuild; the default on CPU), and a pure-torch z-buffer
+   (per-face pixel boxes enumerated in chunks, ``scatter_reduce("amin")`` on packed ``(depth bits, face id)`` keys;
+   CPU and CUDA). ``backend="auto"`` picks Open3D on CPU when it imports, torch otherwise.
+2. :func:`fragments` / :func:`interpolate` -- **differentiable shading inputs.** For the covered pixels only (flat
+   lists, never pixels x faces), the visible face's vertices are projected in torch, screen-space barycentrics are
+   computed from edge functions at the pixel centre and made perspective-correct with the vertex depths; depth is
+   the perspective-correct camera-space z. Vertex attributes (colours, UVs) are interpolated with these weights, and a
+   texture is sampled bilinearly at the interpolated UV (:func:`sample_texture`; the uint8 texture is converted to a
+   float tensor once and area-downsampled to at most 1024 texels a side by default). Gradients reach the projected
+   vertices, hence R, t and the vertices. The colour is flat (no lighting, as Self6D renders); ``shader=`` is the
+   place for a lighting term.
+3. :func:`soft_silhouette` -- **DIB-R background aggregation.** Covered pixels are 1; a background pixel gets
+   ``1 - prod_k (1 - exp(-d_k^2 / sigma))`` over the silhouette-contour edges ``k`` within ``3 sqrt(sigma)`` px,
+   ``d_k`` its distance to the projected edge (= to the contour face carrying it, but at concave corners). Contour
+   edges join a front face to a back-facing or missing neighbour, found on position-welded vertices (textured meshes
+   duplicate vertices at UV seams). The product is accumulated as a ``log(1 - p)`` sum with ``index_add`` over
+   (contour edge, nearby background pixel) pairs only, with a hand-written backward.
+4. :func:`render` / :func:`render_mesh` / :class:`Renderer` -- the convenience layer returning
+   :class:`RenderOutput` (``rgb``, ``depth``, ``soft_mask``, ``hard_mask``, ``face_index``, ``K``).
+
+Conventions: poses are model-to-camera in metres (``X_cam = R X + t``), OpenCV camera, pixel ``(u, v)`` covers
+``[u, u + 1) x [v, v + 1)`` (see :mod:`poserefine.geometry`). The output window is either the full image or a crop box
+``(x0, y0, w, h)`` rendered at ``S x S``: a crop is a change of K (``geometry.crop_camera``), never an image resize.
+**sigma is in squared output-window pixels**; the default :data:`DIBR_SIGMA_PX2` ``= 320^2 / 7000 ~ 14.6`` equals the
+official DIB-R ``sigmainv = 7000`` (NDC units) at 640 px width (1 px away -> 0.93, 5 px -> 0.18). It is *not* rescaled
+for crops: the silhouette blur is a fixed number of window pixels whatever the crop's zoom, which keeps the gradient
+basin the same size in the image the loss sees. Pass ``sigma=DIBR_SIGMA_PX2 * (S / w) ** 2`` for a blur fixed in
+full-image pixels instead.
+"""
+
+from .interpolate import Fragments, fragments, interpolate
+from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, face_neighbors
+from .raster import Raycaster, rasterize, resolve_backend
+from .renderer import Renderer, RenderOutput, Shader, render, render_mesh, window_camera
+from .silhouette import DIBR_SIGMA_PX2, contour_edges, front_facing, soft_silhouette
+from .texture import sample_texture
+
+__all__ = [
+    "RenderMesh",
+    "RenderOutput",
+    "Renderer",
+    "Shader",
+    "Fragments",
+    "Raycaster",
+    "DIBR_SIGMA_PX2",
+    "DEFAULT_MAX_TEXTURE_SIZE",
+    "render",
+    "render_mesh",
+    "rasterize",
+    "fragments",
+    "interpolate",
+    "soft_silhouette",
+    "contour_edges",
+    "front_facing",
+    "face_neighbors",
+    "sample_texture",
+    "resolve_backend",
+    "window_camera",
+]

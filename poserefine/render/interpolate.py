@@ -1,0 +1,120 @@
+"""Differentiable shading inputs at the covered pixels: perspective-correct barycentrics, depth, attributes.
+
+Only the ``N`` covered pixels are processed, as flat lists (:class:`Fragments`); images are assembled at the end with
+:meth:`Fragments.to_image`. Visibility (which face) comes from :func:`~poserefine.render.raster.rasterize` and is a
+constant here; everything else is recomputed in torch from the projected vertices, so gradients flow to the vertex
+positions and through them to the pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .raster import _edge_functions, take_rows
+
+__all__ = ["Fragments", "fragments", "interpolate"]
+
+
+@dataclass
+class Fragments:
+    """The covered pixels of a batch of ``B`` windows of ``H x W`` pixels.
+
+    Attributes:
+        index: ``(N,)`` int64 flat pixel index into ``B * H * W`` (row-major, batch first).
+        face: ``(N,)`` int64 visible face.
+        vertex_ids: ``(N, 3)`` int64 mesh vertex ids of that face.
+        bary: ``(N, 3)`` perspective-correct barycentric weights (sum to 1; differentiable).
+        depth: ``(N,)`` camera-space z in metres (differentiable).
+        shape: ``(B, H, W)``.
+    """
+
+    index: Tensor
+    face: Tensor
+    vertex_ids: Tensor
+    bary: Tensor
+    depth: Tensor
+    shape: tuple[int, int, int]
+
+    @property
+    def batch(self) -> Tensor:
+        """``(N,)`` batch element of each fragment."""
+        _, h, w = self.shape
+        return torch.div(self.index, h * w, rounding_mode="floor")
+
+    def to_image(self, values: Tensor, fill: float = 0.0) -> Tensor:
+        """Scatter ``(N, C)`` per-fragment values into ``(B, C, H, W)`` images, ``fill`` elsewhere (differentiable)."""
+        if values.ndim != 2 or values.shape[0] != self.index.shape[0]:
+            raise ValueError(f"values must have shape ({self.index.shape[0]}, C), got {tuple(values.shape)}")
+        b, h, w = self.shape
+        out = values.new_full((b * h * w, values.shape[1]), fill)
+        out = out.index_put((self.index,), values)
+        return out.reshape(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+
+def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragments:
+    """Perspective-correct barycentrics and depth at the centres of the covered pixels.
+
+    Screen-space barycentrics ``b_k`` (edge functions of the projected triangle at the pixel centre) are corrected
+    with the vertex depths, ``w_k = (b_k / z_k) / sum_j (b_j / z_j)``, and ``z = 1 / sum_j (b_j / z_j)``; this is
+    exactly the barycentric coordinate of the point where the pixel's ray meets the triangle's plane.
+
+    Args:
+        xy: ``(B, V, 2)`` projected vertices in window pixel coordinates (centre of pixel ``u`` at ``u + 0.5``).
+        z: ``(B, V)`` camera-space vertex depths, metres.
+        faces: ``(F, 3)`` int64.
+        face_index: ``(B, H, W)`` int64 from :func:`~poserefine.render.raster.rasterize`, -1 where empty.
+
+    Returns:
+        :class:`Fragments` for the pixels with ``face_index >= 0``.
+    """
+    if xy.ndim != 3 or xy.shape[2] != 2:
+        raise ValueError(f"xy must have shape (B, V, 2), got {tuple(xy.shape)}")
+    if z.shape != xy.shape[:2]:
+        raise ValueError(f"z must have shape {tuple(xy.shape[:2])}, got {tuple(z.shape)}")
+    if face_index.ndim != 3 or face_index.shape[0] != xy.shape[0]:
+        raise ValueError(f"face_index must have shape ({xy.shape[0]}, H, W), got {tuple(face_index.shape)}")
+    B, V = z.shape
+    _, H, W = face_index.shape
+    flat = face_index.reshape(-1)
+    index = torch.nonzero(flat >= 0).squeeze(1)
+    face = take_rows(flat, index)
+    b = torch.div(index, H * W, rounding_mode="floor")
+    pix = index - b * (H * W)
+    py = torch.div(pix, W, rounding_mode="floor")
+    px = pix - py * W
+    vid = take_rows(faces, face)
+    g = b[:, None] * V + vid
+    tri = take_rows(xy.reshape(B * V, 2), g)
+    tz = take_rows(z.reshape(B * V), g)
+    ef = _edge_functions(tri, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5)
+    w = ef / tz
+    s = w.sum(1, keepdim=True)
+    # An edge-on face can be hit by a ray exactly on its line; keep the division finite there.
+    tiny = torch.finfo(s.dtype).tiny
+    s = torch.where(s.abs() < tiny, torch.full_like(s, tiny), s)
+    bary = w / s
+    depth = ef.sum(1) / s[:, 0]
+    return Fragments(index=index, face=face, vertex_ids=vid, bary=bary, depth=depth, shape=(B, H, W))
+
+
+def interpolate(attributes: Tensor, frags: Fragments) -> Tensor:
+    """Interpolate per-vertex attributes at the fragments with their perspective-correct barycentrics.
+
+    Args:
+        attributes: ``(V, C)`` shared by the batch, or ``(B, V, C)`` per batch element.
+        frags: from :func:`fragments`.
+
+    Returns:
+        ``(N, C)``; differentiable w.r.t. the attributes and the barycentrics.
+    """
+    if attributes.ndim == 2:
+        a = take_rows(attributes, frags.vertex_ids)
+    elif attributes.ndim == 3 and attributes.shape[0] == frags.shape[0]:
+        B, V, C = attributes.shape
+        a = take_rows(attributes.reshape(B * V, C), frags.batch[:, None] * V + frags.vertex_ids)
+    else:
+        raise ValueError(f"attributes must have shape (V, C) or ({frags.shape[0]}, V, C), got {tuple(attributes.shape)}")
+    return (frags.bary[..., None] * a.to(frags.bary.dtype)).sum(1)
