@@ -86,11 +86,11 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragm
     py = torch.div(pix, W, rounding_mode="floor")
     px = pix - py * W
     vid = take_rows(faces, face)
-    g = b[:, None] * V + vid
-    tri = take_rows(xy.reshape(B * V, 2), g)
-    tz = take_rows(z.reshape(B * V), g)
+    # one gather of (x, y, 1/z) per corner instead of two
+    table = torch.cat([xy, z.reciprocal()[..., None]], -1).reshape(B * V, 3)
+    tri = take_rows(table, b[:, None] * V + vid)  # (N, 3, 3)
     ef = _edge_functions(tri, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5)
-    w = ef / tz
+    w = ef * tri[..., 2]
     s = w.sum(1, keepdim=True)
     # An edge-on face can be hit by a ray exactly on its line; keep the division finite there.
     tiny = torch.finfo(s.dtype).tiny

@@ -74,6 +74,8 @@ class RenderMesh:
     neighbors: Tensor | None = None
     _raycaster: object | None = field(default=None, repr=False)
     _raycaster_key: tuple | None = field(default=None, repr=False)
+    _planes: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
+    _planes_key: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
@@ -129,6 +131,17 @@ class RenderMesh:
         return RenderMesh(
             mv(self.vertices), mv(self.faces), mv(self.vertex_colors), mv(self.uv), mv(self.texture), mv(self.neighbors)
         )
+
+    def face_planes(self) -> tuple[Tensor, Tensor]:
+        """Model-frame face normals ``(F, 3)`` and plane offsets ``(F,)`` (for culling), cached like the scene."""
+        from .raster import face_planes
+
+        v = self.vertices
+        key = (v.data_ptr(), v._version, tuple(v.shape), self.faces.data_ptr(), self.faces._version, v.dtype)
+        if self._planes is None or self._planes_key != key:
+            self._planes = face_planes(v, self.faces)
+            self._planes_key = key
+        return self._planes
 
     def raycaster(self):
         """The Open3D ray-casting scene of the model-frame mesh, built once and rebuilt if the vertices change."""

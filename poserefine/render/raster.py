@@ -28,7 +28,7 @@ from torch import Tensor
 
 from ..geometry import project_points, transform_points
 
-__all__ = ["rasterize", "Raycaster", "resolve_backend", "bbox_pixels", "signed_area", "take_rows", "Backend", "DEFAULT_NEAR"]
+__all__ = ["rasterize", "Raycaster", "resolve_backend", "bbox_pixels", "signed_area", "take_rows", "face_planes", "front_faces_from_pose", "Backend", "DEFAULT_NEAR"]
 
 Backend = Literal["auto", "torch", "open3d"]
 
@@ -96,16 +96,16 @@ def _chunks(counts: Tensor, max_pairs: int) -> list[tuple[int, int]]:
 
 
 def _edge_functions(tri: Tensor, px: Tensor, py: Tensor) -> Tensor:
-    """``(P, 3)`` edge functions of ``(P, 3, 2)`` triangles at points ``(P,)``: twice the signed sub-triangle areas.
+    """``(P, 3)`` edge functions of ``(P, 3, 2+)`` triangles at points ``(P,)``: twice the signed sub-triangle areas.
 
     ``e_k`` is opposite vertex ``k``; they sum to the signed area of the triangle, and ``e_k / sum`` are the
-    screen-space barycentrics.
+    screen-space barycentrics. Extra trailing channels of ``tri`` (beyond x, y) are ignored.
     """
     qx = tri[..., 0] - px[:, None]
     qy = tri[..., 1] - py[:, None]
-    qx1, qy1 = qx.roll(-1, 1), qy.roll(-1, 1)
-    qx2, qy2 = qx.roll(-2, 1), qy.roll(-2, 1)
-    return qx1 * qy2 - qy1 * qx2
+    x0, x1, x2 = qx.unbind(1)
+    y0, y1, y2 = qy.unbind(1)
+    return torch.stack([x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1], 1)
 
 
 def signed_area(tri: Tensor) -> Tensor:
@@ -161,8 +161,25 @@ def _rasterize_torch(
     return face.reshape(B, height, width)
 
 
+def face_planes(vertices: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
+    """Model-frame plane of every face: outward normal ``n = (v1 - v0) x (v2 - v0)`` ``(F, 3)`` and ``n . v0`` ``(F,)``."""
+    v = take_rows(vertices.detach(), faces)
+    n = torch.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], dim=1)
+    return n, (n * v[:, 0]).sum(1)
+
+
+def front_faces_from_pose(normals: Tensor, offsets: Tensor, R: Tensor, t: Tensor) -> Tensor:
+    """``(B, F)`` bool: the camera centre ``o = -R^T t`` is on the outer side of the face's plane.
+
+    Equivalent to ``dot(v0_cam, n_cam) < 0`` in the camera frame, at the cost of one matrix-vector product per pose,
+    and the same for every ray through the face, which is what culling needs.
+    """
+    origin = -(t[:, None, :].to(normals.dtype) @ R.to(normals.dtype))[:, 0]  # (B, 3)
+    return (origin @ normals.T) > offsets
+
+
 class Raycaster:
-    """An Open3D ray-casting scene of a model-frame mesh plus its face normals (for culling)."""
+    """An Open3D ray-casting scene of a model-frame mesh."""
 
     def __init__(self, vertices: Tensor, faces: Tensor):
         import open3d as o3d
@@ -171,37 +188,63 @@ class Raycaster:
         f = faces.cpu().numpy()
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(f.astype(np.uint32)))
-        tri = v[f]
-        self.normals = torch.from_numpy(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).astype(np.float32))
-        self.invalid_id = self.scene.INVALID_ID
 
     def cast(self, rays: Tensor) -> tuple[Tensor, Tensor]:
         """Cast ``(N, 6)`` float32 CPU rays (origin, direction); returns ``t_hit (N,)`` and face ids ``(N,)`` (-1 miss)."""
         import open3d as o3d
 
         hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays.contiguous().numpy()))
-        prim = torch.from_numpy(hit["primitive_ids"].numpy().astype(np.int64))
-        t_hit = torch.from_numpy(hit["t_hit"].numpy())
-        prim[prim == self.invalid_id] = -1
-        return t_hit, prim
+        # uint32 ids < 2^31 and INVALID_ID = 2^32 - 1, so the int32 view is the id or -1 without a copy
+        prim = torch.from_numpy(hit["primitive_ids"].numpy().view(np.int32)).long()
+        return torch.from_numpy(hit["t_hit"].numpy()), prim
 
 
 def _window_boxes(verts_cam: Tensor, K: Tensor, width: int, height: int, near: float) -> list[tuple[int, int, int, int]]:
     """Per batch element, the pixel box ``(u0, u1, v0, v1)`` that can see the mesh (the whole window if it straddles
     the camera plane, where projections are meaningless)."""
     xy = project_points(verts_cam, K)
-    lo = torch.floor(xy.min(1).values).long()
+    lo = torch.floor(xy.min(1).values).long().clamp(min=0)
     hi = torch.ceil(xy.max(1).values).long() + 1
-    behind = verts_cam[..., 2].min(1).values <= near
+    hi[:, 0].clamp_(max=width)
+    hi[:, 1].clamp_(max=height)
+    behind = (verts_cam[..., 2].min(1).values <= near).tolist()
     boxes = []
-    for b in range(verts_cam.shape[0]):
-        if bool(behind[b]):
-            boxes.append((0, width, 0, height))
-            continue
-        u0, v0 = (int(x) for x in lo[b].clamp(min=0))
-        u1, v1 = int(hi[b, 0].clamp(max=width)), int(hi[b, 1].clamp(max=height))
-        boxes.append((u0, max(u0, u1), v0, max(v0, v1)))
+    for b, ((u0, v0), (u1, v1)) in enumerate(zip(lo.tolist(), hi.tolist())):
+        boxes.append((0, width, 0, height) if behind[b] else (u0, max(u0, u1), v0, max(v0, v1)))
     return boxes
+
+
+def _window_rays(
+    boxes: list[tuple[int, int, int, int]], R: Tensor, t: Tensor, K: Tensor
+) -> tuple[Tensor, list[tuple[int, int, int, int, int]]]:
+    """Model-frame rays through the pixel centres of each box: origin ``-R^T t``, direction ``R^T K^-1 (u, v, 1)``.
+
+    The direction is affine and separable in (u, v), so each box is one broadcast add of a per-column and a per-row
+    term. The camera-frame direction has z = 1, so a hit's ray parameter is its camera-space depth.
+
+    Returns ``(rays (N, 6) float32, [(batch, ray offset, ...box)])``.
+    """
+    Kinv = torch.linalg.inv(K.double()).float()
+    Rd = R.float()
+    origin = -(t.double()[:, None, :] @ R.double())[:, 0].float()
+    n_rays = sum((u1 - u0) * (v1 - v0) for u0, u1, v0, v1 in boxes)
+    rays = torch.empty(n_rays, 6, dtype=torch.float32)
+    spans, start = [], 0
+    for b, (u0, u1, v0, v1) in enumerate(boxes):
+        n = (u1 - u0) * (v1 - v0)
+        if n == 0:
+            continue
+        u = torch.arange(u0, u1, dtype=torch.float32) + 0.5
+        v = torch.arange(v0, v1, dtype=torch.float32) + 0.5
+        ki, r = Kinv[b], Rd[b]
+        col = (ki[0, 0] * u)[:, None] * r[0]
+        row = (ki[0, 1] * v + ki[0, 2])[:, None] * r[0] + (ki[1, 1] * v + ki[1, 2])[:, None] * r[1] + r[2]
+        block = rays[start : start + n].view(v1 - v0, u1 - u0, 6)
+        block[..., 3:] = row[:, None, :] + col[None, :, :]
+        block[..., :3] = origin[b]
+        spans.append((b, start, u0, u1, v0, v1))
+        start += n
+    return rays, spans
 
 
 def _rasterize_open3d(
@@ -212,54 +255,55 @@ def _rasterize_open3d(
     K: Tensor,
     width: int,
     height: int,
-    cull_backfaces: bool,
+    front: Tensor | None,
     near: float,
     max_layers: int = 8,
 ) -> Tensor:
     B = verts_cam.shape[0]
-    Kinv = torch.linalg.inv(K.double()).float()
-    R32, t32 = R.float(), t.float()
-    origin_m = -(t32[:, None, :] @ R32)[:, 0]  # -R^T t, as row vectors
-    pix_list, ray_list = [], []
-    for b, (u0, u1, v0, v1) in enumerate(_window_boxes(verts_cam, K, width, height, near)):
-        if u1 <= u0 or v1 <= v0:
-            continue
-        vv, uu = torch.meshgrid(torch.arange(v0, v1), torch.arange(u0, u1), indexing="ij")
-        uv1 = torch.stack([uu.float() + 0.5, vv.float() + 0.5, torch.ones(uu.shape)], -1).reshape(-1, 3)
-        d_cam = uv1 @ Kinv[b].T  # z = 1, so the hit parameter is the camera-space depth
-        d_cam = d_cam / d_cam[:, 2:3]
-        d_m = d_cam @ R32[b]  # R^T d as row vectors
-        ray_list.append(torch.cat([origin_m[b].expand_as(d_m), d_m], 1))
-        pix_list.append(((b * height + vv) * width + uu).reshape(-1))
-    face = torch.full((B * height * width,), -1, dtype=torch.int64)
-    if not ray_list:
-        return face.reshape(B, height, width)
-    rays = torch.cat(ray_list)
-    pix = torch.cat(pix_list)
-    depth = torch.zeros(len(rays))
-    prim = torch.full((len(rays),), -1, dtype=torch.int64)
-    todo = torch.arange(len(rays))
-    cur = rays
-    for _ in range(max_layers):
-        t_hit, hit = raycaster.cast(cur)
-        depth_t = depth[todo] + torch.where(hit >= 0, t_hit, torch.zeros_like(t_hit))
-        reject = (hit >= 0) & (depth_t < near)
-        if cull_backfaces:
-            n = raycaster.normals[hit.clamp(min=0)]
-            reject |= (hit >= 0) & ((n * cur[:, 3:]).sum(1) > 0)
-        accept = (hit >= 0) & ~reject
-        prim[todo[accept]] = hit[accept]
-        depth[todo] = depth_t
-        if not bool(reject.any()):
-            break
-        # continue the rejected rays just past the face they hit (Embree's tnear does not apply to a new origin)
-        step = t_hit[reject] + 1e-6
-        nxt = cur[reject].clone()
-        nxt[:, :3] += step[:, None] * nxt[:, 3:]
-        depth[todo[reject]] += 1e-6
-        todo, cur = todo[reject], nxt
-    face[pix] = prim
-    return face.reshape(B, height, width)
+    F = front.shape[1] if front is not None else 0
+    face = torch.full((B, height, width), -1, dtype=torch.int64)
+    rays, spans = _window_rays(_window_boxes(verts_cam, K, width, height, near), R, t, K)
+    if not spans:
+        return face
+    ray_base = None
+    if front is not None and B > 1:
+        sizes = torch.tensor([(u1 - u0) * (v1 - v0) for _, _, u0, u1, v0, v1 in spans])
+        ray_base = torch.repeat_interleave(torch.tensor([b * F for b, *_ in spans]), sizes)
+    front_flat = None if front is None else front.reshape(-1)
+
+    def rejected(hit: Tensor, depth: Tensor, idx: Tensor | None) -> Tensor:
+        # back faces (when culling) and hits closer than the near plane are looked through
+        bad = (hit >= 0) & (depth < near)
+        if front_flat is not None:
+            key = hit.clamp(min=0)
+            if ray_base is not None:
+                key = key + (ray_base if idx is None else ray_base[idx])
+            bad |= (hit >= 0) & ~take_rows(front_flat, key)
+        return bad
+
+    depth, prim = raycaster.cast(rays)
+    reject = rejected(prim, depth, None)
+    if bool(reject.any()):
+        todo = torch.nonzero(reject).squeeze(1)
+        prim[todo] = -1
+        cur = rays[todo]
+        acc = depth[todo]
+        for _ in range(max_layers):
+            # continue just past the rejected face (a new origin, so Embree's own tnear does not help)
+            cur[:, :3] += (depth[todo] + 1e-6)[:, None] * cur[:, 3:]
+            acc = acc + 1e-6
+            t_hit, hit = raycaster.cast(cur)
+            depth[todo] = t_hit
+            acc = acc + torch.where(hit >= 0, t_hit, torch.zeros_like(t_hit))
+            bad = rejected(hit, acc, todo)
+            ok = (hit >= 0) & ~bad
+            prim[todo[ok]] = hit[ok]
+            if not bool(bad.any()):
+                break
+            todo, cur, acc = todo[bad], cur[bad], acc[bad]
+    for b, start, u0, u1, v0, v1 in spans:
+        face[b, v0:v1, u0:u1] = prim[start : start + (u1 - u0) * (v1 - v0)].view(v1 - v0, u1 - u0)
+    return face
 
 
 def rasterize(
@@ -275,6 +319,7 @@ def rasterize(
     cull_backfaces: bool = True,
     near: float = DEFAULT_NEAR,
     raycaster: Raycaster | None = None,
+    front: Tensor | None = None,
 ) -> Tensor:
     """Face seen at each pixel centre of the window (z-buffer, back faces culled). Not differentiable.
 
@@ -289,6 +334,8 @@ def rasterize(
         cull_backfaces: skip faces whose outward normal points away from the camera.
         near: faces (torch) or hits (open3d) closer than this camera-space z are dropped.
         raycaster: a prebuilt :class:`Raycaster` of ``(vertices, faces)`` to reuse (open3d backend).
+        front: optional ``(B, F)`` bool front-facing table for this pose (:func:`front_faces_from_pose`), to share it
+            with the caller (open3d backend; the torch backend culls by the projected winding).
 
     Returns:
         ``(B, H, W)`` int64 face index, -1 where no face is seen.
@@ -308,4 +355,10 @@ def rasterize(
             return _rasterize_torch(verts_cam, faces, K.to(R.dtype), width, height, cull_backfaces, near)
         if raycaster is None:
             raycaster = Raycaster(vertices, faces)
-        return _rasterize_open3d(raycaster, verts_cam, R, t, K, width, height, cull_backfaces, near)
+        if not cull_backfaces:
+            front = None
+        elif front is None:
+            front = front_faces_from_pose(*face_planes(vertices, faces), R, t)
+        elif front.shape != (R.shape[0], faces.shape[0]):
+            raise ValueError(f"front must have shape ({R.shape[0]}, {faces.shape[0]}), got {tuple(front.shape)}")
+        return _rasterize_open3d(raycaster, verts_cam, R, t, K, width, height, front, near)

@@ -13,7 +13,7 @@ from ..geometry import crop_camera, project_points, transform_points
 from ..io.mesh import Mesh
 from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, cached_render_mesh
-from .raster import DEFAULT_NEAR, Backend, rasterize, resolve_backend
+from .raster import DEFAULT_NEAR, Backend, front_faces_from_pose, rasterize, resolve_backend, take_rows
 from .silhouette import DIBR_SIGMA_PX2, contour_edges, soft_silhouette
 from .texture import sample_texture
 
@@ -110,6 +110,15 @@ def _albedo(mesh: RenderMesh, frags: Fragments) -> Tensor:
     return frags.bary.new_ones(frags.bary.shape[0], 3)
 
 
+def _front_faces(mesh: RenderMesh, R: Tensor, t: Tensor, verts_cam: Tensor, near: float) -> Tensor:
+    """``(B, F)`` front faces with all corners beyond ``near`` (one table for culling and for the contour)."""
+    front = front_faces_from_pose(*mesh.face_planes(), R.detach(), t.detach())
+    z = verts_cam[..., 2].detach()
+    if bool((z.min(1).values <= near).any()):  # rare: only then pay for the per-face test
+        front &= take_rows(z.T, mesh.faces).min(1).values.T > near
+    return front
+
+
 def render(
     mesh: RenderMesh,
     R,
@@ -145,6 +154,8 @@ def render(
     """
     R, t, K = _batch_inputs(R, t, K, mesh.device)
     which = resolve_backend(backend, mesh.device)
+    verts_cam = transform_points(R, t, mesh.vertices.to(R.dtype))
+    front = _front_faces(mesh, R, t, verts_cam, near)
     face_index = rasterize(
         mesh.vertices,
         mesh.faces,
@@ -157,16 +168,16 @@ def render(
         cull_backfaces=cull_backfaces,
         near=near,
         raycaster=mesh.raycaster() if which == "open3d" else None,
+        front=front,
     )
-    verts_cam = transform_points(R, t, mesh.vertices.to(R.dtype))
     xy = project_points(verts_cam, K)
     frags = fragments(xy, verts_cam[..., 2], mesh.faces, face_index)
     color = _albedo(mesh, frags)
     if shader is not None:
         color = shader(color, frags, verts_cam)
-    rgb = frags.to_image(color)
-    depth = frags.to_image(frags.depth[:, None])[:, 0]
-    contour = contour_edges(verts_cam, mesh.faces, mesh.neighbors, near)
+    image = frags.to_image(torch.cat([color, frags.depth[:, None].to(color.dtype)], 1))  # one scatter for both
+    rgb, depth = image[:, :3], image[:, 3]
+    contour = contour_edges(front, mesh.neighbors)
     soft = soft_silhouette(xy, mesh.faces, contour, face_index, sigma, band)
     return RenderOutput(rgb=rgb, depth=depth, soft_mask=soft, hard_mask=face_index >= 0, face_index=face_index, K=K)
 

@@ -1,21 +1,28 @@
 """DIB-R soft silhouette, evaluated only where it matters: background pixels near the silhouette contour.
 
-DIB-R gives a background pixel the probability ``1 - prod_k (1 - exp(-d_k^2 / sigma))`` of being covered, ``d_k``
-the 2D distance from the pixel centre to projected face ``k``; covered pixels have probability 1. Here ``sigma`` is
-in **squared output pixels** and the product runs over the **contour edges** only: edges between a front face and a
-back-facing (or culled, or missing) one, i.e. the projected outline of the object (outer outline, holes,
-self-occluding folds). ``d_k`` is the distance to the edge segment, which for a background pixel is the distance to
-the contour face carrying the edge (the face lies on the inner side of it) except in the wedge beyond a concave
-corner. Faces further inside the silhouette are further from every background pixel; leaving them out (and
-measuring to one segment, not three) keeps the value less dependent on the tessellation than DIB-R's all-faces product
-and makes it about three times cheaper. Each edge only touches the background pixels within ``band * sqrt(sigma)`` of
-its bounding box (``exp(-9) ~ 1e-4`` at the default ``band = 3``), and the product is accumulated per pixel as a sum
-of ``log(1 - p)`` with ``index_add``: memory and time scale with the contour length, never with pixels x faces.
+DIB-R gives a background pixel the probability ``1 - prod_k (1 - p_k)``, ``p_k = exp(-d_k^2 / sigma)``, of being
+covered, ``d_k`` the 2D distance from the pixel centre to projected face ``k``; covered pixels have probability 1.
+
+Here:
+
+* ``sigma`` is in **squared output-window pixels**.
+* The product runs over the **contour edges** only: edges between a front face and a back-facing (or culled, or
+  missing) one, i.e. the projected outline of the object (outer outline, holes, self-occluding folds). ``d_k`` is the
+  distance to the edge segment, which for a background pixel is the distance to the contour face carrying the edge
+  (the face lies on the inner side of it) except in the wedge beyond a concave corner. Faces further inside the
+  silhouette are further from every background pixel; leaving them out (and measuring to one segment, not three)
+  keeps the value less dependent on the tessellation than DIB-R's all-faces product, and is about 3x cheaper.
+* Each edge only reaches the background pixels of its bounding box grown by ``band * sqrt(sigma)``, and
+  ``p_k = exp(-d_k^2 / sigma) - exp(-band^2)`` there (0 beyond): the term fades to 0 at the cut-off instead of jumping
+  (a shift of ``1.2e-4`` at the default ``band = 3``), which keeps losses continuous as the pose moves.
+* The product is a per-pixel sum of ``log(1 - p_k)`` (``index_add``) over (edge, background pixel) pairs: memory and
+  time scale with the contour length times the band, never with pixels x faces.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -27,11 +34,6 @@ __all__ = ["DIBR_SIGMA_PX2", "front_facing", "contour_edges", "soft_silhouette"]
 # Official DIB-R: exp(-sigmainv * d_ndc^2) with sigmainv = 7000 and NDC spanning 640 px as [-1, 1] (320 px per unit),
 # so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
 DIBR_SIGMA_PX2 = 320.0**2 / 7000.0
-
-# d^2 / sigma floor: a background pixel exactly on a contour edge (a tie lost to the rasterizer) would give
-# log(0); the floor caps the factor at log(1e-6) and gives it no gradient.
-_MIN_X = 1e-6
-
 
 def front_facing(verts_cam: Tensor, faces: Tensor, near: float = DEFAULT_NEAR) -> Tensor:
     """Faces whose outward normal points to the camera, all corners beyond ``near``.
@@ -51,99 +53,163 @@ def front_facing(verts_cam: Tensor, faces: Tensor, near: float = DEFAULT_NEAR) -
     return front.T
 
 
-def contour_edges(verts_cam: Tensor, faces: Tensor, neighbors: Tensor, near: float = DEFAULT_NEAR) -> Tensor:
+def contour_edges(front: Tensor, neighbors: Tensor) -> Tensor:
     """Edges of front faces whose neighbour across the edge is back-facing, culled or missing.
 
     Args:
-        verts_cam: ``(B, V, 3)``.
-        faces: ``(F, 3)``.
+        front: ``(B, F)`` bool front-facing faces (:func:`front_facing`, or
+            :func:`~poserefine.render.raster.front_faces_from_pose`).
         neighbors: ``(F, 3)`` from :func:`~poserefine.render.mesh_data.face_neighbors` (-1 = open border).
 
     Returns:
         ``(B, F, 3)`` bool; ``[b, f, k]`` is edge ``(faces[f, k], faces[f, (k + 1) % 3])``. Each contour edge is
         reported once, by its front face.
     """
-    if neighbors.shape != faces.shape:
-        raise ValueError(f"neighbors must have shape {tuple(faces.shape)}, got {tuple(neighbors.shape)}")
-    front = front_facing(verts_cam, faces, near)
+    if front.ndim != 2 or neighbors.shape != (front.shape[1], 3):
+        raise ValueError(f"need front (B, F) and neighbors (F, 3), got {tuple(front.shape)}, {tuple(neighbors.shape)}")
     padded = torch.cat([front, torch.zeros_like(front[:, :1])], 1)  # neighbour -1 reads the appended False column
     nb_front = padded[:, neighbors]
     return front[..., None] & ~nb_front
 
 
-def _bg_pixels_in_boxes(
-    background: Tensor, box_batch: Tensor, u0: Tensor, u1: Tensor, v0: Tensor, v1: Tensor
-) -> tuple[Tensor, Tensor]:
-    """All (box, background pixel) pairs with the pixel inside box ``[u0, u1) x [v0, v1)`` of image ``box_batch``.
+class _Pairs(NamedTuple):
+    """(segment, background pixel) pairs, sorted by segment."""
 
-    Enumerates box rows, then reads each row's background pixels in ``[u0, u1)`` as a contiguous run of the row-major
-    list of background pixels (an exclusive prefix count gives the run), so covered pixels are never visited: a
-    contour face's box is about half inside the silhouette.
+    seg: Tensor  # (P,) segment id, non-decreasing
+    seg_count: Tensor  # (M,) pairs per segment
+    pixel: Tensor  # (P,) flat index into B * H * W
+    px: Tensor  # (P,) pixel-centre x in window pixels
+    py: Tensor  # (P,) pixel-centre y
+
+
+def _band_rows(seg: Tensor, radius: float, width: int, height: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per (segment, pixel row), the columns whose pixel centres are within ``radius`` of the segment.
+
+    The band around a segment is a capsule (the convex hull of two disks); a row meets it in one interval whose ends
+    lie on the end disks or on the two offset lines. Enumerating these intervals instead of bounding boxes skips the
+    box corners, about a quarter of the candidates.
+
+    Args:
+        seg: ``(M, 2, 2)`` segment end points in window pixels.
+
+    Returns:
+        ``(run_seg, row, u0, u1)``, each ``(R,)`` int64: segment, row, and columns ``[u0, u1)``; sorted by segment.
+    """
+    a, b = seg[:, 0], seg[:, 1]
+    v0 = torch.ceil(torch.minimum(a[:, 1], b[:, 1]) - radius - 0.5).clamp(0, height).long()
+    v1 = (torch.floor(torch.maximum(a[:, 1], b[:, 1]) + radius - 0.5) + 1).clamp(0, height).long()
+    run_seg, _, row = bbox_pixels(torch.zeros_like(v0), torch.ones_like(v0), v0, torch.maximum(v0, v1))
+    y = row.to(seg.dtype) + 0.5
+    ax, ay, bx, by = (take_rows(c.contiguous(), run_seg) for c in (a[:, 0], a[:, 1], b[:, 0], b[:, 1]))
+    inf = torch.full_like(y, math.inf)
+    lo, hi = inf, -inf
+    for cx, cy in ((ax, ay), (bx, by)):
+        chord2 = radius * radius - (y - cy) ** 2
+        half = chord2.clamp(min=0).sqrt()
+        inside = chord2 >= 0
+        lo = torch.where(inside, torch.minimum(lo, cx - half), lo)
+        hi = torch.where(inside, torch.maximum(hi, cx + half), hi)
+    ex, ey = bx - ax, by - ay
+    length = (ex * ex + ey * ey).sqrt().clamp(min=1e-12)
+    nx, ny = -ey / length * radius, ex / length * radius
+    safe_ey = torch.where(ey.abs() > 1e-9, ey, torch.ones_like(ey))
+    for sgn in (1.0, -1.0):
+        s = (y - ay - sgn * ny) / safe_ey
+        x = ax + s * ex + sgn * nx
+        ok = (ey.abs() > 1e-9) & (s >= 0) & (s <= 1)
+        lo = torch.where(ok, torch.minimum(lo, x), lo)
+        hi = torch.where(ok, torch.maximum(hi, x), hi)
+    u0 = torch.ceil(lo - 0.5).clamp(0, width)
+    u1 = (torch.floor(hi - 0.5) + 1).clamp(0, width)
+    u0 = torch.where(torch.isfinite(lo), u0, torch.zeros_like(u0)).long()
+    u1 = torch.where(torch.isfinite(hi), u1, torch.zeros_like(u1)).long()
+    return run_seg, row, u0, torch.maximum(u0, u1)
+
+
+def _bg_pixels_in_runs(
+    background: Tensor, n_seg: int, seg_batch: Tensor, run_seg: Tensor, row: Tensor, u0: Tensor, u1: Tensor,
+    dtype: torch.dtype,
+) -> _Pairs:
+    """All (segment, background pixel) pairs with the pixel in row ``row``, columns ``[u0, u1)`` of a run.
+
+    Each run's background pixels are a contiguous stretch of the row-major list of background pixels (an exclusive
+    prefix count gives it), so covered pixels are never visited: a contour edge's band is about half inside the
+    silhouette.
 
     Args:
         background: ``(B, H, W)`` bool.
-        box_batch, u0, u1, v0, v1: ``(M,)`` int64 boxes.
-
-    Returns:
-        ``(box, pixel)``: ``(P,)`` box ids and flat pixel indices into ``B * H * W``.
+        n_seg: number of segments ``M``; ``seg_batch`` ``(M,)`` their batch element.
+        run_seg, row, u0, u1: ``(R,)`` int64 runs from :func:`_band_rows`, sorted by segment.
+        dtype: of the pixel coordinates.
     """
     B, H, W = background.shape
+    dev = background.device
     flat = background.reshape(-1)
     bg_list = torch.nonzero(flat).squeeze(1)
-    before = torch.zeros(flat.numel() + 1, dtype=torch.int64, device=flat.device)
+    in_image = bg_list % (H * W)
+    bg_y = torch.div(in_image, W, rounding_mode="floor")
+    bg_x = (in_image - bg_y * W).to(dtype) + 0.5
+    bg_y = bg_y.to(dtype) + 0.5
+    before = torch.zeros(flat.numel() + 1, dtype=torch.int64, device=dev)
     torch.cumsum(flat, 0, out=before[1:])
-    row_box, _, row = bbox_pixels(torch.zeros_like(u0), torch.ones_like(u0), v0, v1)
-    row_start = (take_rows(box_batch, row_box) * H + row) * W
-    first = take_rows(before, row_start + take_rows(u0, row_box))
-    count = take_rows(before, row_start + take_rows(u1, row_box)) - first
+    row_start = (take_rows(seg_batch, run_seg) * H + row) * W
+    first = take_rows(before, row_start + u0)
+    count = take_rows(before, row_start + u1) - first
     total = int(count.sum())
-    run = torch.repeat_interleave(torch.arange(len(count), device=flat.device), count, output_size=total)
-    offset = torch.arange(total, device=flat.device) - take_rows(torch.cumsum(count, 0) - count, run)
-    return take_rows(row_box, run), take_rows(bg_list, take_rows(first, run) + offset)
+    run = torch.repeat_interleave(torch.arange(len(count), device=dev), count, output_size=total)
+    where = torch.arange(total, device=dev) + take_rows(first - (torch.cumsum(count, 0) - count), run)
+    seg_count = torch.zeros(n_seg, dtype=torch.int64, device=dev).index_add_(0, run_seg, count)
+    return _Pairs(
+        seg=torch.repeat_interleave(torch.arange(n_seg, device=dev), seg_count, output_size=total),
+        seg_count=seg_count,
+        pixel=take_rows(bg_list, where),
+        px=take_rows(bg_x, where),
+        py=take_rows(bg_y, where),
+    )
 
 
 class _EdgeLogQ(torch.autograd.Function):
-    """``log(1 - exp(-d^2 / sigma))`` for (segment, pixel) pairs, ``d`` the pixel-to-segment distance.
+    """``log(1 - p)`` for (segment, pixel) pairs, ``p = exp(-d^2 / sigma) - exp(-band^2)``, ``d`` the
+    pixel-to-segment distance.
 
     Hand-written backward: autograd would keep a dozen intermediates per pair for hundreds of thousands of pairs,
     while the closest point is all the backward needs: for ``d = p - ((1 - s) a + s b)``, ``d(d^2)/da = -2 (1 - s) d``
     and ``d(d^2)/db = -2 s d`` (``s`` is stationary or clamped, so its own derivative drops out). Pairs farther than
-    ``band * sqrt(sigma)`` contribute 0 and no gradient.
+    ``band * sqrt(sigma)`` contribute 0 and no gradient; inside, ``p = exp(-d^2 / sigma) - exp(-band^2)``, so that
+    a pair crossing the cut-off changes nothing abruptly (a shift of at most 1.2e-4 at ``band = 3``), and
+    ``1 - p >= exp(-band^2)`` keeps the log finite for a pixel on the segment. Pairs come sorted by segment, so the
+    backward sums per segment with ``segment_reduce`` rather than scattering.
     """
 
     @staticmethod
-    def forward(ctx, seg: Tensor, pair_seg: Tensor, px: Tensor, py: Tensor, sigma: float, band: float) -> Tensor:
-        a, e = seg[:, 0], seg[:, 1] - seg[:, 0]
-        inv_len2 = (e * e).sum(1, keepdim=True).clamp_(min=1e-12).reciprocal_()
-        # one gather of a per-segment table, then contiguous columns
-        table = take_rows(torch.cat([a, e, inv_len2], 1), pair_seg).T.contiguous()
-        ax, ay, ex, ey, il = table.unbind(0)
-        wx = px - ax
-        wy = py - ay
-        s = (wx * ex + wy * ey).mul_(il).clamp_(0.0, 1.0)
+    def forward(ctx, seg: Tensor, pairs: _Pairs, sigma: float, band: float) -> Tensor:
+        ax, ay = seg[:, 0, 0], seg[:, 0, 1]
+        ex, ey = seg[:, 1, 0] - ax, seg[:, 1, 1] - ay
+        inv_len2 = (ex * ex + ey * ey).clamp_(min=1e-12).reciprocal_()
+        ax, ay, ex, ey, inv_len2 = (take_rows(c.contiguous(), pairs.seg) for c in (ax, ay, ex, ey, inv_len2))
+        wx = pairs.px - ax
+        wy = pairs.py - ay
+        s = (wx * ex + wy * ey).mul_(inv_len2).clamp_(0.0, 1.0)
         wx.sub_(s * ex)
         wy.sub_(s * ey)
         x = (wx * wx + wy * wy).mul_(1.0 / sigma)
-        keep = x < band * band
-        live = keep & (x > _MIN_X)
-        x.clamp_(min=_MIN_X)
-        em1 = torch.expm1(x.neg())  # exp(-x) - 1 = -(1 - p)
-        log_q = torch.log(em1.neg_()).masked_fill_(~keep, 0.0)
-        # d log_q / d d^2 = p / (sigma (1 - p)) = 1 / (sigma expm1(x))
-        coef = torch.expm1(x).mul_(sigma).reciprocal_().masked_fill_(~live, 0.0)
-        ctx.save_for_backward(pair_seg, s, wx, wy, coef)
-        ctx.n_seg = seg.shape[0]
+        far = x >= band * band
+        # 1 - p with p = exp(-x) - exp(-band^2): p reaches 0 at the cut-off instead of jumping there
+        gauss = torch.exp(x.neg_())
+        one_minus_p = (1.0 + math.exp(-band * band)) - gauss
+        log_q = torch.log(one_minus_p).masked_fill_(far, 0.0)
+        coef = gauss.div_(one_minus_p).mul_(-2.0 / sigma).masked_fill_(far, 0.0)  # d log(1 - p) / d d^2, times -2
+        ctx.save_for_backward(pairs.seg_count, s, wx.mul_(coef), wy.mul_(coef))
         return log_q
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        pair_seg, s, dx, dy, coef = ctx.saved_tensors
-        g = (grad * coef).mul_(-2.0)
-        gd = torch.stack([g * dx, g * dy], 1)
-        rows = torch.cat([pair_seg * 2, pair_seg * 2 + 1])
-        vals = torch.cat([gd * (1.0 - s)[:, None], gd * s[:, None]])
-        grad_seg = torch.zeros(ctx.n_seg * 2, 2, dtype=grad.dtype, device=grad.device).index_add_(0, rows, vals)
-        return grad_seg.reshape(ctx.n_seg, 2, 2), None, None, None, None, None
+        count, s, gx, gy = ctx.saved_tensors
+        gx, gy = grad * gx, grad * gy  # d loss / d closest-point, per unit weight
+        sums = [torch.segment_reduce(c, "sum", lengths=count) for c in (gx, gy, gx * s, gy * s)]
+        grad_b = torch.stack(sums[2:], 1)
+        grad_a = torch.stack(sums[:2], 1) - grad_b
+        return torch.stack([grad_a, grad_b], 1), None, None, None
 
 
 def soft_silhouette(
@@ -154,7 +220,7 @@ def soft_silhouette(
     sigma: float = DIBR_SIGMA_PX2,
     band: float = 3.0,
 ) -> Tensor:
-    """DIB-R soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - exp(-d_k^2 / sigma))`` on background pixels.
+    """DIB-R soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` on background pixels (module doc).
 
     Args:
         xy: ``(B, V, 2)`` projected vertices in window pixels (differentiable).
@@ -184,18 +250,9 @@ def soft_silhouette(
     seg = take_rows(xy.reshape(B * V, 2), cb[:, None] * V + ends)  # (M, 2, 2)
     radius = band * math.sqrt(sigma)
     with torch.no_grad():
-        lo, hi = seg.min(1).values, seg.max(1).values
-        u0 = torch.ceil(lo[:, 0] - radius - 0.5).clamp(0, W).long()
-        u1 = (torch.floor(hi[:, 0] + radius - 0.5) + 1).clamp(0, W).long()
-        v0 = torch.ceil(lo[:, 1] - radius - 0.5).clamp(0, H).long()
-        v1 = (torch.floor(hi[:, 1] + radius - 0.5) + 1).clamp(0, H).long()
-        u1, v1 = torch.maximum(u0, u1), torch.maximum(v0, v1)
-        pair_seg, pixel = _bg_pixels_in_boxes(~covered, cb, u0, u1, v0, v1)
-        in_image = pixel % (H * W)
-        py = torch.div(in_image, W, rounding_mode="floor")
-        px = (in_image - py * W).to(xy.dtype) + 0.5
-        py = py.to(xy.dtype) + 0.5
-    log_q = _EdgeLogQ.apply(seg, pair_seg, px, py, float(sigma), float(band))
-    log_bg = torch.zeros(B * H * W, dtype=xy.dtype, device=xy.device).index_add(0, pixel, log_q)
+        run_seg, row, u0, u1 = _band_rows(seg.detach(), radius, W, H)
+        pairs = _bg_pixels_in_runs(~covered, len(seg), cb, run_seg, row, u0, u1, xy.dtype)
+    log_q = _EdgeLogQ.apply(seg, pairs, float(sigma), float(band))
+    log_bg = torch.zeros(B * H * W, dtype=xy.dtype, device=xy.device).index_add(0, pairs.pixel, log_q)
     soft_bg = -torch.expm1(log_bg).reshape(B, H, W)
     return torch.where(covered, torch.ones_like(soft_bg), soft_bg)

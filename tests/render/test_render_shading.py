@@ -1,0 +1,112 @@
+"""Interpolation: perspective-correct depth and attributes, texture lookup, vertex colours vs texture."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from poserefine.io.mesh import Mesh
+from poserefine.io.mesh import sample_texture as sample_texture_np
+from poserefine.render import RenderMesh, Renderer, fragments, interpolate, render, render_mesh, sample_texture
+from poserefine.render.mesh_data import texture_tensor
+
+
+def _tilted_quad() -> tuple[Mesh, np.ndarray, np.ndarray]:
+    """A square 0.2 m wide, strongly tilted (z from 0.3 m to 0.9 m across it), facing the camera."""
+    v = np.array([[-0.1, -0.1, 0.3], [0.1, -0.1, 0.9], [0.1, 0.1, 0.9], [-0.1, 0.1, 0.3]], np.float64)
+    faces = np.array([[0, 3, 2], [0, 2, 1]])  # normal towards -z: front-facing from the origin
+    tri = v[faces]
+    assert (np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2] < 0).all()
+    return Mesh(v, faces, vertex_colors=np.clip(v - v.min(0), 0, 1)), np.eye(3), np.zeros(3)
+
+
+def test_depth_and_attributes_are_perspective_correct():
+    """Interpolated depth and camera-x equal the exact ray-plane intersection (screen-space linear would not)."""
+    mesh, R, t = _tilted_quad()
+    K = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
+    rm = RenderMesh.from_mesh(mesh)
+    out = render(rm, torch.tensor(R), torch.tensor(t), torch.tensor(K), 160, 120)
+    hit = out.hard_mask[0]
+    assert hit.sum() > 3000
+    # plane through the quad: n . X = c
+    v = mesh.vertices.astype(np.float64)
+    n = np.cross(v[1] - v[0], v[3] - v[0])
+    c = n @ v[0]
+    vv, uu = np.nonzero(hit.numpy())
+    d = np.stack([(uu + 0.5 - K[0, 2]) / K[0, 0], (vv + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(uu))], 1)
+    z_exact = c / (d @ n)
+    z = out.depth[0].numpy()[vv, uu]
+    assert np.abs(z - z_exact).max() < 1e-9
+    # a vertex attribute that is linear on the surface: the camera x coordinate
+    verts = torch.tensor(v)
+    xy = (verts / verts[:, 2:]) @ torch.tensor(K).T
+    frags = fragments(xy[None, :, :2], verts[None, :, 2], rm.faces, out.face_index)
+    x_exact = d[:, 0] * z_exact
+    assert np.abs(interpolate(verts[:, :1], frags)[:, 0].numpy() - x_exact).max() < 1e-9
+    # screen-space (affine) barycentrics, b_k ~ w_k z_k, are visibly wrong on this plane: the check above can fail
+    z_k = verts[:, 2][frags.vertex_ids]
+    b_screen = frags.bary * z_k
+    b_screen = b_screen / b_screen.sum(1, keepdim=True)
+    x_screen = (b_screen * verts[:, 0][frags.vertex_ids]).sum(1).numpy()
+    assert np.abs(x_screen - x_exact).max() > 1e-3
+
+
+def test_texture_lookup_matches_numpy_reference(brick_textured):
+    tex = texture_tensor(brick_textured.texture[:512, :512].copy(), max_size=None)
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(-0.2, 1.2, (2000, 2)).astype(np.float32)
+    inside = ((uv > 0.01) & (uv < 0.99)).all(1)  # the numpy reference wraps at exactly 1.0; compare away from it
+    ours = sample_texture(tex, torch.from_numpy(uv)).numpy()
+    ref = sample_texture_np(brick_textured.texture[:512, :512], uv)
+    assert np.abs(ours[inside] - ref[inside]).max() < 1e-5
+    wrapped = ((uv < -0.01) | (uv > 1.01)).any(1) & ((uv % 1 > 0.01) & (uv % 1 < 0.99)).all(1)
+    assert wrapped.sum() > 100
+    assert np.abs(ours[wrapped] - ref[wrapped]).max() < 1e-5
+
+
+def test_textured_render_matches_vertex_colours(brick, brick_textured, brick_gt_pose, camera_K):
+    """The PLY's vertex colours were baked from this texture: the two renders agree on average, not per texel."""
+    R, t = (torch.tensor(x) for x in brick_gt_pose)
+    crop = (330, 160, 160, 160)
+    a = render_mesh(brick, R, t, camera_K, 640, 480, crop=crop, size=128)
+    b = render_mesh(brick_textured, R, t, camera_K, 640, 480, crop=crop, size=128)
+    both = a.hard_mask & b.hard_mask
+    assert both.sum() > 5000
+    diff = (a.rgb - b.rgb).abs().permute(0, 2, 3, 1)[both]
+    assert diff.mean() < 0.02
+    # the texture shows detail the 8k vertex colours cannot: the per-pixel difference is not zero
+    assert diff.max() > 0.05
+    assert (a.face_index == b.face_index).float().mean() > 0.99  # same geometry, same visibility
+
+
+def test_texture_is_downsampled_once(brick_textured):
+    rm = RenderMesh.from_mesh(brick_textured, max_texture_size=256)
+    assert rm.texture.shape == (1, 3, 256, 256) and rm.texture.dtype == torch.float32
+    assert 0 <= float(rm.texture.min()) and float(rm.texture.max()) <= 1
+
+
+def test_untextured_mesh_renders_white(cube_mesh):
+    bare = Mesh(cube_mesh.vertices, cube_mesh.faces)
+    out = render_mesh(bare, np.eye(3), np.array([0, 0, 0.3]), np.array([[300.0, 0, 32], [0, 300, 32], [0, 0, 1]]), 64, 64)
+    assert torch.all(out.rgb[0][:, out.hard_mask[0]] == 1)
+
+
+def test_shader_hook_and_module(brick, brick_gt_pose, camera_K):
+    R, t = (torch.tensor(x, dtype=torch.float32) for x in brick_gt_pose)
+    crop = (330, 160, 160, 160)
+    plain = Renderer(brick)(R, t, camera_K, 640, 480, crop=crop, size=96)
+    half = Renderer(brick, shader=lambda albedo, frags, verts_cam: 0.5 * albedo)(R, t, camera_K, 640, 480, crop, 96)
+    assert torch.allclose(half.rgb, 0.5 * plain.rgb)
+    direct = render_mesh(brick, R, t, camera_K, 640, 480, crop=crop, size=96)
+    assert torch.equal(direct.face_index, plain.face_index) and torch.allclose(direct.rgb, plain.rgb)
+    assert plain.rgb.shape == (1, 3, 96, 96) and plain.depth.shape == (1, 96, 96)
+    assert plain.hard_mask.dtype == torch.bool and plain.face_index.dtype == torch.int64
+    assert plain.K.shape == (1, 3, 3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_output_dtype_follows_pose(dtype, cube_mesh):
+    K = torch.tensor([[300.0, 0, 32], [0, 300, 32], [0, 0, 1]])
+    out = render_mesh(cube_mesh, torch.eye(3, dtype=dtype), torch.tensor([0, 0, 0.3], dtype=dtype), K, 64, 64)
+    assert out.rgb.dtype == dtype and out.depth.dtype == dtype and out.soft_mask.dtype == dtype

@@ -1,0 +1,136 @@
+"""Soft silhouette: DIB-R values at known distances, agreement with a dense brute force, hand-written backward."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from poserefine.geometry import project_points, transform_points
+from poserefine.io.mesh import Mesh
+from poserefine.render import DIBR_SIGMA_PX2, RenderMesh, contour_edges, front_facing, render, render_mesh
+from poserefine.render.silhouette import _EdgeLogQ, _Pairs
+
+K_SQUARE = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+
+
+def _square() -> RenderMesh:
+    """A front-facing square at z = 0.5 m covering image x in [3.5, 43.5], y in [8, 56] (f = 500 -> 1000 px/m)."""
+    x0, x1 = (3.5 - 32) / 1000, (43.5 - 32) / 1000
+    y0, y1 = (8 - 32) / 1000, (56 - 32) / 1000
+    v = np.array([[x0, y0, 0.5], [x1, y0, 0.5], [x1, y1, 0.5], [x0, y1, 0.5]])
+    faces = np.array([[0, 3, 2], [0, 2, 1]])
+    return RenderMesh.from_mesh(Mesh(v, faces))
+
+
+def test_default_sigma_is_official_dibr():
+    # sigmainv = 7000 on NDC coordinates of a 640 px wide image (1 px = 2 / 640 NDC)
+    assert math.exp(-7000 * (2 / 640) ** 2) == pytest.approx(math.exp(-1 / DIBR_SIGMA_PX2))
+    assert math.exp(-1 / DIBR_SIGMA_PX2) == pytest.approx(0.934, abs=1e-3)
+    assert math.exp(-25 / DIBR_SIGMA_PX2) == pytest.approx(0.181, abs=1e-3)
+
+
+@pytest.mark.parametrize("backend", ["open3d", "torch"])
+def test_values_at_known_distances(backend):
+    rm = _square()
+    out = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend)
+    row = out.soft_mask[0, 31]  # mid-height: top and bottom edges are 23.5 px away, beyond the band
+    assert out.hard_mask[0, 31, 5:43].all() and not out.hard_mask[0, 31, 44:].any()
+    # pixel 44 has its centre 1 px right of the edge, pixel 48 5 px; terms are lowered by exp(-9) to fade at 3 sigma
+    assert float(row[44]) == pytest.approx(math.exp(-1 / DIBR_SIGMA_PX2) - math.exp(-9), abs=1e-6)
+    assert float(row[48]) == pytest.approx(math.exp(-25 / DIBR_SIGMA_PX2) - math.exp(-9), abs=1e-6)
+    assert float(row[44]) == pytest.approx(0.934, abs=1e-3) and float(row[48]) == pytest.approx(0.181, abs=1e-3)
+    assert float(row[20]) == 1.0
+    assert float(out.soft_mask[0, 31, 63]) == 0.0  # 20 px away: beyond the band
+    # sigma is in window pixels: 4x sigma gives at 2 px what the default gives at 1 px
+    wide = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend, sigma=4 * DIBR_SIGMA_PX2)
+    assert float(wide.soft_mask[0, 31, 45]) == pytest.approx(math.exp(-1 / DIBR_SIGMA_PX2) - math.exp(-9), abs=1e-6)
+
+
+def _dense_soft(xy: torch.Tensor, faces: torch.Tensor, contour: torch.Tensor, covered: torch.Tensor, band: float | None):
+    """Brute force over every pixel and every contour edge (small images only)."""
+    H, W = covered.shape
+    _, f, k = torch.nonzero(contour, as_tuple=True)
+    a = xy[0, faces[f, k]]
+    b = xy[0, faces[f, (k + 1) % 3]]
+    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    p = torch.stack([uu, vv], -1).reshape(-1, 1, 2).to(xy.dtype) + 0.5
+    e = b - a
+    s = (((p - a) * e).sum(-1) / (e * e).sum(-1)).clamp(0, 1)
+    d2 = ((p - a - s[..., None] * e) ** 2).sum(-1)
+    prob = torch.exp(-d2 / DIBR_SIGMA_PX2)
+    if band is not None:
+        prob = torch.where(d2 / DIBR_SIGMA_PX2 < band**2, prob - math.exp(-(band**2)), torch.zeros_like(prob))
+    soft = 1 - torch.prod(1 - prob, dim=1).reshape(H, W)
+    return torch.where(covered, torch.ones_like(soft), soft)
+
+
+def test_matches_dense_brute_force(brick, brick_gt_pose, camera_K):
+    R, t = (torch.tensor(x) for x in brick_gt_pose)
+    full = render_mesh(brick, R, t, camera_K, 640, 480)
+    rows, cols = torch.nonzero(full.hard_mask[0], as_tuple=True)
+    box = (float(cols.min()) - 20, float(rows.min()) - 20, 160.0, 160.0)
+    out = render_mesh(brick, R, t, camera_K, 640, 480, crop=box, size=64)
+    rm = RenderMesh.from_mesh(brick)
+    vc = transform_points(R, t, rm.vertices.double())[None]
+    xy = project_points(vc, out.K)
+    contour = contour_edges(front_facing(vc, rm.faces), rm.neighbors)
+    assert 50 < contour.sum() < 2000
+    covered = out.hard_mask[0]
+    ref = _dense_soft(xy, rm.faces, contour, covered, band=3.0)
+    assert (out.soft_mask[0] - ref).abs().max() < 1e-6
+    # the band only changes DIB-R's value a little: a few dozen nearby edges, each lowered by exp(-9) ~ 1.2e-4
+    untruncated = _dense_soft(xy, rm.faces, contour, covered, band=None)
+    assert (out.soft_mask[0] - untruncated).abs().max() < 5e-3
+    # and the soft band is really there
+    ring = ~covered & (ref > 0.5)
+    assert ring.sum() > 100
+
+
+def test_edge_term_backward_matches_gradcheck():
+    torch.manual_seed(0)
+    seg = (torch.rand(6, 2, 2, dtype=torch.float64) * 12).requires_grad_()
+    pair = torch.sort(torch.randint(0, 5, (200,))).values  # sorted by segment; segment 5 has no pairs
+    count = torch.bincount(pair, minlength=6)
+    px = torch.rand(200, dtype=torch.float64) * 24 - 6
+    py = torch.rand(200, dtype=torch.float64) * 24 - 6
+    pairs = _Pairs(seg=pair, seg_count=count, pixel=torch.arange(200), px=px, py=py)
+    assert torch.autograd.gradcheck(lambda s: _EdgeLogQ.apply(s, pairs, DIBR_SIGMA_PX2, 3.0), (seg,), eps=1e-6)
+
+
+def test_soft_mask_gradient_recovers_a_shift(brick, brick_gt_pose, camera_K):
+    """Render 3 px off a target silhouette: the gradient on t points back, and a 1 px step along it helps.
+
+    The target is the soft mask at the target pose, so the loss is minimal there. (Against a *hard* target mask
+    the soft band outside the silhouette is itself a cost, and the sum of squares then mostly asks to shrink the
+    silhouette by moving away, +z, which would make this check about the loss, not the renderer.)
+    """
+    R, t0 = (torch.tensor(x) for x in brick_gt_pose)
+    full = render_mesh(brick, R, t0, camera_K, 640, 480)
+    rows, cols = torch.nonzero(full.hard_mask[0], as_tuple=True)
+    side = float(max(cols.max() - cols.min(), rows.max() - rows.min())) * 1.4
+    box = (float(cols.float().mean()) - side / 2, float(rows.float().mean()) - side / 2, side, side)
+    target = render_mesh(brick, R, t0, camera_K, 640, 480, crop=box, size=128).soft_mask
+    px_per_m = 128 / side * camera_K[0, 0] / float(t0[2])
+
+    def loss_grad(t):
+        t = t.clone().requires_grad_(True)
+        out = render_mesh(brick, R, t, camera_K, 640, 480, crop=box, size=128)
+        loss = ((out.soft_mask - target) ** 2).sum()
+        loss.backward()
+        return loss.item(), t.grad
+
+    for axis in (0, 1):
+        for sign in (1, -1):
+            offset = torch.zeros(3, dtype=t0.dtype)
+            offset[axis] = sign * 3 / px_per_m
+            loss, g = loss_grad(t0 + offset)
+            assert loss > 50
+            assert sign * g[axis] > 0  # descent moves back towards the target
+            assert abs(g[axis]) > 3 * abs(g[1 - axis]) and abs(g[axis]) > 3 * abs(g[2])
+            step = -g / g.norm() / px_per_m  # 1 window pixel
+            loss_after, _ = loss_grad(t0 + offset + step)
+            assert loss_after < 0.8 * loss
+            assert abs(float((offset + step)[axis])) < abs(float(offset[axis]))
