@@ -6,6 +6,8 @@ import click
 
 from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
+from .refine_cmd import refine_cmd
+from .render_cmd import render_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
@@ -17,5 +19,5 @@ def cli() -> None:
     """
 
 
-for command in (demo_cmd, eval_cmd):
+for command in (demo_cmd, eval_cmd, refine_cmd, render_cmd):
     cli.add_command(command)

@@ -8,7 +8,8 @@ the perceptual one without AlexNet weights.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+import time
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor, nn
@@ -102,10 +103,12 @@ class SelfLoss(nn.Module):
             out.append(term)
         return tuple(out)
 
-    def forward(self, x: LossInputs, seed: int = 0) -> tuple[Tensor, dict[str, Tensor]]:
+    def forward(self, x: LossInputs, seed: int = 0, timings: dict[str, float] | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """Weighted total and unweighted terms; ``timings`` (if given) accumulates forward seconds per term."""
         has_depth = x.sensor_depth is not None and x.rendered_depth is not None
         terms: dict[str, Tensor] = {}
         for term in self.active_terms(has_depth):
+            start = time.perf_counter()
             if term == "mask":
                 terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask)
             elif term == "ab":
@@ -119,6 +122,8 @@ class SelfLoss(nn.Module):
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
                     self.geom_max_points, self.geom_max_distance, seed,
                 )
+            if timings is not None:
+                timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start
         if not terms:
             raise ValueError("every loss term is switched off")
         total = sum(getattr(self.weights, k) * v for k, v in terms.items())

@@ -1,0 +1,101 @@
+"""``poserefine refine``: refine one object pose in one RGB(-D) frame."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from poserefine.bop import read_results_csv, select_estimate
+from poserefine.errors import InputError, require_file
+from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
+from poserefine.io.mesh import load_mesh
+from poserefine.losses import TERMS, LossWeights, PerceptualLoss
+from poserefine.pose import Pose
+from poserefine.refine import GroundTruth, RefineConfig, Refiner
+from poserefine.report import summary_lines, write_refine_outputs
+
+from .common import handle_errors
+
+
+def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int, int, int]]:
+    """A pose from a BOP results CSV (ids select the row) or a JSON ``{"R": 3x3 or 9, "t_mm" | "t_m": 3}``."""
+    require_file(path, "pose file")
+    if path.suffix.lower() == ".json":
+        try:
+            doc = json.loads(path.read_text())
+            doc = doc.get("pose", doc)
+            R = np.asarray(doc["R"], float).reshape(3, 3)
+            t = np.asarray(doc["t_m"], float) if "t_m" in doc else np.asarray(doc["t_mm"], float) * 1e-3
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputError(path, f"expected JSON with R and t_mm (or t_m): {exc!r}") from exc
+        return Pose(R, t).check(path), (scene_id or 0, im_id or 0, obj_id or 0)
+    est = select_estimate(read_results_csv(path, check_times=False), obj_id, im_id, scene_id, source=path)
+    return est.pose.check(path), (est.scene_id, est.im_id, est.obj_id)
+
+
+def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> LossWeights:
+    w = LossWeights()
+    if only:
+        w = w.only(*only)
+    return w.without(*disable) if disable else w
+
+
+@click.command("refine")
+@click.option("--rgb", "rgb_path", type=click.Path(path_type=Path), required=True, help="RGB image (PNG/JPG).")
+@click.option("--depth", "depth_path", type=click.Path(path_type=Path), help="Depth PNG (uint16); without it the geometric term is off.")
+@click.option("--depth-scale", type=float, help="Millimetres per depth unit (BOP depth_scale); default from --camera, else 1.")
+@click.option("--K", "K_text", help="Intrinsics fx,fy,cx,cy (or 9 numbers).")
+@click.option("--camera", type=click.Path(path_type=Path), help="BOP scene_camera.json (with --im-id) or a camera JSON, instead of --K.")
+@click.option("--model", type=click.Path(path_type=Path), required=True, help="Object mesh (PLY/OBJ; colours or a UV texture).")
+@click.option("--model-units", type=click.Choice(["mm", "m"]), help="Units of the mesh; guessed with a warning when not given.")
+@click.option("--decimate", type=int, help="Simplify the mesh to about this many faces first (the official models have 5000).")
+@click.option("--init", "init_path", type=click.Path(path_type=Path), required=True, help="Initial pose: BOP results CSV, or JSON with R and t_mm.")
+@click.option("--obj-id", type=int, help="Object id selecting the row of --init / --gt.")
+@click.option("--im-id", type=int, help="Image id selecting the row (and the --camera entry).")
+@click.option("--scene-id", type=int, help="Scene id selecting the row.")
+@click.option("--mask", "mask_path", type=click.Path(path_type=Path), help="Visible mask M^P (8-bit PNG); default: estimated from depth and the initial pose.")
+@click.option("--gt", "gt_path", type=click.Path(path_type=Path), help="Ground-truth pose (CSV or JSON), only to log errors.")
+@click.option("--symmetric", is_flag=True, help="Log ADD-S instead of ADD against --gt.")
+@click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling).")
+@click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead", show_default=True)
+@click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
+@click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
+@click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@handle_errors
+def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, obj_id,
+               im_id, scene_id, mask_path, gt_path, symmetric, iters, seed, optimizer, disable, only,
+               alexnet_weights, device, out_dir) -> None:
+    """Refine the pose of MODEL in one frame by minimising L_self, starting from --init.
+
+    Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
+    curves.png and overlay.png (ground truth blue, initial red, refined green) and prints a summary.
+    """
+    if (K_text is None) == (camera is None):
+        raise InputError("--K/--camera", "give exactly one of --K or --camera")
+    if camera is not None:
+        cam = load_camera(camera, im_id)
+        K, scale = cam.K, depth_scale if depth_scale is not None else (cam.depth_scale or 1.0)
+    else:
+        K, scale = parse_K(K_text), depth_scale if depth_scale is not None else 1.0
+    frame = load_frame(rgb_path, K, depth_path, scale)
+    mesh = load_mesh(model, units=model_units or "auto", decimate=decimate)
+    init, ids = load_pose_file(init_path, obj_id, im_id, scene_id)
+    mask = load_mask(mask_path, shape=(frame.height, frame.width)) if mask_path is not None else None
+    gt = None
+    if gt_path is not None:
+        gt_pose, _ = load_pose_file(gt_path, obj_id, im_id, scene_id)
+        gt = GroundTruth(gt_pose, symmetric)
+    weights = weights_from_options(disable, only)
+    perceptual = PerceptualLoss(alexnet_weights) if weights.perceptual > 0 else None
+    config = RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights, device=device)
+    result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt)
+    paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device)
+    for line in summary_lines(result):
+        click.echo(line)
+    click.echo(f"wrote {', '.join(str(p) for p in paths.values())}")

@@ -1,0 +1,63 @@
+"""Optimisers for pose refinement: RAdam wrapped in Lookahead (the paper's choice, a.k.a. "Ranger"), or Adam."""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import torch
+
+__all__ = ["Lookahead", "make_optimizer"]
+
+
+class Lookahead(torch.optim.Optimizer):
+    """Lookahead (Zhang et al. 2019): every ``k`` inner steps, move slow weights ``alpha`` of the way to the fast
+    weights and restart the fast weights from there.
+
+    Args:
+        inner: the fast optimiser.
+        k: synchronisation period.
+        alpha: slow-weight step.
+    """
+
+    def __init__(self, inner: torch.optim.Optimizer, k: int = 6, alpha: float = 0.5):
+        if k < 1 or not 0.0 < alpha <= 1.0:
+            raise ValueError(f"Lookahead needs k >= 1 and 0 < alpha <= 1, got k={k}, alpha={alpha}")
+        self.inner, self.k, self.alpha = inner, k, alpha
+        self.param_groups = inner.param_groups
+        self.defaults = inner.defaults
+        self.state = inner.state
+        self._steps = 0
+        self._slow = [[p.detach().clone() for p in g["params"]] for g in self.param_groups]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.inner.zero_grad(set_to_none=set_to_none)
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        loss = self.inner.step(closure)
+        self._steps += 1
+        if self._steps % self.k == 0:
+            for group, slows in zip(self.param_groups, self._slow):
+                for p, slow in zip(group["params"], slows):
+                    slow.add_(p - slow, alpha=self.alpha)
+                    p.copy_(slow)
+        return loss
+
+    def state_dict(self):
+        return {"inner": self.inner.state_dict(), "slow": self._slow, "steps": self._steps}
+
+    def load_state_dict(self, state) -> None:
+        self.inner.load_state_dict(state["inner"])
+        self._slow, self._steps = state["slow"], state["steps"]
+
+
+def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") -> torch.optim.Optimizer:
+    """``"radam_lookahead"`` (default, as in Self6D) or ``"adam"``; ``param_groups`` carry their own ``lr``."""
+    groups = list(param_groups)
+    if name == "radam_lookahead":
+        return Lookahead(torch.optim.RAdam(groups))
+    if name == "radam":
+        return torch.optim.RAdam(groups)
+    if name == "adam":
+        return torch.optim.Adam(groups)
+    raise ValueError(f"unknown optimizer {name!r}; use radam_lookahead, radam or adam")
