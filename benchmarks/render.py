@@ -1,6 +1,7 @@
 """Renderer timings on the bundled samples: forward and forward+backward, crop and full image, vs a bare Open3D raycast.
 
-Run: ``python benchmarks/render.py [--runs 20] [--backend auto|open3d|torch] [--device cpu|cuda]``
+Run: ``python benchmarks/render.py [--runs 20] [--backend auto|open3d|torch] [--aggregate product|nearest]
+[--device cpu|cuda]``
 
 For each mesh (the can, the largest sample at 45k faces; the foam brick, 16k; and 5k-face decimated copies) and each
 view (a 256 x 256 crop around the object, and the full 640 x 480 image) it prints the median over ``--runs`` runs,
@@ -11,8 +12,9 @@ after warm-up, of:
 * ``o3d``: Open3D ``cast_rays`` alone for one ray per window pixel (the scene prebuilt), the floor any
   ray-cast-based visibility pays; and the ratio ``fwd+bwd / o3d``.
 
-``torch.set_num_threads`` is left at its default. The timings are wall-clock on a shared machine: rerun when others
-are busy.
+``torch.set_num_threads`` is left at its default. The timings are wall-clock: on a machine shared with busy
+processes, run with ``OMP_WAIT_POLICY=PASSIVE`` (libgomp's spinning threads otherwise lose their cores and small ops
+stall), and read the ``best`` column next to the median.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -62,15 +65,18 @@ def crop_box(rm: RenderMesh, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor) 
     return square_crop_box((float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])), scale=1.5)
 
 
-def median_ms(fn, runs: int, warmup: int = 3) -> float:
+def timings_ms(fn, runs: int, warmup: int = 3) -> list[float]:
     for _ in range(warmup):
         fn()
+    sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
     times = []
     for _ in range(runs):
+        sync()
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * statistics.median(times)
+        sync()
+        times.append(1000.0 * (time.perf_counter() - t0))
+    return times
 
 
 def full_window_rays(R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, width: int, height: int) -> np.ndarray:
@@ -82,16 +88,17 @@ def full_window_rays(R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, width: i
     return torch.cat([o, d], 1).contiguous().numpy()
 
 
-def bench_case(rm: RenderMesh, R0, t0, K_full, width, height, crop, runs, backend) -> dict:
+def bench_case(rm: RenderMesh, R0, t0, K_full, width, height, crop, runs, **render_kw) -> dict:
     K_win, w, h = window_camera(K_full, width, height, crop, 256 if crop is not None else None)
-    rv = torch.zeros(3, requires_grad=True)
+    dev = t0.device
+    rv = torch.zeros(3, device=dev, requires_grad=True)
     t = t0.clone().requires_grad_(True)
     with torch.no_grad():
-        R_tgt = rotvec_to_matrix(torch.tensor([0.02, -0.01, 0.015])) @ R0
-        target = render(rm, R_tgt, t0 + torch.tensor([0.003, -0.002, 0.005]), K_win, w, h, backend=backend)
+        R_tgt = rotvec_to_matrix(torch.tensor([0.02, -0.01, 0.015], device=dev)) @ R0
+        target = render(rm, R_tgt, t0 + torch.tensor([0.003, -0.002, 0.005], device=dev), K_win, w, h, **render_kw)
 
     def forward():
-        return render(rm, rotvec_to_matrix(rv) @ R0, t, K_win, w, h, backend=backend)
+        return render(rm, rotvec_to_matrix(rv) @ R0, t, K_win, w, h, **render_kw)
 
     def forward_backward():
         out = forward()
@@ -104,26 +111,35 @@ def bench_case(rm: RenderMesh, R0, t0, K_full, width, height, crop, runs, backen
         rv.grad = t.grad = None
 
     out = forward()
-    fwd = median_ms(forward, runs)
-    fwd_bwd = median_ms(forward_backward, runs)
+    fwd = statistics.median(timings_ms(forward, runs))
+    fwd_bwd = timings_ms(forward_backward, runs)
     import open3d as o3d
 
-    rays = o3d.core.Tensor(full_window_rays(R0, t0, K_win.float(), w, h))
+    rays = o3d.core.Tensor(full_window_rays(R0.cpu(), t0.cpu(), K_win.cpu().float(), w, h))
     scene = rm.raycaster().scene
-    o3d_ms = median_ms(lambda: scene.cast_rays(rays), runs)
-    return dict(w=w, h=h, covered=int(out.hard_mask.sum()), fwd=fwd, fwd_bwd=fwd_bwd, o3d=o3d_ms)
+    o3d_ms = statistics.median(timings_ms(lambda: scene.cast_rays(rays), runs))
+    return dict(
+        w=w, h=h, covered=int(out.hard_mask.sum()), fwd=fwd, fwd_bwd=statistics.median(fwd_bwd),
+        best=min(fwd_bwd), o3d=o3d_ms,
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--backend", default="auto", choices=["auto", "open3d", "torch"])
+    ap.add_argument("--aggregate", default="product", choices=["product", "nearest"])
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     dev = torch.device(args.device)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {dev}, backend {args.backend}")
-    print(f"median of {args.runs} runs after 3 warm-up runs; times in ms")
-    header = f"{'mesh':<18}{'faces':>7}  {'window':<9}{'covered':>8}{'fwd':>9}{'fwd+bwd':>9}{'o3d':>8}{'ratio':>7}"
+    policy = os.environ.get("OMP_WAIT_POLICY", "default")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY {policy}, device {dev}, "
+          f"backend {args.backend}, aggregate {args.aggregate}")
+    print(f"median of {args.runs} runs after 3 warm-up runs (best: fastest fwd+bwd run); times in ms")
+    header = (
+        f"{'mesh':<18}{'faces':>7}  {'window':<9}{'covered':>8}{'fwd':>8}{'fwd+bwd':>9}{'best':>7}{'o3d':>7}"
+        f"{'ratio':>7}"
+    )
     print(header)
     print("-" * len(header))
     for view in (can_view, brick_view):
@@ -134,12 +150,14 @@ def main() -> None:
             t0 = torch.tensor(t, dtype=torch.float32, device=dev)
             Kt = torch.tensor(K, dtype=torch.float32, device=dev)
             for crop in (crop_box(rm, R0, t0, Kt), None):
-                r = bench_case(rm, R0, t0, Kt, 640, 480, crop, args.runs, args.backend)
+                r = bench_case(
+                    rm, R0, t0, Kt, 640, 480, crop, args.runs, backend=args.backend, aggregate=args.aggregate
+                )
                 name = mesh.name.replace(".ply", "") + ("" if m is mesh else "@5k")
                 window = f"{r['w']}x{r['h']}"
                 print(
-                    f"{name:<18}{m.num_faces:>7}  {window:<9}{r['covered']:>8}"
-                    f"{r['fwd']:>9.1f}{r['fwd_bwd']:>9.1f}{r['o3d']:>8.1f}{r['fwd_bwd'] / r['o3d']:>7.1f}"
+                    f"{name:<18}{m.num_faces:>7}  {window:<9}{r['covered']:>8}{r['fwd']:>8.1f}{r['fwd_bwd']:>9.1f}"
+                    f"{r['best']:>7.1f}{r['o3d']:>7.1f}{r['fwd_bwd'] / r['o3d']:>7.1f}"
                 )
 
 

@@ -18,11 +18,14 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
    vertices, hence R, t and the vertices. The colour is flat (no lighting, as Self6D renders); ``shader=`` is the
    place for a lighting term.
 3. :func:`soft_silhouette` -- **DIB-R background aggregation.** Covered pixels are 1; a background pixel gets
-   ``1 - prod_k (1 - exp(-d_k^2 / sigma))`` over the silhouette-contour edges ``k`` within ``3 sqrt(sigma)`` px,
-   ``d_k`` its distance to the projected edge (= to the contour face carrying it, but at concave corners). Contour
-   edges join a front face to a back-facing or missing neighbour, found on position-welded vertices (textured meshes
-   duplicate vertices at UV seams). The product is accumulated as a ``log(1 - p)`` sum with ``index_add`` over
-   (contour edge, nearby background pixel) pairs only, with a hand-written backward.
+   ``1 - prod_k (1 - p_k)``, ``p_k = exp(-d_k^2 / sigma) - exp(-9)`` (0 beyond ``3 sqrt(sigma)`` px: the offset makes
+   the term fade out instead of jumping at the cut-off), over the silhouette-contour edges ``k``, ``d_k`` the distance
+   to the projected edge (= to the contour face carrying it, but at concave corners). DIB-R proper multiplies over
+   all faces; the contour edges are the ones that matter for background pixels, and using only them keeps the value
+   less dependent on the tessellation. Contour edges join a front face to a back-facing or missing neighbour, found
+   on position-welded vertices (textured meshes duplicate vertices at UV seams), with the same front-facing table as
+   the culling. The product is accumulated as a ``log(1 - p)`` sum with ``index_add`` over (contour edge, nearby
+   background pixel) pairs only, with a hand-written backward.
 4. :func:`render` / :func:`render_mesh` / :class:`Renderer` -- the convenience layer returning
    :class:`RenderOutput` (``rgb``, ``depth``, ``soft_mask``, ``hard_mask``, ``face_index``, ``K``).
 
@@ -34,6 +37,11 @@ official DIB-R ``sigmainv = 7000`` (NDC units) at 640 px width (1 px away -> 0.9
 for crops: the silhouette blur is a fixed number of window pixels whatever the crop's zoom, which keeps the gradient
 basin the same size in the image the loss sees. Pass ``sigma=DIBR_SIGMA_PX2 * (S / w) ** 2`` for a blur fixed in
 full-image pixels instead.
+
+Performance (CPU): the cost is the Embree ray cast plus work linear in the covered pixels and in the contour length
+times the band; see ``benchmarks/render.py``. On a machine shared with other busy processes, libgomp's spin-waiting
+threads can slow small torch ops by orders of magnitude; ``OMP_WAIT_POLICY=PASSIVE`` (set before torch starts) or
+``torch.set_num_threads(1)`` avoids it.
 """
 
 from .interpolate import Fragments, fragments, interpolate

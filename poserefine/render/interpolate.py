@@ -116,5 +116,7 @@ def interpolate(attributes: Tensor, frags: Fragments) -> Tensor:
         B, V, C = attributes.shape
         a = take_rows(attributes.reshape(B * V, C), frags.batch[:, None] * V + frags.vertex_ids)
     else:
-        raise ValueError(f"attributes must have shape (V, C) or ({frags.shape[0]}, V, C), got {tuple(attributes.shape)}")
+        raise ValueError(
+            f"attributes must have shape (V, C) or ({frags.shape[0]}, V, C), got {tuple(attributes.shape)}"
+        )
     return (frags.bary[..., None] * a.to(frags.bary.dtype)).sum(1)

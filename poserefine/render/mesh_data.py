@@ -107,7 +107,10 @@ class RenderMesh:
 
     @classmethod
     def from_mesh(
-        cls, mesh: Mesh, device: torch.device | str | None = None, max_texture_size: int | None = DEFAULT_MAX_TEXTURE_SIZE
+        cls,
+        mesh: Mesh,
+        device: torch.device | str | None = None,
+        max_texture_size: int | None = DEFAULT_MAX_TEXTURE_SIZE,
     ) -> "RenderMesh":
         """Convert a :class:`~poserefine.io.mesh.Mesh`; the texture is area-downsampled to ``max_texture_size``."""
         dev = torch.device(device) if device is not None else torch.device("cpu")
@@ -176,7 +179,11 @@ _CACHE: dict[tuple, RenderMesh] = {}
 def cached_render_mesh(
     mesh: Mesh, device: torch.device | str | None = None, max_texture_size: int | None = DEFAULT_MAX_TEXTURE_SIZE
 ) -> RenderMesh:
-    """:meth:`RenderMesh.from_mesh`, memoised per (mesh object, its arrays, device, texture size)."""
+    """:meth:`RenderMesh.from_mesh`, memoised per (mesh object, its arrays, device, texture size).
+
+    The key is object identity: a :class:`Mesh` edited in place (same arrays) keeps its stale render tensors, so
+    treat meshes as immutable or build a :class:`RenderMesh` yourself.
+    """
     dev = str(torch.device(device) if device is not None else torch.device("cpu"))
     key = (id(mesh), id(mesh.vertices), id(mesh.faces), id(mesh.vertex_colors), id(mesh.texture), dev, max_texture_size)
     hit = _CACHE.get(key)

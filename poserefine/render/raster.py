@@ -10,12 +10,13 @@ front-facing triangle hit by the ray through the centre, with ``z > near``.
 * ``"open3d"``: Embree ray casting (``open3d.t.geometry.RaycastingScene``). The scene is built once in the **model**
   frame and the rays are moved into the model frame (origin ``-R^T t``, direction ``R^T d``), so a new pose costs no
   rebuild. Rays are cast only inside the projected bounding box of the mesh. Back faces are culled by continuing the
-  rays that hit one. CPU only.
+  rays that hit one; whether a face is front-facing does not depend on the ray, so it is read from a per-pose
+  table (:func:`front_faces_from_pose`, one matrix-vector product). CPU only.
 
 Culling sign: faces are counter-clockwise seen from outside, so a face is front-facing when its outward normal
 ``n = (v1 - v0) x (v2 - v0)`` points to the camera, ``dot(v0_cam, n_cam) < 0``. In OpenCV image coordinates (y down)
 the projection of a front face is then **clockwise**: its signed area ``(x1 - x0)(y2 - y0) - (x2 - x0)(y1 - y0)`` is
-negative (``tests/render/test_raster.py::test_culling_sign`` pins this down).
+negative (``tests/render/test_render_raster.py::test_culling_sign`` pins this down).
 """
 
 from __future__ import annotations
@@ -28,7 +29,18 @@ from torch import Tensor
 
 from ..geometry import project_points, transform_points
 
-__all__ = ["rasterize", "Raycaster", "resolve_backend", "bbox_pixels", "signed_area", "take_rows", "face_planes", "front_faces_from_pose", "Backend", "DEFAULT_NEAR"]
+__all__ = [
+    "rasterize",
+    "Raycaster",
+    "resolve_backend",
+    "face_planes",
+    "front_faces_from_pose",
+    "bbox_pixels",
+    "signed_area",
+    "take_rows",
+    "Backend",
+    "DEFAULT_NEAR",
+]
 
 Backend = Literal["auto", "torch", "open3d"]
 
@@ -162,7 +174,8 @@ def _rasterize_torch(
 
 
 def face_planes(vertices: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
-    """Model-frame plane of every face: outward normal ``n = (v1 - v0) x (v2 - v0)`` ``(F, 3)`` and ``n . v0`` ``(F,)``."""
+    """Model-frame plane of every face: outward normals ``n = (v1 - v0) x (v2 - v0)`` ``(F, 3)``, offsets ``n . v0``
+    ``(F,)``."""
     v = take_rows(vertices.detach(), faces)
     n = torch.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], dim=1)
     return n, (n * v[:, 0]).sum(1)
@@ -190,7 +203,9 @@ class Raycaster:
         self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(f.astype(np.uint32)))
 
     def cast(self, rays: Tensor) -> tuple[Tensor, Tensor]:
-        """Cast ``(N, 6)`` float32 CPU rays (origin, direction); returns ``t_hit (N,)`` and face ids ``(N,)`` (-1 miss)."""
+        """Cast ``(N, 6)`` float32 CPU rays (origin, direction).
+
+        Returns ``t_hit (N,)`` and face ids ``(N,)`` int64, -1 for a miss."""
         import open3d as o3d
 
         hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays.contiguous().numpy()))
@@ -199,7 +214,9 @@ class Raycaster:
         return torch.from_numpy(hit["t_hit"].numpy()), prim
 
 
-def _window_boxes(verts_cam: Tensor, K: Tensor, width: int, height: int, near: float) -> list[tuple[int, int, int, int]]:
+def _window_boxes(
+    verts_cam: Tensor, K: Tensor, width: int, height: int, near: float
+) -> list[tuple[int, int, int, int]]:
     """Per batch element, the pixel box ``(u0, u1, v0, v1)`` that can see the mesh (the whole window if it straddles
     the camera plane, where projections are meaningless)."""
     xy = project_points(verts_cam, K)
@@ -345,7 +362,9 @@ def rasterize(
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must have shape (F, 3), got {tuple(faces.shape)}")
     if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3) or K.shape != R.shape:
-        raise ValueError(f"need R (B, 3, 3), t (B, 3), K (B, 3, 3); got {tuple(R.shape)}, {tuple(t.shape)}, {tuple(K.shape)}")
+        raise ValueError(
+            f"need R (B, 3, 3), t (B, 3), K (B, 3, 3); got {tuple(R.shape)}, {tuple(t.shape)}, {tuple(K.shape)}"
+        )
     if width <= 0 or height <= 0:
         raise ValueError(f"window must have positive size, got {width} x {height}")
     which = resolve_backend(backend, vertices.device)

@@ -14,7 +14,7 @@ from ..io.mesh import Mesh
 from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, cached_render_mesh
 from .raster import DEFAULT_NEAR, Backend, front_faces_from_pose, rasterize, resolve_backend, take_rows
-from .silhouette import DIBR_SIGMA_PX2, contour_edges, soft_silhouette
+from .silhouette import DIBR_SIGMA_PX2, Aggregate, contour_edges, soft_silhouette
 from .texture import sample_texture
 
 __all__ = ["RenderOutput", "Shader", "render", "render_mesh", "Renderer", "window_camera"]
@@ -129,6 +129,7 @@ def render(
     *,
     sigma: float = DIBR_SIGMA_PX2,
     band: float = 3.0,
+    aggregate: Aggregate = "product",
     backend: Backend = "auto",
     cull_backfaces: bool = True,
     near: float = DEFAULT_NEAR,
@@ -144,6 +145,8 @@ def render(
         width, height: window size, pixels.
         sigma: soft-silhouette sigma in squared window pixels (default: official DIB-R, 14.6 px^2).
         band: soft silhouette evaluated up to ``band * sqrt(sigma)`` px from the contour.
+        aggregate: ``"product"`` (DIB-R: product over the nearby contour edges) or ``"nearest"`` (the nearest edge
+            only, independent of the tessellation); see :func:`~poserefine.render.silhouette.soft_silhouette`.
         backend: visibility backend, ``"auto"`` / ``"open3d"`` / ``"torch"`` (see :mod:`.raster`).
         cull_backfaces: hide faces seen from behind.
         near: camera-space z below which geometry is dropped, metres.
@@ -178,7 +181,7 @@ def render(
     image = frags.to_image(torch.cat([color, frags.depth[:, None].to(color.dtype)], 1))  # one scatter for both
     rgb, depth = image[:, :3], image[:, 3]
     contour = contour_edges(front, mesh.neighbors)
-    soft = soft_silhouette(xy, mesh.faces, contour, face_index, sigma, band)
+    soft = soft_silhouette(xy, mesh.faces, contour, face_index, sigma, band, aggregate)
     return RenderOutput(rgb=rgb, depth=depth, soft_mask=soft, hard_mask=face_index >= 0, face_index=face_index, K=K)
 
 
@@ -205,7 +208,7 @@ def render_mesh(
         size: output size of the crop (``S`` or ``(W, H)``), default the box size.
         max_texture_size: textures are downsampled to at most this many texels a side (None: keep).
         device: where to render (default CPU); poses are moved there.
-        **kwargs: passed to :func:`render` (sigma, band, backend, cull_backfaces, near, shader).
+        **kwargs: passed to :func:`render` (sigma, band, aggregate, backend, cull_backfaces, near, shader).
     """
     rmesh = mesh if isinstance(mesh, RenderMesh) else cached_render_mesh(mesh, device, max_texture_size)
     if device is not None and rmesh.device != torch.device(device):
@@ -224,6 +227,7 @@ class Renderer(nn.Module):
         *,
         sigma: float = DIBR_SIGMA_PX2,
         band: float = 3.0,
+        aggregate: Aggregate = "product",
         backend: Backend = "auto",
         cull_backfaces: bool = True,
         near: float = DEFAULT_NEAR,
@@ -235,12 +239,17 @@ class Renderer(nn.Module):
         for name in ("vertices", "faces", "vertex_colors", "uv", "texture", "neighbors"):
             self.register_buffer(name, getattr(rm, name), persistent=False)
         self._mesh = rm
-        self.options = dict(sigma=sigma, band=band, backend=backend, cull_backfaces=cull_backfaces, near=near, shader=shader)
+        self.options = dict(
+            sigma=sigma, band=band, aggregate=aggregate, backend=backend, cull_backfaces=cull_backfaces, near=near,
+            shader=shader,
+        )
 
     def render_mesh(self) -> RenderMesh:
         """The :class:`RenderMesh` view of the buffers (rebuilt after ``.to()``, keeping its ray-casting scene)."""
         if self._mesh.vertices is not self.vertices or self._mesh.texture is not self.texture:
-            self._mesh = RenderMesh(self.vertices, self.faces, self.vertex_colors, self.uv, self.texture, self.neighbors)
+            self._mesh = RenderMesh(
+                self.vertices, self.faces, self.vertex_colors, self.uv, self.texture, self.neighbors
+            )
         return self._mesh
 
     def forward(self, R, t, K, width: int, height: int, crop=None, size=None) -> RenderOutput:

@@ -17,19 +17,28 @@ Here:
   (a shift of ``1.2e-4`` at the default ``band = 3``), which keeps losses continuous as the pose moves.
 * The product is a per-pixel sum of ``log(1 - p_k)`` (``index_add``) over (edge, background pixel) pairs: memory and
   time scale with the contour length times the band, never with pixels x faces.
+
+The product still depends on the tessellation: a pixel near an outline made of many short edges collects many
+factors, so the band widens with the mesh resolution (median soft value 5 px outside the full-image silhouette: 0.18
+for a single edge, 0.33 / 0.45 / 0.62 for the foam brick at 1k / 5k / 16k faces, 0.78 / 0.98 for the can at 5k / 45k).
+``aggregate="nearest"`` keeps only the nearest edge, ``p = exp(-D^2 / sigma) - exp(-band^2)`` with ``D`` the distance
+to the outline, which is what "1 px away -> 0.93, 5 px -> 0.18" means for any mesh; its gradient reaches only the
+nearest edge of each pixel.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
 
 from .raster import DEFAULT_NEAR, bbox_pixels, take_rows
 
-__all__ = ["DIBR_SIGMA_PX2", "front_facing", "contour_edges", "soft_silhouette"]
+__all__ = ["DIBR_SIGMA_PX2", "Aggregate", "front_facing", "contour_edges", "soft_silhouette"]
+
+Aggregate = Literal["product", "nearest"]
 
 # Official DIB-R: exp(-sigmainv * d_ndc^2) with sigmainv = 7000 and NDC spanning 640 px as [-1, 1] (320 px per unit),
 # so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
@@ -144,15 +153,25 @@ def _bg_pixels_in_runs(
     """
     B, H, W = background.shape
     dev = background.device
-    flat = background.reshape(-1)
+    nonempty = torch.nonzero(u1 > u0).squeeze(1)
+    run_seg, row, u0, u1 = (take_rows(x, nonempty) for x in (run_seg, row, u0, u1))
+    if len(row) == 0:
+        r0 = r1 = c0 = c1 = 0
+    else:  # only the rectangle the bands reach: a small object in a full frame touches a fraction of it
+        r0, r1 = int(row.min()), int(row.max()) + 1
+        c0, c1 = int(u0.min()), int(u1.max())
+    h, w = r1 - r0, max(c1 - c0, 0)
+    flat = background[:, r0:r1, c0:c1].reshape(-1)
     bg_list = torch.nonzero(flat).squeeze(1)
-    in_image = bg_list % (H * W)
-    bg_y = torch.div(in_image, W, rounding_mode="floor")
-    bg_x = (in_image - bg_y * W).to(dtype) + 0.5
-    bg_y = bg_y.to(dtype) + 0.5
+    in_roi = bg_list % (h * w) if h * w else bg_list
+    ry = torch.div(in_roi, max(w, 1), rounding_mode="floor")
+    rx = in_roi - ry * w
+    bg_pixel = (torch.div(bg_list, max(h * w, 1), rounding_mode="floor") * H + ry + r0) * W + rx + c0
+    bg_x = (rx + c0).to(dtype) + 0.5
+    bg_y = (ry + r0).to(dtype) + 0.5
     before = torch.zeros(flat.numel() + 1, dtype=torch.int64, device=dev)
     torch.cumsum(flat, 0, out=before[1:])
-    row_start = (take_rows(seg_batch, run_seg) * H + row) * W
+    row_start = (take_rows(seg_batch, run_seg) * h + row - r0) * w - c0
     first = take_rows(before, row_start + u0)
     count = take_rows(before, row_start + u1) - first
     total = int(count.sum())
@@ -162,10 +181,37 @@ def _bg_pixels_in_runs(
     return _Pairs(
         seg=torch.repeat_interleave(torch.arange(n_seg, device=dev), seg_count, output_size=total),
         seg_count=seg_count,
-        pixel=take_rows(bg_list, where),
+        pixel=take_rows(bg_pixel, where),
         px=take_rows(bg_x, where),
         py=take_rows(bg_y, where),
     )
+
+
+def _closest_points(seg: Tensor, pairs: _Pairs) -> tuple[Tensor, Tensor, Tensor]:
+    """Per pair, the closest point of the segment to the pixel centre: its parameter ``s`` in ``[0, 1]`` and the offset
+    ``(dx, dy)`` from it to the pixel centre (so ``d^2 = dx^2 + dy^2``). No autograd: see :func:`_segment_grad`."""
+    ax, ay = seg[:, 0, 0], seg[:, 0, 1]
+    ex, ey = seg[:, 1, 0] - ax, seg[:, 1, 1] - ay
+    inv_len2 = (ex * ex + ey * ey).clamp_(min=1e-12).reciprocal_()
+    ax, ay, ex, ey, inv_len2 = (take_rows(c.contiguous(), pairs.seg) for c in (ax, ay, ex, ey, inv_len2))
+    dx = pairs.px - ax
+    dy = pairs.py - ay
+    s = (dx * ex + dy * ey).mul_(inv_len2).clamp_(0.0, 1.0)
+    dx.sub_(s * ex)
+    dy.sub_(s * ey)
+    return s, dx, dy
+
+
+def _segment_grad(count: Tensor, s: Tensor, gx: Tensor, gy: Tensor) -> Tensor:
+    """Gradient on the ``(M, 2, 2)`` segment end points from ``(gx, gy)`` = d loss / d closest point, per pair.
+
+    The closest point is ``(1 - s) a + s b``, and ``s`` is stationary (interior) or clamped (end point), so its own
+    derivative drops out. Pairs come sorted by segment, so the sums are ``segment_reduce`` calls, not scatters.
+    """
+    sums = [torch.segment_reduce(c, "sum", lengths=count) for c in (gx, gy, gx * s, gy * s)]
+    grad_b = torch.stack(sums[2:], 1)
+    grad_a = torch.stack(sums[:2], 1) - grad_b
+    return torch.stack([grad_a, grad_b], 1)
 
 
 class _EdgeLogQ(torch.autograd.Function):
@@ -173,43 +219,44 @@ class _EdgeLogQ(torch.autograd.Function):
     pixel-to-segment distance.
 
     Hand-written backward: autograd would keep a dozen intermediates per pair for hundreds of thousands of pairs,
-    while the closest point is all the backward needs: for ``d = p - ((1 - s) a + s b)``, ``d(d^2)/da = -2 (1 - s) d``
-    and ``d(d^2)/db = -2 s d`` (``s`` is stationary or clamped, so its own derivative drops out). Pairs farther than
-    ``band * sqrt(sigma)`` contribute 0 and no gradient; inside, ``p = exp(-d^2 / sigma) - exp(-band^2)``, so that
-    a pair crossing the cut-off changes nothing abruptly (a shift of at most 1.2e-4 at ``band = 3``), and
-    ``1 - p >= exp(-band^2)`` keeps the log finite for a pixel on the segment. Pairs come sorted by segment, so the
-    backward sums per segment with ``segment_reduce`` rather than scattering.
+    while the closest point is all the backward needs: ``d(d^2)/da = -2 (1 - s) d``, ``d(d^2)/db = -2 s d``. Pairs
+    farther than ``band * sqrt(sigma)`` contribute 0 and no gradient; inside, the ``exp(-band^2)`` offset makes a pair
+    crossing the cut-off change nothing abruptly (a shift of at most 1.2e-4 at ``band = 3``), and keeps
+    ``1 - p >= exp(-band^2)``, so the log is finite for a pixel on the segment.
     """
 
     @staticmethod
     def forward(ctx, seg: Tensor, pairs: _Pairs, sigma: float, band: float) -> Tensor:
-        ax, ay = seg[:, 0, 0], seg[:, 0, 1]
-        ex, ey = seg[:, 1, 0] - ax, seg[:, 1, 1] - ay
-        inv_len2 = (ex * ex + ey * ey).clamp_(min=1e-12).reciprocal_()
-        ax, ay, ex, ey, inv_len2 = (take_rows(c.contiguous(), pairs.seg) for c in (ax, ay, ex, ey, inv_len2))
-        wx = pairs.px - ax
-        wy = pairs.py - ay
-        s = (wx * ex + wy * ey).mul_(inv_len2).clamp_(0.0, 1.0)
-        wx.sub_(s * ex)
-        wy.sub_(s * ey)
-        x = (wx * wx + wy * wy).mul_(1.0 / sigma)
+        s, dx, dy = _closest_points(seg, pairs)
+        x = (dx * dx + dy * dy).mul_(1.0 / sigma)
         far = x >= band * band
-        # 1 - p with p = exp(-x) - exp(-band^2): p reaches 0 at the cut-off instead of jumping there
         gauss = torch.exp(x.neg_())
         one_minus_p = (1.0 + math.exp(-band * band)) - gauss
         log_q = torch.log(one_minus_p).masked_fill_(far, 0.0)
         coef = gauss.div_(one_minus_p).mul_(-2.0 / sigma).masked_fill_(far, 0.0)  # d log(1 - p) / d d^2, times -2
-        ctx.save_for_backward(pairs.seg_count, s, wx.mul_(coef), wy.mul_(coef))
+        ctx.save_for_backward(pairs.seg_count, s, dx.mul_(coef), dy.mul_(coef))
         return log_q
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         count, s, gx, gy = ctx.saved_tensors
-        gx, gy = grad * gx, grad * gy  # d loss / d closest-point, per unit weight
-        sums = [torch.segment_reduce(c, "sum", lengths=count) for c in (gx, gy, gx * s, gy * s)]
-        grad_b = torch.stack(sums[2:], 1)
-        grad_a = torch.stack(sums[:2], 1) - grad_b
-        return torch.stack([grad_a, grad_b], 1), None, None, None
+        return _segment_grad(count, s, grad * gx, grad * gy), None, None, None
+
+
+class _EdgeDist2(torch.autograd.Function):
+    """Squared pixel-to-segment distance for (segment, pixel) pairs, with the closest-point backward."""
+
+    @staticmethod
+    def forward(ctx, seg: Tensor, pairs: _Pairs) -> Tensor:
+        s, dx, dy = _closest_points(seg, pairs)
+        ctx.save_for_backward(pairs.seg_count, s, dx, dy)
+        return dx * dx + dy * dy
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        count, s, dx, dy = ctx.saved_tensors
+        g = grad * -2.0
+        return _segment_grad(count, s, g * dx, g * dy), None
 
 
 def soft_silhouette(
@@ -219,6 +266,7 @@ def soft_silhouette(
     face_index: Tensor,
     sigma: float = DIBR_SIGMA_PX2,
     band: float = 3.0,
+    aggregate: Aggregate = "product",
 ) -> Tensor:
     """DIB-R soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` on background pixels (module doc).
 
@@ -229,6 +277,8 @@ def soft_silhouette(
         face_index: ``(B, H, W)`` hard visibility; pixels with a face are 1.
         sigma: squared pixels of the output window.
         band: edges are evaluated up to ``band * sqrt(sigma)`` pixels away.
+        aggregate: ``"product"`` (DIB-R) or ``"nearest"``: ``p`` of the nearest contour edge only, i.e.
+            ``exp(-D^2 / sigma) - exp(-band^2)`` with ``D`` the distance to the outline, whatever the tessellation.
 
     Returns:
         ``(B, H, W)`` probabilities, differentiable (first order) w.r.t. ``xy``.
@@ -242,6 +292,8 @@ def soft_silhouette(
         raise ValueError(f"face_index must have shape ({B}, H, W), got {tuple(face_index.shape)}")
     if not sigma > 0 or not band > 0:
         raise ValueError(f"sigma and band must be positive, got {sigma}, {band}")
+    if aggregate not in ("product", "nearest"):
+        raise ValueError(f"aggregate must be 'product' or 'nearest', got {aggregate!r}")
     _, H, W = face_index.shape
     covered = face_index >= 0
     cb, cf, ck = torch.nonzero(contour, as_tuple=True)
@@ -252,7 +304,15 @@ def soft_silhouette(
     with torch.no_grad():
         run_seg, row, u0, u1 = _band_rows(seg.detach(), radius, W, H)
         pairs = _bg_pixels_in_runs(~covered, len(seg), cb, run_seg, row, u0, u1, xy.dtype)
-    log_q = _EdgeLogQ.apply(seg, pairs, float(sigma), float(band))
-    log_bg = torch.zeros(B * H * W, dtype=xy.dtype, device=xy.device).index_add(0, pairs.pixel, log_q)
-    soft_bg = -torch.expm1(log_bg).reshape(B, H, W)
+    if aggregate == "product":
+        log_q = _EdgeLogQ.apply(seg, pairs, float(sigma), float(band))
+        log_bg = torch.zeros(B * H * W, dtype=xy.dtype, device=xy.device).index_add(0, pairs.pixel, log_q)
+        soft_bg = -torch.expm1(log_bg)
+    else:
+        x = _EdgeDist2.apply(seg, pairs) / sigma
+        # the band edge as the initial value: pixels out of every band get exactly 0
+        x_min = torch.full((B * H * W,), band * band, dtype=xy.dtype, device=xy.device)
+        x_min = x_min.scatter_reduce(0, pairs.pixel, x, reduce="amin", include_self=True)
+        soft_bg = torch.exp(-x_min) - math.exp(-band * band)
+    soft_bg = soft_bg.reshape(B, H, W)
     return torch.where(covered, torch.ones_like(soft_bg), soft_bg)

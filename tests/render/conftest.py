@@ -16,6 +16,20 @@ from tests.conftest import YCBV
 FRAME = YCBV / "test" / "000001"
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Run the renderer tests on one intra-op thread (restored afterwards).
+
+    They are thousands of small ops; on a shared 2-core machine with other busy processes, libgomp's spin-waiting
+    second thread loses its core and each parallel op stalls, making the suite ~10x slower. Results do not depend on
+    the thread count.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def brick() -> Mesh:
     return load_mesh(YCBV / "models" / "obj_000021.ply", units="mm")

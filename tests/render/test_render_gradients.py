@@ -16,22 +16,22 @@ def _erode(mask: torch.Tensor, r: int) -> torch.Tensor:
     return -F.max_pool2d(-mask.double()[:, None], 2 * r + 1, 1, r)[:, 0] > 0.5
 
 
-def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0):
+def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0, **render_kw):
     """Loss = weighted rgb + depth on pixels >= 3 px inside the silhouette (rasterization is piecewise constant; at
     the silhouette rgb/depth jump, which finite differences cannot see) + squared soft-mask error to a target."""
     R0, t0 = torch.as_tensor(R0), torch.as_tensor(t0)
     gen = torch.Generator().manual_seed(seed)
-    base = render_mesh(mesh, R0, t0, K, 640, 480, crop=box, size=size)
+    base = render_mesh(mesh, R0, t0, K, 640, 480, crop=box, size=size, **render_kw)
     inner = _erode(base.hard_mask, 3)
     assert inner.sum() > 500
     w_rgb = torch.rand(base.rgb.shape, generator=gen, dtype=torch.float64) * inner[:, None]
     w_depth = torch.rand(base.depth.shape, generator=gen, dtype=torch.float64) * inner
     shifted_t = t0 + torch.tensor([0.002, -0.001, 0.004], dtype=torch.float64)
-    target = render_mesh(mesh, R0, shifted_t, K, 640, 480, crop=box, size=size).soft_mask.detach()
+    target = render_mesh(mesh, R0, shifted_t, K, 640, 480, crop=box, size=size, **render_kw).soft_mask.detach()
 
     def loss(params: torch.Tensor) -> torch.Tensor:
         R = rotvec_to_matrix(params[:3]) @ R0
-        out = render_mesh(mesh, R, t0 + params[3:], K, 640, 480, crop=box, size=size)
+        out = render_mesh(mesh, R, t0 + params[3:], K, 640, 480, crop=box, size=size, **render_kw)
         return (w_rgb * out.rgb).sum() + 10.0 * (w_depth * out.depth).sum() + ((out.soft_mask - target) ** 2).sum()
 
     params = torch.zeros(6, dtype=torch.float64, requires_grad=True)
@@ -64,9 +64,10 @@ def _box_around(mesh, R, t, K, margin=1.3):
     return (float(cols.float().mean()) - side / 2, float(rows.float().mean()) - side / 2, side, side)
 
 
-def test_pose_gradients_match_finite_differences_brick(brick, brick_gt_pose, camera_K):
+@pytest.mark.parametrize("aggregate", ["product", "nearest"])
+def test_pose_gradients_match_finite_differences_brick(aggregate, brick, brick_gt_pose, camera_K):
     R, t = brick_gt_pose
-    g = _check_pose_gradients(brick, R, t, camera_K, _box_around(brick, R, t, camera_K), 96)
+    g = _check_pose_gradients(brick, R, t, camera_K, _box_around(brick, R, t, camera_K), 96, aggregate=aggregate)
     assert (g.abs() > 0).all()
 
 

@@ -88,7 +88,8 @@ def test_texture_is_downsampled_once(brick_textured):
 
 def test_untextured_mesh_renders_white(cube_mesh):
     bare = Mesh(cube_mesh.vertices, cube_mesh.faces)
-    out = render_mesh(bare, np.eye(3), np.array([0, 0, 0.3]), np.array([[300.0, 0, 32], [0, 300, 32], [0, 0, 1]]), 64, 64)
+    K = np.array([[300.0, 0, 32], [0, 300, 32], [0, 0, 1]])
+    out = render_mesh(bare, np.eye(3), np.array([0, 0, 0.3]), K, 64, 64)
     assert torch.all(out.rgb[0][:, out.hard_mask[0]] == 1)
 
 

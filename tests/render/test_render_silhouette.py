@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -11,7 +12,7 @@ import torch
 from poserefine.geometry import project_points, transform_points
 from poserefine.io.mesh import Mesh
 from poserefine.render import DIBR_SIGMA_PX2, RenderMesh, contour_edges, front_facing, render, render_mesh
-from poserefine.render.silhouette import _EdgeLogQ, _Pairs
+from poserefine.render.silhouette import _EdgeDist2, _EdgeLogQ, _Pairs
 
 K_SQUARE = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
 
@@ -32,10 +33,12 @@ def test_default_sigma_is_official_dibr():
     assert math.exp(-25 / DIBR_SIGMA_PX2) == pytest.approx(0.181, abs=1e-3)
 
 
+@pytest.mark.parametrize("aggregate", ["product", "nearest"])
 @pytest.mark.parametrize("backend", ["open3d", "torch"])
-def test_values_at_known_distances(backend):
+def test_values_at_known_distances(backend, aggregate):
+    """One edge in reach: both aggregations give DIB-R's single-face value."""
     rm = _square()
-    out = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend)
+    out = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend, aggregate=aggregate)
     row = out.soft_mask[0, 31]  # mid-height: top and bottom edges are 23.5 px away, beyond the band
     assert out.hard_mask[0, 31, 5:43].all() and not out.hard_mask[0, 31, 44:].any()
     # pixel 44 has its centre 1 px right of the edge, pixel 48 5 px; terms are lowered by exp(-9) to fade at 3 sigma
@@ -45,11 +48,15 @@ def test_values_at_known_distances(backend):
     assert float(row[20]) == 1.0
     assert float(out.soft_mask[0, 31, 63]) == 0.0  # 20 px away: beyond the band
     # sigma is in window pixels: 4x sigma gives at 2 px what the default gives at 1 px
-    wide = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend, sigma=4 * DIBR_SIGMA_PX2)
+    wide = render(rm, np.eye(3), np.zeros(3), K_SQUARE, 64, 64, backend=backend, sigma=4 * DIBR_SIGMA_PX2,
+                  aggregate=aggregate)
     assert float(wide.soft_mask[0, 31, 45]) == pytest.approx(math.exp(-1 / DIBR_SIGMA_PX2) - math.exp(-9), abs=1e-6)
 
 
-def _dense_soft(xy: torch.Tensor, faces: torch.Tensor, contour: torch.Tensor, covered: torch.Tensor, band: float | None):
+def _dense_soft(
+    xy: torch.Tensor, faces: torch.Tensor, contour: torch.Tensor, covered: torch.Tensor, band: float | None,
+    aggregate: str = "product",
+) -> torch.Tensor:
     """Brute force over every pixel and every contour edge (small images only)."""
     H, W = covered.shape
     _, f, k = torch.nonzero(contour, as_tuple=True)
@@ -63,7 +70,10 @@ def _dense_soft(xy: torch.Tensor, faces: torch.Tensor, contour: torch.Tensor, co
     prob = torch.exp(-d2 / DIBR_SIGMA_PX2)
     if band is not None:
         prob = torch.where(d2 / DIBR_SIGMA_PX2 < band**2, prob - math.exp(-(band**2)), torch.zeros_like(prob))
-    soft = 1 - torch.prod(1 - prob, dim=1).reshape(H, W)
+    if aggregate == "product":
+        soft = 1 - torch.prod(1 - prob, dim=1).reshape(H, W)
+    else:
+        soft = prob.max(1).values.reshape(H, W)
     return torch.where(covered, torch.ones_like(soft), soft)
 
 
@@ -87,6 +97,31 @@ def test_matches_dense_brute_force(brick, brick_gt_pose, camera_K):
     # and the soft band is really there
     ring = ~covered & (ref > 0.5)
     assert ring.sum() > 100
+    nearest = render_mesh(brick, R, t, camera_K, 640, 480, crop=box, size=64, aggregate="nearest")
+    ref_nearest = _dense_soft(xy, rm.faces, contour, covered, band=3.0, aggregate="nearest")
+    assert (nearest.soft_mask[0] - ref_nearest).abs().max() < 1e-6
+    assert (nearest.soft_mask[0] <= out.soft_mask[0] + 1e-9).all()  # one factor of the product at most
+
+
+def _band_profile(mesh, R, t, K, aggregate: str) -> list[float]:
+    """Median soft value 1.5, 3 and 5 px outside the silhouette (distance to the nearest covered pixel centre)."""
+    out = render_mesh(mesh, R, t, K, 640, 480, aggregate=aggregate)
+    hard = out.hard_mask[0].numpy().astype(np.uint8)
+    dist = cv2.distanceTransform(1 - hard, cv2.DIST_L2, 5)
+    soft = out.soft_mask[0].numpy()
+    return [float(np.median(soft[(np.abs(dist - d) < 0.25) & (hard == 0)])) for d in (1.5, 3.0, 5.0)]
+
+
+def test_nearest_aggregation_does_not_depend_on_tessellation(brick, brick_gt_pose, camera_K):
+    R, t = (torch.tensor(x) for x in brick_gt_pose)
+    coarse = brick.decimated(1000)
+    fine_n, coarse_n = (_band_profile(m, R, t, camera_K, "nearest") for m in (brick, coarse))
+    assert np.allclose(fine_n, coarse_n, atol=0.03)
+    # about exp(-D^2 / sigma) for D the distance to the outline, ~0.5 px less than to the nearest pixel centre
+    assert np.allclose(fine_n, [math.exp(-((d - 0.5) ** 2) / DIBR_SIGMA_PX2) for d in (1.5, 3.0, 5.0)], atol=0.06)
+    # DIB-R's product collects a factor per short outline edge: the finer mesh has the wider band
+    fine_p, coarse_p = (_band_profile(m, R, t, camera_K, "product") for m in (brick, coarse))
+    assert fine_p[2] > coarse_p[2] + 0.15 and coarse_p[2] > fine_n[2] + 0.05
 
 
 def test_edge_term_backward_matches_gradcheck():
@@ -98,6 +133,7 @@ def test_edge_term_backward_matches_gradcheck():
     py = torch.rand(200, dtype=torch.float64) * 24 - 6
     pairs = _Pairs(seg=pair, seg_count=count, pixel=torch.arange(200), px=px, py=py)
     assert torch.autograd.gradcheck(lambda s: _EdgeLogQ.apply(s, pairs, DIBR_SIGMA_PX2, 3.0), (seg,), eps=1e-6)
+    assert torch.autograd.gradcheck(lambda s: _EdgeDist2.apply(s, pairs), (seg,), eps=1e-6)
 
 
 def test_soft_mask_gradient_recovers_a_shift(brick, brick_gt_pose, camera_K):
