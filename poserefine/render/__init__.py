@@ -25,7 +25,8 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
    less dependent on the tessellation. Contour edges join a front face to a back-facing or missing neighbour, found
    on position-welded vertices (textured meshes duplicate vertices at UV seams), with the same front-facing table as
    the culling. The product is accumulated as a ``log(1 - p)`` sum with ``index_add`` over (contour edge, nearby
-   background pixel) pairs only, with a hand-written backward.
+   background pixel) pairs only, with a hand-written backward. The product widens with the mesh resolution (many
+   short outline edges); ``aggregate="nearest"`` keeps the nearest edge only, a tessellation-independent band.
 4. :func:`render` / :func:`render_mesh` / :class:`Renderer` -- the convenience layer returning
    :class:`RenderOutput` (``rgb``, ``depth``, ``soft_mask``, ``hard_mask``, ``face_index``, ``K``).
 
@@ -48,7 +49,7 @@ from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, face_neighbors
 from .raster import Raycaster, rasterize, resolve_backend
 from .renderer import Renderer, RenderOutput, Shader, render, render_mesh, window_camera
-from .silhouette import DIBR_SIGMA_PX2, contour_edges, front_facing, soft_silhouette
+from .silhouette import DIBR_SIGMA_PX2, Aggregate, contour_edges, front_facing, soft_silhouette
 from .texture import sample_texture
 
 __all__ = [
@@ -58,6 +59,7 @@ __all__ = [
     "Shader",
     "Fragments",
     "Raycaster",
+    "Aggregate",
     "DIBR_SIGMA_PX2",
     "DEFAULT_MAX_TEXTURE_SIZE",
     "render",

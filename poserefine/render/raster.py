@@ -45,7 +45,7 @@ __all__ = [
 Backend = Literal["auto", "torch", "open3d"]
 
 DEFAULT_NEAR = 1e-3  # metres; geometry closer than 1 mm to the camera plane is dropped
-_MAX_PAIRS = 1 << 21  # face-pixel candidates per chunk of the torch rasterizer (a few tens of MB of temporaries)
+_MAX_PAIRS = 1 << 21  # face-pixel candidates per chunk of the torch rasterizer (~150 MB of temporaries at most)
 _INT64_MAX = torch.iinfo(torch.int64).max
 
 

@@ -44,6 +44,7 @@ Aggregate = Literal["product", "nearest"]
 # so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
 DIBR_SIGMA_PX2 = 320.0**2 / 7000.0
 
+
 def front_facing(verts_cam: Tensor, faces: Tensor, near: float = DEFAULT_NEAR) -> Tensor:
     """Faces whose outward normal points to the camera, all corners beyond ``near``.
 

@@ -109,15 +109,21 @@ def test_open_box_culls_inner_walls(backend, cube_mesh):
 
 
 def test_batch_equals_separate_renders(brick, brick_gt_pose, camera_K):
+    """Bit for bit, gradients included: batched refinement must not drift from one-pose runs."""
     R, t = brick_gt_pose
     Rs = torch.stack([torch.tensor(R), torch.tensor(pose([0.2, 0.1, 0], [0, 0, 0])[0] @ R), torch.tensor(R)])
-    ts = torch.tensor(np.stack([t, t + [0.01, 0, 0.02], t + [0, 0.01, -0.05]]))
-    batch = render_mesh(brick, Rs, ts, camera_K, 320, 240, crop=(250, 100, 320, 240))
+    ts = torch.tensor(np.stack([t, t + [0.01, 0, 0.02], t + [0, 0.01, -0.05]])).requires_grad_(True)
+    crop = (250, 100, 320, 240)
+    batch = render_mesh(brick, Rs, ts, camera_K, 640, 480, crop=crop)
+    (batch.rgb.sum() + batch.depth.sum() + batch.soft_mask.sum()).backward()
     for i in range(3):
-        one = render_mesh(brick, Rs[i], ts[i], camera_K, 320, 240, crop=(250, 100, 320, 240))
+        ti = ts.detach()[i].clone().requires_grad_(True)
+        one = render_mesh(brick, Rs[i], ti, camera_K, 640, 480, crop=crop)
+        (one.rgb.sum() + one.depth.sum() + one.soft_mask.sum()).backward()
         assert torch.equal(batch.face_index[i], one.face_index[0])
-        assert torch.allclose(batch.rgb[i], one.rgb[0]) and torch.allclose(batch.depth[i], one.depth[0])
-        assert torch.allclose(batch.soft_mask[i], one.soft_mask[0], atol=1e-6)
+        assert torch.equal(batch.rgb[i], one.rgb[0]) and torch.equal(batch.depth[i], one.depth[0])
+        assert torch.equal(batch.soft_mask[i], one.soft_mask[0])
+        assert torch.equal(ts.grad[i], ti.grad)
 
 
 def test_face_neighbors_weld_uv_seams(brick, brick_textured, cube_mesh):
