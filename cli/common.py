@@ -38,3 +38,21 @@ def parse_ids(text: str | None, what: str) -> list[int] | None:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise InputError(what, f"expected comma-separated integers, got {text!r}") from None
+
+
+class IterationBar:
+    """A tqdm progress bar over refinement iterations (rate and ETA), as an ``on_iteration`` callback."""
+
+    def __init__(self, total: int, desc: str = "refining"):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc=desc, unit="it", leave=False, file=sys.stderr)
+
+    def __call__(self, it: int) -> None:
+        self.bar.update(1)
+
+    def __enter__(self) -> "IterationBar":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()

@@ -17,7 +17,7 @@ from poserefine.pose import Pose
 from poserefine.refine import GroundTruth, RefineConfig, Refiner
 from poserefine.report import summary_lines, write_refine_outputs
 
-from .common import handle_errors
+from .common import IterationBar, handle_errors
 
 
 def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int, int, int]]:
@@ -94,7 +94,8 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     weights = weights_from_options(disable, only)
     perceptual = PerceptualLoss(alexnet_weights) if weights.perceptual > 0 else None
     config = RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights, device=device)
-    result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt)
+    with IterationBar(iters + 1) as bar:
+        result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
     paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device)
     for line in summary_lines(result):
         click.echo(line)

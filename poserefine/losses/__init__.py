@@ -5,10 +5,10 @@ from .geometric import GeomLoss, chamfer_distance, geom_loss, nearest_neighbors
 from .mask import MaskLoss, mask_loss
 from .msssim import MSSSIMLoss, ms_ssim, ms_ssim_loss
 from .perceptual import AlexNetFeatures, PerceptualLoss, WeightsMissingWarning, load_alexnet, perceptual_loss
-from .self_loss import TERMS, LossInputs, LossWeights, SelfLoss
+from .self_loss import TERMS, LossInputs, LossWeights, SelfLoss, SensorCache
 
 __all__ = [
     "ABLoss", "ab_loss", "rgb_to_ab", "GeomLoss", "chamfer_distance", "geom_loss", "nearest_neighbors",
     "MaskLoss", "mask_loss", "MSSSIMLoss", "ms_ssim", "ms_ssim_loss", "AlexNetFeatures", "PerceptualLoss",
-    "WeightsMissingWarning", "load_alexnet", "perceptual_loss", "TERMS", "LossInputs", "LossWeights", "SelfLoss",
+    "WeightsMissingWarning", "load_alexnet", "perceptual_loss", "TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache",
 ]

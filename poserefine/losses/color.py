@@ -22,13 +22,14 @@ def rgb_to_ab(rgb: Tensor) -> Tensor:
     return kornia.color.rgb_to_lab(rgb.clamp(0.0, 1.0))[:, 1:] / AB_SCALE
 
 
-def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_ab: Tensor | None = None) -> Tensor:
     """L1 between masked sensor a,b and rendered a,b, summed over pixels and divided by the mask's pixel count.
 
     Args:
         sensor_rgb: ``(B, 3, H, W)`` I^S in [0, 1].
         rendered_rgb: ``(B, 3, H, W)`` I^R in [0, 1], black (0) where the object is not rendered.
         target_mask: ``(B, H, W)`` M^P.
+        sensor_ab: ``rgb_to_ab(sensor_rgb)`` when it is fixed over many calls.
 
     Returns:
         ``(B,)``.
@@ -36,7 +37,8 @@ def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Te
     if sensor_rgb.shape != rendered_rgb.shape:
         raise ValueError(f"sensor and rendered images differ in shape: {tuple(sensor_rgb.shape)} vs {tuple(rendered_rgb.shape)}")
     m = target_mask.to(sensor_rgb.dtype)[:, None]
-    diff = (rgb_to_ab(sensor_rgb) * m - rgb_to_ab(rendered_rgb)).abs()
+    ab_s = rgb_to_ab(sensor_rgb) if sensor_ab is None else sensor_ab
+    diff = (ab_s * m - rgb_to_ab(rendered_rgb)).abs()
     return diff.sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp(min=1.0)
 
 

@@ -9,40 +9,47 @@ masks).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
 from ..geometry import backproject_depth
 
-__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss"]
+__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss", "SensorCloud", "sensor_clouds"]
 
 
-def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096) -> Tensor:
-    """Index into ``reference`` ``(M, 3)`` of the nearest point of every ``query`` ``(N, 3)`` point, no gradient."""
+def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
+    """Index into ``reference`` ``(M, 3)`` of the nearest point of every ``query`` ``(N, 3)`` point, no gradient.
+
+    ``tree``: a prebuilt ``scipy.spatial.cKDTree`` of ``reference`` (CPU), for a reference used many times.
+    """
     q, r = query.detach(), reference.detach()
     if q.device.type == "cpu":
         from scipy.spatial import cKDTree
 
-        _, idx = cKDTree(r.double().numpy()).query(q.double().numpy(), k=1)
+        tree = tree if tree is not None else cKDTree(r.double().numpy())
+        _, idx = tree.query(q.double().numpy(), k=1)
         return torch.from_numpy(idx).to(torch.long)
     out = [torch.cdist(q[i : i + chunk], r).argmin(1) for i in range(0, len(q), chunk)]
     return torch.cat(out)
 
 
-def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None) -> Tensor:
+def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None, tree_a=None) -> Tensor:
     """Symmetric chamfer distance ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (metres, not squared).
 
     Args:
         a, b: ``(N, 3)`` and ``(M, 3)`` point clouds.
         max_distance: if given, pairs farther apart are left out of each mean (outlier rejection).
+        tree_a: a prebuilt KD-tree of ``a`` (when ``a`` is fixed over many calls, on CPU).
     """
     if a.ndim != 2 or a.shape[1] != 3 or b.ndim != 2 or b.shape[1] != 3:
         raise ValueError(f"point clouds must be (N, 3), got {tuple(a.shape)} and {tuple(b.shape)}")
     if len(a) == 0 or len(b) == 0:
         raise ValueError("chamfer distance of an empty point cloud")
     total = a.new_zeros(())
-    for src, dst in ((a, b), (b, a)):
-        d = (src - dst[nearest_neighbors(src, dst)]).norm(dim=1)
+    for src, dst, tree in ((a, b, None), (b, a, tree_a)):
+        d = (src - dst[nearest_neighbors(src, dst, tree=tree)]).norm(dim=1)
         if max_distance is not None:
             keep = d < max_distance
             d = d[keep] if keep.any() else d  # all outliers: keep them rather than return a zero loss
@@ -57,6 +64,33 @@ def _subsample(points: Tensor, cap: int, generator: torch.Generator) -> Tensor:
     return points[idx]
 
 
+@dataclass
+class SensorCloud:
+    """The observed visible surface of one image, subsampled once, with its KD-tree (CPU) for repeated queries."""
+
+    points: Tensor
+    tree: object | None = None
+
+
+def sensor_clouds(
+    sensor_depth: Tensor, target_mask: Tensor, K: Tensor, max_points: int = 2000, seed: int = 0
+) -> list[SensorCloud]:
+    """P^S = backproject(D^S, M^P, K) per image of the batch, subsampled to ``max_points`` (seeded)."""
+    B = sensor_depth.shape[0]
+    Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
+    out = []
+    for i in range(B):
+        gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
+        pts = _subsample(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5).detach(), max_points, gen)
+        tree = None
+        if pts.device.type == "cpu" and len(pts):
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(pts.double().numpy())
+        out.append(SensorCloud(pts, tree))
+    return out
+
+
 def geom_loss(
     sensor_depth: Tensor,
     target_mask: Tensor,
@@ -66,6 +100,7 @@ def geom_loss(
     max_points: int = 2000,
     max_distance: float | None = None,
     seed: int = 0,
+    sensor: list[SensorCloud] | None = None,
 ) -> Tensor:
     """Chamfer distance between back-projected sensor and rendered depth, ``(B,)`` metres.
 
@@ -77,20 +112,25 @@ def geom_loss(
         K: ``(3, 3)`` or ``(B, 3, 3)`` intrinsics of these images (of the crop, for crops).
         max_points: cap on each cloud (seeded subsampling).
         max_distance: optional outlier threshold in metres.
+        sensor: ``sensor_clouds(sensor_depth, target_mask, K, max_points)`` when the sensor side is fixed over
+            many calls (the sensor cloud is then subsampled once).
 
     An image whose sensor or rendered cloud is empty gets 0 (the mask term still acts on it).
     """
     B = sensor_depth.shape[0]
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
-    gen = torch.Generator().manual_seed(seed)
     out = []
     for i in range(B):
-        ps = backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5)
+        gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
+        if sensor is None:
+            ps, tree = _subsample(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5), max_points, gen), None
+        else:
+            ps, tree = sensor[i].points, sensor[i].tree
         pr = backproject_depth(rendered_depth[i], Ks[i], rendered_mask[i] > 0.5)
         if len(ps) == 0 or len(pr) == 0:
             out.append(rendered_depth.new_zeros(()) + 0.0 * rendered_depth[i].sum())
             continue
-        out.append(chamfer_distance(_subsample(ps, max_points, gen), _subsample(pr, max_points, gen), max_distance))
+        out.append(chamfer_distance(ps, _subsample(pr, max_points, gen), max_distance, tree_a=tree))
     return torch.stack(out)
 
 

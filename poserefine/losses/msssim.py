@@ -12,11 +12,16 @@ values averaged over channels.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss", "MSSSIMLoss"]
+__all__ = [
+    "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss", "MSSSIMLoss",
+    "ReferencePyramid", "reference_pyramid",
+]
 
 MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 WINDOW_SIZE = 11
@@ -57,23 +62,72 @@ def _downsample(x: Tensor) -> Tensor:
     return F.avg_pool2d(x, 2)
 
 
-def ssim_components(x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
-    """Mean SSIM (l * cs) and mean contrast-structure term cs per image and channel, ``(B, C)`` each."""
+@dataclass
+class ReferencePyramid:
+    """The fixed image ``x`` of MS-SSIM, prepared once: per level the image, its local mean and second moment.
+
+    When one image stays the same over many calls (the sensor crop during refinement) this saves two of the five
+    blurred moments and the pooling of ``x`` at every level.
+    """
+
+    images: list[Tensor]
+    means: list[Tensor]
+    squares: list[Tensor]
+
+
+def reference_pyramid(x: Tensor, levels: int = len(MS_SSIM_WEIGHTS)) -> ReferencePyramid:
+    """Prepare ``x`` ``(B, C, H, W)`` for :func:`ms_ssim` (no gradient is kept through it)."""
+    _check_size(x, levels)
+    g = gaussian_window(dtype=x.dtype, device=x.device)
+    images, means, squares = [], [], []
+    x = x.detach()
+    for level in range(levels):
+        mu, sq = _blur(torch.cat([x, x * x], 1), g).chunk(2, dim=1)
+        images.append(x)
+        means.append(mu)
+        squares.append(sq)
+        if level < levels - 1:
+            x = _downsample(x)
+    return ReferencePyramid(images, means, squares)
+
+
+def ssim_components(
+    x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0, mu_x: Tensor | None = None, xx: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Mean SSIM (l * cs) and mean contrast-structure term cs per image and channel, ``(B, C)`` each.
+
+    ``mu_x`` and ``xx`` (the blurred ``x`` and ``x * x``) may be given when ``x`` is fixed.
+    """
     c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
-    # one batched blur of the five moments instead of five separate convolutions
-    stacked = _blur(torch.cat([x, y, x * x, y * y, x * y], 1), g)
-    mu_x, mu_y, xx, yy, xy = stacked.chunk(5, dim=1)
+    # one batched blur of the moments instead of separate convolutions
+    if mu_x is None or xx is None:
+        mu_x, mu_y, xx, yy, xy = _blur(torch.cat([x, y, x * x, y * y, x * y], 1), g).chunk(5, dim=1)
+    else:
+        mu_y, yy, xy = _blur(torch.cat([y, y * y, x * y], 1), g).chunk(3, dim=1)
     sxx, syy, sxy = xx - mu_x * mu_x, yy - mu_y * mu_y, xy - mu_x * mu_y
     cs = (2 * sxy + c2) / (sxx + syy + c2)
     lum = (2 * mu_x * mu_y + c1) / (mu_x * mu_x + mu_y * mu_y + c1)
     return (lum * cs).mean((2, 3)), cs.mean((2, 3))
 
 
-def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, weights: tuple[float, ...] = MS_SSIM_WEIGHTS) -> Tensor:
+def _check_size(x: Tensor, levels: int) -> None:
+    min_side = (WINDOW_SIZE - 1) * 2 ** (levels - 1) + 1
+    if min(x.shape[-2:]) < min_side:
+        raise ValueError(f"MS-SSIM with {levels} levels needs images of at least {min_side} px, got {tuple(x.shape[-2:])}")
+
+
+def ms_ssim(
+    x: Tensor,
+    y: Tensor,
+    data_range: float = 1.0,
+    weights: tuple[float, ...] = MS_SSIM_WEIGHTS,
+    x_pyramid: ReferencePyramid | None = None,
+) -> Tensor:
     """MS-SSIM of two image batches.
 
     Args:
         x, y: ``(B, C, H, W)`` in ``[0, data_range]``, ``min(H, W) >= (11 - 1) * 2**(levels - 1) + 1``.
+        x_pyramid: ``reference_pyramid(x)`` when ``x`` is fixed over many calls (same result, less work).
 
     Returns:
         ``(B,)``, 1 for identical images.
@@ -81,25 +135,34 @@ def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, weights: tuple[float,
     if x.shape != y.shape or x.ndim != 4:
         raise ValueError(f"x and y must both be (B, C, H, W), got {tuple(x.shape)} and {tuple(y.shape)}")
     levels = len(weights)
-    min_side = (WINDOW_SIZE - 1) * 2 ** (levels - 1) + 1
-    if min(x.shape[-2:]) < min_side:
-        raise ValueError(f"MS-SSIM with {levels} levels needs images of at least {min_side} px, got {tuple(x.shape[-2:])}")
+    _check_size(x, levels)
     g = gaussian_window(dtype=x.dtype, device=x.device)
     w = torch.tensor(weights, dtype=x.dtype, device=x.device)
     cs_levels = []
     for level in range(levels):
-        ssim_mean, cs = ssim_components(x, y, g, data_range)
+        if x_pyramid is not None:
+            x = x_pyramid.images[level]
+            ssim_mean, cs = ssim_components(x, y, g, data_range, x_pyramid.means[level], x_pyramid.squares[level])
+        else:
+            ssim_mean, cs = ssim_components(x, y, g, data_range)
         cs_levels.append(cs)
         if level < levels - 1:
-            x, y = _downsample(x), _downsample(y)
+            y = _downsample(y)
+            if x_pyramid is None:
+                x = _downsample(x)
     terms = torch.stack(cs_levels[:-1] + [ssim_mean], -1).clamp(min=1e-6)  # (B, C, levels)
     return torch.prod(terms ** w, -1).mean(1)
 
 
-def ms_ssim_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
-    """``1 - MS-SSIM(I^S * M^P, I^R)``, ``(B,)``; images ``(B, 3, H, W)`` in [0, 1], mask ``(B, H, W)``."""
+def ms_ssim_loss(
+    sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_pyramid: ReferencePyramid | None = None
+) -> Tensor:
+    """``1 - MS-SSIM(I^S * M^P, I^R)``, ``(B,)``; images ``(B, 3, H, W)`` in [0, 1], mask ``(B, H, W)``.
+
+    ``sensor_pyramid`` = ``reference_pyramid(I^S * M^P)`` may be passed when the sensor side is fixed.
+    """
     masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-    return 1.0 - ms_ssim(masked, rendered_rgb)
+    return 1.0 - ms_ssim(masked, rendered_rgb, x_pyramid=sensor_pyramid)
 
 
 class MSSSIMLoss(nn.Module):

@@ -14,13 +14,13 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from .color import ab_loss
-from .geometric import geom_loss
+from .color import ab_loss, rgb_to_ab
+from .geometric import SensorCloud, geom_loss, sensor_clouds
 from .mask import mask_loss
-from .msssim import ms_ssim_loss
+from .msssim import ReferencePyramid, ms_ssim_loss, reference_pyramid
 from .perceptual import PerceptualLoss
 
-__all__ = ["LossWeights", "SelfLoss", "TERMS"]
+__all__ = ["LossWeights", "SelfLoss", "SensorCache", "TERMS"]
 
 TERMS = ("mask", "ab", "ms_ssim", "perceptual", "geom")
 
@@ -65,6 +65,15 @@ class LossInputs:
     rendered_depth: Tensor | None = None
 
 
+@dataclass
+class SensorCache:
+    """Sensor-side quantities that stay fixed while a pose is optimised: computed once by :meth:`SelfLoss.prepare`."""
+
+    ab: Tensor | None = None
+    pyramid: ReferencePyramid | None = None
+    clouds: list[SensorCloud] | None = None
+
+
 class SelfLoss(nn.Module):
     """The self-supervised loss; returns the weighted total ``(B,)`` and each unweighted term ``(B,)``.
 
@@ -103,8 +112,29 @@ class SelfLoss(nn.Module):
             out.append(term)
         return tuple(out)
 
-    def forward(self, x: LossInputs, seed: int = 0, timings: dict[str, float] | None = None) -> tuple[Tensor, dict[str, Tensor]]:
-        """Weighted total and unweighted terms; ``timings`` (if given) accumulates forward seconds per term."""
+    @torch.no_grad()
+    def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0) -> SensorCache:
+        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, subsampled point clouds and their KD-trees)."""
+        active = self.active_terms(sensor_depth is not None)
+        masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
+        return SensorCache(
+            ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
+            pyramid=reference_pyramid(masked) if "ms_ssim" in active else None,
+            clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed) if "geom" in active else None,
+        )
+
+    def forward(
+        self, x: LossInputs, seed: int = 0, timings: dict[str, float] | None = None, cache: SensorCache | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Weighted total and unweighted terms.
+
+        Args:
+            x: the images to compare.
+            seed: seed of the point subsampling of the geometric term.
+            timings: if given, accumulates forward seconds per term.
+            cache: :meth:`prepare` of the same sensor inputs (same result, less work per call).
+        """
+        cache = cache or SensorCache()
         has_depth = x.sensor_depth is not None and x.rendered_depth is not None
         terms: dict[str, Tensor] = {}
         for term in self.active_terms(has_depth):
@@ -112,15 +142,15 @@ class SelfLoss(nn.Module):
             if term == "mask":
                 terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask)
             elif term == "ab":
-                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab)
             elif term == "ms_ssim":
-                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid)
             elif term == "perceptual":
                 terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask)
             elif term == "geom":
                 terms[term] = geom_loss(
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
-                    self.geom_max_points, self.geom_max_distance, seed,
+                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
                 )
             if timings is not None:
                 timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -136,9 +136,10 @@ class Refiner:
         init_pose: Pose,
         mask: np.ndarray | None = None,
         gt: GroundTruth | None = None,
+        on_iteration: Callable[[int], None] | None = None,
     ) -> RefineResult:
         """Refine ``init_pose`` of ``mesh`` in ``frame``; see :meth:`refine_batch`."""
-        return self.refine_batch(frame, mesh, [init_pose], mask, gt)[0]
+        return self.refine_batch(frame, mesh, [init_pose], mask, gt, on_iteration)[0]
 
     def refine_batch(
         self,
@@ -147,6 +148,7 @@ class Refiner:
         init_poses: list[Pose],
         mask: np.ndarray | None = None,
         gt: GroundTruth | None = None,
+        on_iteration: Callable[[int], None] | None = None,
     ) -> list[RefineResult]:
         """Refine several initial poses of one object in one frame, independently but in one batched optimisation.
 
@@ -160,6 +162,7 @@ class Refiner:
             mask: ``(H, W)`` bool target mask M^P shared by all hypotheses, or None for the per-hypothesis fallback
                 (see :mod:`.masks`).
             gt: ground truth for logging pose errors.
+            on_iteration: called with the iteration number after each evaluated pose (progress bars).
 
         Raises:
             InputError: a NaN / behind-camera initial pose, an empty or mis-sized mask, an initial pose that renders
@@ -199,7 +202,7 @@ class Refiner:
             if mask is not None:
                 target, source = mask.astype(bool), "given"
             else:
-                target, source = fallback_mask(init_masks[k], init_depths[k], frame.depth, mesh.diameter)
+                target, source = fallback_mask(init_masks[k], init_depths[k], frame.depth, mesh.diameter, frame.K)
                 notes[k].append(f"no mask given: using the {source} estimate of M^P")
             if frame.depth is None and cfg.weights.geom > 0:
                 notes[k].append("no depth: the geometric term is off (RGB-only refinement)")
@@ -219,6 +222,7 @@ class Refiner:
             for n in notes:
                 n.append("perceptual term off: no ImageNet AlexNet weights")
 
+        cache = self.loss.prepare(sensor_rgb, target_t, sensor_depth, K_win, cfg.seed)
         torch.manual_seed(cfg.seed)
         w = torch.zeros(B, 3, **f32, requires_grad=True)
         t = t_init.clone().requires_grad_(True)
@@ -261,7 +265,7 @@ class Refiner:
             if not running.any():
                 break
             inputs = LossInputs(sensor_rgb, target_t, out.rgb, out.soft_mask, out.hard_mask, K_win, sensor_depth, out.depth)
-            total, terms = self.loss(inputs, seed=cfg.seed + it, timings=timings)
+            total, terms = self.loss(inputs, seed=cfg.seed + it, timings=timings, cache=cache)
             values = total.detach().cpu().numpy()
             term_values = {name: v.detach().cpu().numpy() for name, v in terms.items()}
             for k in range(B):
@@ -279,6 +283,8 @@ class Refiner:
                 logs[k].append(record)
                 if record["total"] < best[k][0]:
                     best[k] = (record["total"], it, poses[k])
+            if on_iteration is not None:
+                on_iteration(it)
             if it == cfg.iters or not running.any():
                 break  # the last pose is evaluated, not stepped from
             t0 = time.perf_counter()
