@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .raster import _edge_functions, take_rows
+from .raster import edge_functions, take_rows
 
 __all__ = ["Fragments", "fragments", "interpolate"]
 
@@ -86,11 +86,13 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragm
     py = torch.div(pix, W, rounding_mode="floor")
     px = pix - py * W
     vid = take_rows(faces, face)
-    # one gather of (x, y, 1/z) per corner instead of two
-    table = torch.cat([xy, z.reciprocal()[..., None]], -1).reshape(B * V, 3)
-    tri = take_rows(table, b[:, None] * V + vid)  # (N, 3, 3)
-    ef = _edge_functions(tri, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5)
-    w = ef * tri[..., 2]
+    g = b[:, None] * V + vid
+    # per-channel gathers of 1-D tables: their backward is an index_add each, where slicing a gathered (N, 3, 3)
+    # table would allocate and fill a zero tensor of that size per channel
+    x, y = xy.unbind(-1)
+    cx, cy, inv_z = (take_rows(c.reshape(B * V), g) for c in (x, y, z.reciprocal()))  # (N, 3) each
+    ef = edge_functions(cx, cy, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5)
+    w = ef * inv_z
     s = w.sum(1, keepdim=True)
     # An edge-on face can be hit by a ray exactly on its line; keep the division finite there.
     tiny = torch.finfo(s.dtype).tiny

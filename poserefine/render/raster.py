@@ -37,6 +37,7 @@ __all__ = [
     "front_faces_from_pose",
     "bbox_pixels",
     "signed_area",
+    "edge_functions",
     "take_rows",
     "Backend",
     "DEFAULT_NEAR",
@@ -107,14 +108,14 @@ def _chunks(counts: Tensor, max_pairs: int) -> list[tuple[int, int]]:
     return out
 
 
-def _edge_functions(tri: Tensor, px: Tensor, py: Tensor) -> Tensor:
-    """``(P, 3)`` edge functions of ``(P, 3, 2+)`` triangles at points ``(P,)``: twice the signed sub-triangle areas.
+def edge_functions(cx: Tensor, cy: Tensor, px: Tensor, py: Tensor) -> Tensor:
+    """``(P, 3)`` edge functions of triangles with corners ``(cx, cy)`` ``(P, 3)`` at points ``(px, py)`` ``(P,)``.
 
-    ``e_k`` is opposite vertex ``k``; they sum to the signed area of the triangle, and ``e_k / sum`` are the
-    screen-space barycentrics. Extra trailing channels of ``tri`` (beyond x, y) are ignored.
+    Twice the signed sub-triangle areas: ``e_k`` is opposite corner ``k``; they sum to the signed area of the
+    triangle, and ``e_k / sum`` are the screen-space barycentrics.
     """
-    qx = tri[..., 0] - px[:, None]
-    qy = tri[..., 1] - py[:, None]
+    qx = cx - px[:, None]
+    qy = cy - py[:, None]
     x0, x1, x2 = qx.unbind(1)
     y0, y1, y2 = qy.unbind(1)
     return torch.stack([x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1], 1)
@@ -160,7 +161,7 @@ def _rasterize_torch(
         item, u, v = bbox_pixels(u0[s:e], u1[s:e], v0[s:e], v1[s:e])
         item_g = item + s
         t_ = take_rows(tri, item_g)
-        ef = _edge_functions(t_, u.to(t_.dtype) + 0.5, v.to(t_.dtype) + 0.5)
+        ef = edge_functions(t_[..., 0], t_[..., 1], u.to(t_.dtype) + 0.5, v.to(t_.dtype) + 0.5)
         inside = ((ef * sgn[item_g, None]) >= 0).all(1)
         ef, item_g, u, v = ef[inside], item_g[inside], u[inside], v[inside]
         # perspective-correct depth: 1/z is affine in screen space

@@ -34,6 +34,9 @@ class RenderOutput:
         hard_mask: ``(B, H, W)`` bool, a face is seen.
         face_index: ``(B, H, W)`` int64 visible face, -1 on background.
         K: ``(B, 3, 3)`` intrinsics of the window (the crop camera for a crop).
+
+    ``rgb`` and ``depth`` are views into one ``(B, 4, H, W)`` buffer (one scatter for both), so for ``B > 1`` they are
+    not contiguous: use ``reshape``, not ``view``.
     """
 
     rgb: Tensor
@@ -179,7 +182,8 @@ def render(
     if shader is not None:
         color = shader(color, frags, verts_cam)
     image = frags.to_image(torch.cat([color, frags.depth[:, None].to(color.dtype)], 1))  # one scatter for both
-    rgb, depth = image[:, :3], image[:, 3]
+    rgb, depth = image.split([3, 1], 1)  # one backward cat, not a zero-filled image per slice
+    depth = depth.squeeze(1)
     contour = contour_edges(front, mesh.neighbors)
     soft = soft_silhouette(xy, mesh.faces, contour, face_index, sigma, band, aggregate)
     return RenderOutput(rgb=rgb, depth=depth, soft_mask=soft, hard_mask=face_index >= 0, face_index=face_index, K=K)
