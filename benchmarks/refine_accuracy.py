@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--levels", default="small,medium,large")
     ap.add_argument("--variants", default="full,no_geom,mask_geom,icp")
     ap.add_argument("--obj", type=int, default=21)
+    ap.add_argument("--lr-rot", type=float, default=RefineConfig.lr_rot)
+    ap.add_argument("--lr-trans", type=float, default=RefineConfig.lr_trans)
     ap.add_argument("--out", type=Path, default=None, help="Write the results as JSON here.")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
@@ -70,7 +72,7 @@ def main() -> None:
             if variant == "icp":
                 poses = [icp_refine(frame, mesh, p, mask) for p in inits]
             else:
-                refiner = Refiner(RefineConfig(iters=args.iters, weights=VARIANTS[variant]))
+                refiner = Refiner(RefineConfig(iters=args.iters, weights=VARIANTS[variant], lr_rot=args.lr_rot, lr_trans=args.lr_trans))
                 poses = [r.pose for r in refiner.refine_batch(frame, mesh, inits, mask=mask)]
             sec = (time.perf_counter() - start) / len(inits)
             report[level][variant] = {**scores(poses, inst.pose, pts, mesh.diameter), "seconds_per_pose": sec}

@@ -46,7 +46,7 @@ class RefineConfig:
 
     iters: int = 200
     optimizer: str = "radam_lookahead"
-    lr_rot: float = 0.01
+    lr_rot: float = 0.03
     lr_trans: float = 0.002
     weights: LossWeights = field(default_factory=LossWeights)
     crop_size: int = 256
