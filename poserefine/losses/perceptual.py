@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "PerceptualLoss", "ALEXNET_URL", "WeightsMissingWarning"]
+__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "sensor_features", "PerceptualLoss", "ALEXNET_URL", "WeightsMissingWarning"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -95,13 +95,29 @@ def _unit(f: Tensor, eps: float = 1e-10) -> Tensor:
     return f / (f.pow(2).sum(1, keepdim=True) + eps).sqrt()
 
 
-def perceptual_loss(net: AlexNetFeatures, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
-    """``(B,)`` perceptual distance between ``I^S * M^P`` and ``I^R`` (both ``(B, 3, H, W)`` in [0, 1])."""
-    masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-    feats = net(torch.cat([masked, rendered_rgb], 0))
+def sensor_features(net: AlexNetFeatures, sensor_rgb: Tensor, target_mask: Tensor) -> list[Tensor]:
+    """Unit-normalised features of ``I^S * M^P``, for a sensor image fixed over many calls."""
+    with torch.no_grad():
+        masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
+        return [_unit(f) for f in net(masked)]
+
+
+def perceptual_loss(
+    net: AlexNetFeatures, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor,
+    sensor_feats: list[Tensor] | None = None,
+) -> Tensor:
+    """``(B,)`` perceptual distance between ``I^S * M^P`` and ``I^R`` (both ``(B, 3, H, W)`` in [0, 1]).
+
+    ``sensor_feats`` = :func:`sensor_features` may be given when the sensor side is fixed.
+    """
+    if sensor_feats is None:
+        masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
+        feats = net(torch.cat([masked, rendered_rgb], 0))
+        pairs = [_unit(f).chunk(2, 0) for f in feats]
+    else:
+        pairs = list(zip(sensor_feats, (_unit(f) for f in net(rendered_rgb))))
     total = 0.0
-    for f in feats:
-        a, b = _unit(f).chunk(2, 0)
+    for a, b in pairs:
         total = total + (a - b).pow(2).sum(1).mean((1, 2))
     return total
 
@@ -117,7 +133,7 @@ class PerceptualLoss(nn.Module):
     def available(self) -> bool:
         return self.net is not None
 
-    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
+    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_feats: list[Tensor] | None = None) -> Tensor:
         if self.net is None:
             return sensor_rgb.new_zeros(sensor_rgb.shape[0])
-        return perceptual_loss(self.net, sensor_rgb, rendered_rgb, target_mask)
+        return perceptual_loss(self.net, sensor_rgb, rendered_rgb, target_mask, sensor_feats)

@@ -18,7 +18,7 @@ from .color import ab_loss, rgb_to_ab
 from .geometric import SensorCloud, geom_loss, sensor_clouds
 from .mask import mask_loss
 from .msssim import ReferencePyramid, ms_ssim_loss, reference_pyramid
-from .perceptual import PerceptualLoss
+from .perceptual import PerceptualLoss, sensor_features
 
 __all__ = ["LossWeights", "SelfLoss", "SensorCache", "TERMS"]
 
@@ -72,6 +72,7 @@ class SensorCache:
     ab: Tensor | None = None
     pyramid: ReferencePyramid | None = None
     clouds: list[SensorCloud] | None = None
+    features: list[Tensor] | None = None
 
 
 class SelfLoss(nn.Module):
@@ -114,13 +115,14 @@ class SelfLoss(nn.Module):
 
     @torch.no_grad()
     def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0) -> SensorCache:
-        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, subsampled point clouds and their KD-trees)."""
+        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features)."""
         active = self.active_terms(sensor_depth is not None)
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
         return SensorCache(
             ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
             pyramid=reference_pyramid(masked) if "ms_ssim" in active else None,
             clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed) if "geom" in active else None,
+            features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
         )
 
     def forward(
@@ -146,7 +148,7 @@ class SelfLoss(nn.Module):
             elif term == "ms_ssim":
                 terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid)
             elif term == "perceptual":
-                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask)
+                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features)
             elif term == "geom":
                 terms[term] = geom_loss(
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,

@@ -72,3 +72,17 @@ def test_geom_loss_subsampling_is_seeded():
     b = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=3)
     c = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=4)
     assert a.item() == b.item() and a.item() != c.item()
+
+
+def test_prepared_sensor_clouds_match_direct_loss_at_full_resolution():
+    from poserefine.losses import sensor_clouds
+
+    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+    g = torch.Generator().manual_seed(1)
+    sensor = 0.5 + 0.05 * torch.rand(2, 48, 48, generator=g)
+    rendered = 0.5 + 0.05 * torch.rand(2, 48, 48, generator=g)
+    m = torch.ones(2, 48, 48, dtype=torch.bool)
+    # below the point cap nothing is subsampled: both paths see the same clouds
+    direct = geom_loss(sensor, m, rendered, m, K, max_points=5000)
+    prepared = geom_loss(sensor, m, rendered, m, K, max_points=5000, sensor=sensor_clouds(sensor, m, K, 5000))
+    assert torch.allclose(direct, prepared, rtol=1e-6)

@@ -82,3 +82,16 @@ def test_too_small_and_mismatched_inputs_raise():
         ms_ssim(torch.rand(1, 3, 128, 256), torch.rand(1, 3, 128, 256))
     with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
         ms_ssim(torch.rand(1, 3, 256, 256), torch.rand(1, 3, 256, 200))
+
+
+def test_reference_pyramid_gives_the_same_value_and_gradient():
+    from poserefine.losses.msssim import reference_pyramid
+
+    x = torch.rand(2, 3, 200, 200, dtype=torch.float64)
+    y1 = torch.rand(2, 3, 200, 200, dtype=torch.float64, requires_grad=True)
+    y2 = y1.detach().clone().requires_grad_(True)
+    a = ms_ssim(x, y1)
+    b = ms_ssim(x, y2, x_pyramid=reference_pyramid(x))
+    a.sum().backward()
+    b.sum().backward()
+    assert torch.allclose(a, b, rtol=1e-12) and torch.allclose(y1.grad, y2.grad, rtol=1e-9, atol=1e-15)

@@ -54,3 +54,17 @@ def test_bad_weights_file(tmp_path):
     torch.save({"features.0.weight": torch.zeros(1)}, path)
     with pytest.warns(WeightsMissingWarning):
         assert load_alexnet(path) is None
+
+
+def test_cached_sensor_features_give_the_same_loss(tmp_path):
+    from poserefine.losses.perceptual import sensor_features
+
+    torch.manual_seed(1)
+    path = tmp_path / "w.pth"
+    torch.save(AlexNetFeatures().state_dict(), path)
+    net = load_alexnet(path)
+    x, y = torch.rand(2, 3, 96, 96), torch.rand(2, 3, 96, 96)
+    mask = (torch.rand(2, 96, 96) > 0.3).float()
+    direct = perceptual_loss(net, x, y, mask)
+    cached = perceptual_loss(net, x, y, mask, sensor_features(net, x, mask))
+    assert torch.allclose(direct, cached, rtol=1e-5)
