@@ -87,7 +87,8 @@ class RefineResult:
         notes: warnings for the user (terms switched off and why).
         seconds: wall time of the optimisation (shared equally among hypotheses refined together).
         crop_box: the crop window ``(x0, y0, w, h)`` in image coordinates.
-        timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer).
+        timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer); for a batch, of
+            the whole batch (the same dict in every result).
     """
 
     pose: Pose
