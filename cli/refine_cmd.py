@@ -64,13 +64,16 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 @click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead", show_default=True)
 @click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
 @click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
+@click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
+              help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps RGB-only "
+                   "refinement from drifting away along z).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, obj_id,
                im_id, scene_id, mask_path, gt_path, symmetric, iters, seed, optimizer, disable, only,
-               alexnet_weights, device, out_dir) -> None:
+               aggregate, alexnet_weights, device, out_dir) -> None:
     """Refine the pose of MODEL in one frame by minimising L_self, starting from --init.
 
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
@@ -93,7 +96,7 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         gt = GroundTruth(gt_pose, symmetric)
     weights = weights_from_options(disable, only)
     perceptual = PerceptualLoss(alexnet_weights) if weights.perceptual > 0 else None
-    config = RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights, device=device)
+    config = RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights, device=device, aggregate=aggregate)
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
     paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device)

@@ -57,6 +57,8 @@ class RefineConfig:
     device: str = "cpu"
     # silhouette blur in squared crop pixels (None: the renderer's DIB-R default)
     sigma: float | None = None
+    # soft-silhouette aggregation: DIB-R's product over contour edges, or the nearest edge only (see render)
+    aggregate: str = "product"
     # gradient norm cap per parameter: RAdam's first steps are plain momentum SGD, scaled by the raw gradient
     max_grad_norm: float = 1.0
 
@@ -178,7 +180,7 @@ class Refiner:
         B = len(init_poses)
         H, W = frame.height, frame.width
         rmesh = cached_render_mesh(mesh, dev)
-        render_kw = {} if cfg.sigma is None else {"sigma": cfg.sigma}
+        render_kw = {"aggregate": cfg.aggregate} if cfg.sigma is None else {"sigma": cfg.sigma, "aggregate": cfg.aggregate}
         f32 = dict(dtype=torch.float32, device=dev)
         K_full = torch.as_tensor(frame.K, **f32)
 

@@ -95,3 +95,11 @@ def test_object_leaving_the_frame_stops_with_best_pose(case):
     assert res.status in ("out-of-frame", "empty-render"), res.status
     assert len(res.iterations) < 50
     assert res.best_iter == 0 and np.allclose(res.pose.t, inst.pose.t)
+
+
+def test_nearest_aggregation_is_passed_to_the_renderer(case):
+    frame, mesh, inst, mask = case
+    a = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"))).refine(frame, mesh, inst.pose, mask)
+    b = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
+    # the nearest-edge band is narrower on this 16k-face mesh, so the background half of L_mask is lower
+    assert b.iterations[0]["mask"] < a.iterations[0]["mask"]
