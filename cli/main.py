@@ -8,6 +8,7 @@ from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
 from .refine_cmd import refine_cmd
 from .render_cmd import render_cmd
+from .synth_cmd import synth_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
@@ -19,5 +20,5 @@ def cli() -> None:
     """
 
 
-for command in (demo_cmd, eval_cmd, refine_cmd, render_cmd):
+for command in (demo_cmd, eval_cmd, refine_cmd, render_cmd, synth_cmd):
     cli.add_command(command)
