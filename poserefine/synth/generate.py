@@ -429,19 +429,19 @@ def make_shader(normals: torch.Tensor, R: np.ndarray, light: Light):
     l_col = torch.as_tensor(light.color, dtype=torch.float32)
 
     def shader(color: torch.Tensor, frags: Fragments, verts_cam: torch.Tensor) -> torch.Tensor:
-        dtype = color.dtype
-        n = interpolate(normals.to(dtype), frags) @ Rt.to(dtype).T
+        dtype, dev = color.dtype, color.device
+        n = interpolate(normals.to(dev, dtype), frags) @ Rt.to(dev, dtype).T
         n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-9)
         p = interpolate(verts_cam, frags)
         view = -p / p.norm(dim=1, keepdim=True).clamp_min(1e-9)
         # smooth normals can turn away from the viewer near the silhouette; shade the side that is seen
         n = torch.where((n * view).sum(1, keepdim=True) < 0, -n, n)
-        l = l_dir.to(dtype)
+        l = l_dir.to(dev, dtype)
         ndl = (n @ l).clamp_min(0)[:, None]
         h = l + view
         h = h / h.norm(dim=1, keepdim=True).clamp_min(1e-9)
         spec = (n * h).sum(1, keepdim=True).clamp_min(0) ** light.shininess
-        c = l_col.to(dtype)
+        c = l_col.to(dev, dtype)
         return (color * (light.ambient + light.diffuse * ndl) * c + light.specular * spec * c).clamp(0, 1)
 
     return shader
