@@ -1,0 +1,131 @@
+"""Inference with the stage-1 network: detections with poses and visible masks, and BOP-format prediction files.
+
+Poses are model-to-camera (``X_cam = R X + t``), ``t`` in metres, OpenCV camera (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from ..io.files import atomic_write, atomic_write_text
+from ..io.frame import Frame
+from ..pose import Pose
+from .checkpoint import load_model
+from .network import Self6DNet
+from .roi import paste_masks
+
+__all__ = ["Detection", "load_model", "predict_frame", "predict_images", "predict_dataset", "write_mask_predictions"]
+
+
+@dataclass
+class Detection:
+    """One detected object: BOP ``obj_id``, ``score`` in [0, 1], ``box`` xyxy pixels, ``pose`` (model-to-camera,
+    metres) and visible ``mask`` ``(H, W)`` bool of the full image."""
+
+    obj_id: int
+    score: float
+    box: np.ndarray
+    pose: Pose
+    mask: np.ndarray
+
+
+@torch.no_grad()
+def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, obj_ids: Sequence[int] | None = None,
+                   score_threshold: float = 0.05, max_per_object: int = 1, mask_threshold: float = 0.5) -> list[list[Detection]]:
+    """Detections per image of a batch ``images`` ``(B, 3, H, W)`` RGB in [0, 1] with intrinsics ``K`` ``(B, 3, 3)``.
+
+    Keeps, per image and object, the ``max_per_object`` best-scoring detections above ``score_threshold``, sorted by
+    decreasing score; ``obj_ids`` restricts the objects (None: all the network knows).
+    """
+    was_training = network.training
+    network.eval()
+    try:
+        dev = next(network.parameters()).device
+        images, K = images.to(dev, torch.float32), K.to(dev, torch.float32)
+        out = network(images, K, score_threshold=score_threshold)
+    finally:
+        network.train(was_training)
+    B, _, H, W = images.shape
+    probs = paste_masks(torch.sigmoid(out["mask_logits"]), out["rois"], H, W) if len(out["rois"]) else None
+    table = network.config.obj_ids
+    wanted = set(table if obj_ids is None else obj_ids)
+    res: list[list[Detection]] = [[] for _ in range(B)]
+    counts: dict[tuple[int, int], int] = {}
+    for i in torch.argsort(out["scores"], descending=True).tolist():
+        b, obj = int(out["batch_idx"][i]), table[int(out["labels"][i])]
+        if obj not in wanted or counts.get((b, obj), 0) >= max_per_object:
+            continue
+        counts[(b, obj)] = counts.get((b, obj), 0) + 1
+        pose = Pose(out["R"][i].double().cpu().numpy(), out["t"][i].double().cpu().numpy())
+        res[b].append(Detection(obj, float(out["scores"][i]), out["boxes"][i].cpu().numpy(), pose,
+                                (probs[i] > mask_threshold).cpu().numpy()))
+    return res
+
+
+def predict_frame(network: Self6DNet, frame: Frame, obj_ids: Sequence[int] | None = None, score_threshold: float = 0.05,
+                  max_per_object: int = 1) -> list[Detection]:
+    """Detections (poses model-to-camera in metres, OpenCV camera; full-image masks) in one :class:`Frame`."""
+    img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float()[None] / 255.0
+    K = torch.from_numpy(frame.K).float()[None]
+    return predict_images(network, img, K, obj_ids, score_threshold, max_per_object)[0]
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"cannot write {path}")
+
+
+def write_mask_predictions(scene_dir: Path, masks: dict[int, list[tuple[Detection, int]]]) -> Path:
+    """Write ``scene_dir/mask_pred_info.json`` and ``scene_dir/mask_pred/<im>_<idx>.png`` (255 = object) for
+    ``masks`` = {im_id: [(detection, pred_idx), ...]}; the info file lists paths relative to ``scene_dir``."""
+    info: dict[str, list[dict]] = {}
+    for im_id in sorted(masks):
+        entries = []
+        for det, idx in masks[im_id]:
+            rel = f"mask_pred/{im_id:06d}_{idx:06d}.png"
+            png = det.mask.astype(np.uint8) * 255
+            atomic_write(scene_dir / rel, lambda p, png=png: _write_png(p, png))
+            entries.append({"file": rel, "obj_id": det.obj_id, "pred_idx": idx, "score": det.score})
+        info[str(im_id)] = entries
+    return atomic_write_text(scene_dir / "mask_pred_info.json", json.dumps(info, indent=1) + "\n")
+
+
+def predict_dataset(model: Self6DNet | str | Path, root: str | Path, out_dir: str | Path, split: str = "test",
+                    scene_ids: Sequence[int] | None = None, obj_ids: Sequence[int] | None = None, device: str = "cpu",
+                    score_threshold: float = 0.05, max_per_object: int = 1,
+                    on_image: Callable[[int, int], None] | None = None) -> dict:
+    """Run the network on every image of a BOP split and write ``out_dir/results.csv`` (BOP results: poses, scores,
+    per-image seconds) and ``out_dir/mask_pred/<scene:06d>/mask_pred_info.json`` with the predicted visible masks.
+
+    Returns a summary dict (images, detections, seconds per image).
+    """
+    from ..bop import BopDataset, PoseEstimate, write_results_csv
+
+    net = load_model(model, device) if isinstance(model, (str, Path)) else model
+    ds = BopDataset(root, split=split)
+    out_dir = Path(out_dir)
+    estimates: list[PoseEstimate] = []
+    per_scene: dict[int, dict[int, list]] = {}
+    n_images, total_time = 0, 0.0
+    for ref in ds.frames(scene_ids):
+        frame = ds.load_frame(ref.scene_id, ref.im_id, with_depth=False)
+        start = time.perf_counter()
+        dets = predict_frame(net, frame, obj_ids, score_threshold, max_per_object)
+        elapsed = time.perf_counter() - start
+        n_images, total_time = n_images + 1, total_time + elapsed
+        estimates += [PoseEstimate(ref.scene_id, ref.im_id, d.obj_id, d.pose, d.score, elapsed) for d in dets]
+        per_scene.setdefault(ref.scene_id, {})[ref.im_id] = [(d, i) for i, d in enumerate(dets)]
+        if on_image is not None:
+            on_image(ref.scene_id, ref.im_id)
+    write_results_csv(out_dir / "results.csv", estimates)
+    for scene_id, masks in per_scene.items():
+        write_mask_predictions(out_dir / "mask_pred" / f"{scene_id:06d}", masks)
+    return {"images": n_images, "detections": len(estimates), "seconds_per_image": total_time / max(n_images, 1)}

@@ -1,0 +1,83 @@
+"""Stage-1 training loop: lr schedule, curves and checkpoints, resume = continuing, 2-process CPU DDP."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from poserefine.model import NetworkConfig, ObjectSet, load_model, read_checkpoint
+from poserefine.train import TrainConfig, lr_at, train
+from poserefine.train.toy import ToyPoseDataset
+
+REPO = Path(__file__).resolve().parents[2]
+
+SETUP = """
+import numpy as np, torch
+from poserefine.model import NetworkConfig, ObjectSet
+from poserefine.train.toy import ToyPoseDataset
+
+def setup(n=8):
+    ds = ToyPoseDataset(n, size=(96, 64))
+    objs = ObjectSet([1], [float(ds.mesh.diameter)], ds.mesh.sample_points(60)[None], [np.eye(4, dtype=np.float32)[None]], [False])
+    ncfg = NetworkConfig(obj_ids=[1], diameters=[ds.mesh.diameter], backbone=18, base_width=8, fpn_channels=16,
+                         fused_channels=8, num_levels=3, head_convs=1, roi_size=8, branch_channels=16, pretrained=False,
+                         fcos_sizes=(32.0, 64.0))
+    return ds, objs, ncfg
+"""
+ns: dict = {}
+exec(SETUP, ns)
+setup = ns["setup"]
+
+
+def test_lr_schedule_constant_then_cosine():
+    assert lr_at(0, 100, 1e-4) == 1e-4 and lr_at(71, 100, 1e-4) == 1e-4
+    assert lr_at(72, 100, 1e-4) == pytest.approx(1e-4)
+    assert lr_at(86, 100, 1e-4) == pytest.approx(0.5e-4)
+    assert lr_at(93, 100, 1e-4) == pytest.approx(1e-4 * 0.5 * (1 + math.cos(math.pi * 21 / 28)))
+
+
+def test_train_writes_curves_and_resume_equals_continuing(tmp_path):
+    ds, objs, ncfg = setup(8)
+    val = ToyPoseDataset(2, size=(96, 64), seed=5)
+    base = dict(epochs=2, batch_size=4, lr=1e-3, max_val_images=2)
+    train(TrainConfig(out_dir=str(tmp_path / "a"), **base), ncfg, objs, ds, val, log=None)
+    train(TrainConfig(out_dir=str(tmp_path / "b"), stop_after=1, **base), ncfg, objs, ds, val, log=None)
+    assert read_checkpoint(tmp_path / "b" / "last.pt")["train"]["epoch"] == 1
+    h = train(TrainConfig(out_dir=str(tmp_path / "b"), resume=True, **base), ncfg, objs, ds, val, log=None)
+    assert [r["epoch"] for r in h["epochs"]] == [1, 2] and len(h["iterations"]) == 4
+    a, b = load_model(tmp_path / "a" / "model.pt").state_dict(), load_model(tmp_path / "b" / "model.pt").state_dict()
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
+    for name in ("last.pt", "iterations.csv", "epochs.csv", "curves.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+    header = (tmp_path / "a" / "epochs.csv").read_text().splitlines()[0].split(",")
+    assert {"train_total", "train_pose", "val_add_recall", "val_mask_iou", "val_rot_err_deg"} <= set(header)
+    net = load_model(tmp_path / "a" / "model.pt")
+    assert net.config.obj_ids == [1] and net.objects.points.shape == (1, 60, 3)
+
+
+def test_two_process_cpu_ddp_run(tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(SETUP + textwrap.dedent(f"""
+        import torch.distributed as dist
+        from poserefine.train import TrainConfig, train
+        torch.set_num_threads(1)
+        ds, objs, ncfg = setup(8)
+        h = train(TrainConfig(out_dir={str(tmp_path / 'out')!r}, epochs=1, batch_size=4, lr=1e-3), ncfg, objs, ds, None, log=None)
+        print("RANK", dist.get_rank(), "WORLD", dist.get_world_size(), "STEPS", len(h["iterations"]), flush=True)
+        dist.destroy_process_group()
+    """))
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    # 8 images, 2 ranks x 2 per batch: 2 steps per epoch on each rank
+    assert "RANK 0 WORLD 2 STEPS 2" in res.stdout and "RANK 1 WORLD 2 STEPS 2" in res.stdout
+    assert load_model(tmp_path / "out" / "model.pt").config.backbone == 18
