@@ -6,9 +6,11 @@ import click
 
 from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
+from .predict_cmd import predict_cmd
 from .refine_cmd import refine_cmd
 from .render_cmd import render_cmd
 from .synth_cmd import synth_cmd
+from .train_cmd import train_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
@@ -20,5 +22,5 @@ def cli() -> None:
     """
 
 
-for command in (demo_cmd, eval_cmd, refine_cmd, render_cmd, synth_cmd):
+for command in (demo_cmd, eval_cmd, predict_cmd, refine_cmd, render_cmd, synth_cmd, train_cmd):
     cli.add_command(command)

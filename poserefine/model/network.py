@@ -44,6 +44,7 @@ class NetworkConfig:
         roi_size: ROI-Align output side (also the mask resolution).
         roi_scale: square ROI side / larger box side.
         branch_channels: width of the pose and mask branches.
+        input_size: ``(W, H)`` the training images were resized to; inference resizes frames to it (None: as given).
     """
 
     obj_ids: list[int] = field(default_factory=lambda: [1])
@@ -61,6 +62,7 @@ class NetworkConfig:
     roi_size: int = 32
     roi_scale: float = 1.2
     branch_channels: int = 128
+    input_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         self.obj_ids = [int(i) for i in self.obj_ids]
@@ -74,6 +76,7 @@ class NetworkConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["fcos_sizes"] = list(self.fcos_sizes)
+        d["input_size"] = None if self.input_size is None else list(self.input_size)
         return d
 
     @classmethod

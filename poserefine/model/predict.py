@@ -39,11 +39,13 @@ class Detection:
 
 @torch.no_grad()
 def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, obj_ids: Sequence[int] | None = None,
-                   score_threshold: float = 0.05, max_per_object: int = 1, mask_threshold: float = 0.5) -> list[list[Detection]]:
+                   score_threshold: float = 0.05, max_per_object: int = 1, mask_threshold: float = 0.5,
+                   full_size: tuple[int, int] | None = None) -> list[list[Detection]]:
     """Detections per image of a batch ``images`` ``(B, 3, H, W)`` RGB in [0, 1] with intrinsics ``K`` ``(B, 3, 3)``.
 
     Keeps, per image and object, the ``max_per_object`` best-scoring detections above ``score_threshold``, sorted by
-    decreasing score; ``obj_ids`` restricts the objects (None: all the network knows).
+    decreasing score; ``obj_ids`` restricts the objects (None: all the network knows). ``full_size`` ``(W, H)``: the
+    images are resized copies (``K`` scaled to match) of frames of that size; boxes and masks are returned in it.
     """
     was_training = network.training
     network.eval()
@@ -54,7 +56,12 @@ def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, ob
     finally:
         network.train(was_training)
     B, _, H, W = images.shape
-    probs = paste_masks(torch.sigmoid(out["mask_logits"]), out["rois"], H, W) if len(out["rois"]) else None
+    scale = torch.ones(4, device=dev)
+    if full_size is not None:
+        scale = torch.tensor([full_size[0] / W, full_size[1] / H] * 2, device=dev)
+        W, H = full_size
+    rois, boxes = out["rois"] * scale, out["boxes"] * scale
+    probs = paste_masks(torch.sigmoid(out["mask_logits"]), rois, H, W) if len(rois) else None
     table = network.config.obj_ids
     wanted = set(table if obj_ids is None else obj_ids)
     res: list[list[Detection]] = [[] for _ in range(B)]
@@ -65,17 +72,27 @@ def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, ob
             continue
         counts[(b, obj)] = counts.get((b, obj), 0) + 1
         pose = Pose(out["R"][i].double().cpu().numpy(), out["t"][i].double().cpu().numpy())
-        res[b].append(Detection(obj, float(out["scores"][i]), out["boxes"][i].cpu().numpy(), pose,
+        res[b].append(Detection(obj, float(out["scores"][i]), boxes[i].cpu().numpy(), pose,
                                 (probs[i] > mask_threshold).cpu().numpy()))
     return res
 
 
 def predict_frame(network: Self6DNet, frame: Frame, obj_ids: Sequence[int] | None = None, score_threshold: float = 0.05,
                   max_per_object: int = 1) -> list[Detection]:
-    """Detections (poses model-to-camera in metres, OpenCV camera; full-image masks) in one :class:`Frame`."""
-    img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float()[None] / 255.0
-    K = torch.from_numpy(frame.K).float()[None]
-    return predict_images(network, img, K, obj_ids, score_threshold, max_per_object)[0]
+    """Detections (poses model-to-camera in metres, OpenCV camera; full-image masks) in one :class:`Frame`.
+
+    The frame is resized to the network's training ``input_size`` when it has one (K scaled to match).
+    """
+    rgb, K = frame.rgb, frame.K.copy()
+    size = network.config.input_size
+    if size is not None and tuple(size) != (frame.width, frame.height):
+        rgb = cv2.resize(rgb, tuple(int(v) for v in size), interpolation=cv2.INTER_AREA)
+        # pixel-corner convention: x' = x * sx for every image-plane coordinate, principal point included
+        K[0] *= size[0] / frame.width
+        K[1] *= size[1] / frame.height
+    img = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float()[None] / 255.0
+    return predict_images(network, img, torch.from_numpy(K).float()[None], obj_ids, score_threshold, max_per_object,
+                          full_size=(frame.width, frame.height))[0]
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:

@@ -26,11 +26,13 @@ def collate_pose_batch(items: list[dict]) -> dict:
 
 
 def open_pose_dataset(root: str | Path, split: str, obj_ids: Sequence[int] | None, size: tuple[int, int] | None,
-                      augment: bool | None = None, scene_ids: Sequence[int] | None = None):
+                      augment: bool = False, scene_ids: Sequence[int] | None = None, seed: int = 0):
     """``poserefine.synth.dataset.PoseDataset`` on a BOP folder (synthetic ``train_synth``, ``train_pbr``, or a real
-    split with ground truth)."""
+    split with ground truth), with ``poserefine.synth.augment.PhotometricAugment`` when ``augment``."""
     try:
+        from ..synth.augment import PhotometricAugment
         from ..synth.dataset import PoseDataset
     except ImportError as exc:
         raise InputError(root, f"cannot read pose training data: poserefine.synth is not available ({exc})") from exc
-    return PoseDataset(root, split=split, obj_ids=obj_ids, size=size, augment=augment, scene_ids=scene_ids)
+    aug = PhotometricAugment(seed=seed) if augment else None
+    return PoseDataset(root, split=split, obj_ids=obj_ids, size=size, augment=aug, scene_ids=scene_ids, seed=seed)

@@ -178,7 +178,7 @@ def train(
     sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
     per_rank_batch = max(1, cfg.batch_size // world)
     loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, num_workers=cfg.workers,
-                        collate_fn=collate_pose_batch, drop_last=True, persistent_workers=cfg.workers > 0)
+                        collate_fn=collate_pose_batch, drop_last=True)
     steps_per_epoch = len(loader)
     if steps_per_epoch == 0:
         raise ValueError(f"{len(train_set)} training images are fewer than one batch of {cfg.batch_size}")
@@ -198,6 +198,8 @@ def train(
 
     for epoch in range(start_epoch, min(cfg.epochs, cfg.stop_after or cfg.epochs)):
         sampler.set_epoch(epoch)
+        if hasattr(train_set, "set_epoch"):  # new augmentation draws; workers are re-created each epoch and see it
+            train_set.set_epoch(epoch)
         sums = {k: 0.0 for k in TERMS}
         t0 = time.perf_counter()
         for it, batch in enumerate(loader):

@@ -1,0 +1,38 @@
+"""``poserefine predict``: run the trained pose network on a BOP split, writing initial poses and masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from poserefine.model.predict import predict_dataset
+
+from .common import handle_errors, parse_ids
+
+
+@click.command("predict")
+@click.argument("dataset_root", type=click.Path(path_type=Path))
+@click.option("--model", "model_path", type=click.Path(path_type=Path), required=True, help="Checkpoint from `poserefine train`.")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option("--split", default="test", show_default=True)
+@click.option("--scenes", help="Scene ids, comma-separated (default: all).")
+@click.option("--objects", help="Object ids to report, comma-separated (default: all the network knows).")
+@click.option("--score-threshold", type=float, default=0.05, show_default=True, help="Minimum detection score.")
+@click.option("--max-per-object", type=int, default=1, show_default=True, help="Detections kept per object and image.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@handle_errors
+def predict_cmd(dataset_root, model_path, out_dir, split, scenes, objects, score_threshold, max_per_object, device) -> None:
+    """Detect objects and estimate their poses and visible masks in every image of DATASET_ROOT/SPLIT.
+
+    Writes OUT/results.csv (BOP results: score, R, t in mm, seconds per image) and
+    OUT/mask_pred/<scene>/mask_pred_info.json with 8-bit mask PNGs, usable as --init and --masks of refine/batch.
+    """
+    from tqdm import tqdm
+
+    with tqdm(desc="predicting", unit="img", leave=False) as bar:
+        summary = predict_dataset(model_path, dataset_root, out_dir, split, parse_ids(scenes, "--scenes"),
+                                  parse_ids(objects, "--objects"), device, score_threshold, max_per_object,
+                                  on_image=lambda s, i: bar.update(1))
+    click.echo(f"{summary['images']} images, {summary['detections']} detections, "
+               f"{summary['seconds_per_image']:.2f} s/image -> {Path(out_dir) / 'results.csv'}")
