@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import click
 
+from .batch_cmd import batch_cmd, merge_cmd
 from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
 from .predict_cmd import predict_cmd
 from .refine_cmd import refine_cmd
 from .render_cmd import render_cmd
-from .synth_cmd import synth_cmd
+from .study_cmd import study_cmd
 from .train_cmd import train_cmd
+from .synth_cmd import synth_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
@@ -22,5 +24,5 @@ def cli() -> None:
     """
 
 
-for command in (demo_cmd, eval_cmd, predict_cmd, refine_cmd, render_cmd, synth_cmd, train_cmd):
+for command in (batch_cmd, demo_cmd, eval_cmd, merge_cmd, predict_cmd, refine_cmd, render_cmd, study_cmd, synth_cmd, train_cmd):
     cli.add_command(command)

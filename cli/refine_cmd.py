@@ -12,12 +12,13 @@ from poserefine.bop import read_results_csv, select_estimate
 from poserefine.errors import InputError, require_file
 from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
 from poserefine.io.mesh import load_mesh
-from poserefine.losses import TERMS, LossWeights, PerceptualLoss
+from poserefine.losses import PerceptualLoss
 from poserefine.pose import Pose
-from poserefine.refine import GroundTruth, RefineConfig, Refiner
+from poserefine.refine import GroundTruth, Refiner
 from poserefine.report import summary_lines, write_refine_outputs
 
 from .common import IterationBar, handle_errors
+from .options import config_from_options, refine_options
 
 
 def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int, int, int]]:
@@ -36,13 +37,6 @@ def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int
     return est.pose.check(path), (est.scene_id, est.im_id, est.obj_id)
 
 
-def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> LossWeights:
-    w = LossWeights()
-    if only:
-        w = w.only(*only)
-    return w.without(*disable) if disable else w
-
-
 @click.command("refine")
 @click.option("--rgb", "rgb_path", type=click.Path(path_type=Path), required=True, help="RGB image (PNG/JPG).")
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), help="Depth PNG (uint16); without it the geometric term is off.")
@@ -59,16 +53,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 @click.option("--mask", "mask_path", type=click.Path(path_type=Path), help="Visible mask M^P (8-bit PNG); default: estimated from depth and the initial pose.")
 @click.option("--gt", "gt_path", type=click.Path(path_type=Path), help="Ground-truth pose (CSV or JSON), only to log errors.")
 @click.option("--symmetric", is_flag=True, help="Log ADD-S instead of ADD against --gt.")
-@click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling).")
-@click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead", show_default=True)
-@click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
-@click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
-@click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
-              help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps RGB-only "
-                   "refinement from drifting away along z).")
-@click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, obj_id,
@@ -94,9 +79,8 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     if gt_path is not None:
         gt_pose, _ = load_pose_file(gt_path, obj_id, im_id, scene_id)
         gt = GroundTruth(gt_pose, symmetric)
-    weights = weights_from_options(disable, only)
-    perceptual = PerceptualLoss(alexnet_weights) if weights.perceptual > 0 else None
-    config = RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights, device=device, aggregate=aggregate)
+    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device)
+    perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
     paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device)

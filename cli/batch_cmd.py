@@ -1,0 +1,122 @@
+"""``poserefine batch`` and ``poserefine merge``: refine every instance of a dataset, in parallel and resumably."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from poserefine.batch import (
+    MASK_MODES, BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
+)
+from poserefine.bop import parse_symmetric_spec, read_results_csv
+from poserefine.errors import InputError
+from poserefine.folder import FolderDataset
+from poserefine.io.frame import parse_K
+
+from .common import handle_errors, parse_ids
+from .options import config_from_options, refine_options
+
+
+def default_masks(ds) -> str:
+    """mask_visib when the split has ground-truth visible masks, mask_pred when it has predicted ones, else fallback."""
+    for scene_id in ds.scene_ids():
+        d = ds.scene_dir(scene_id)
+        if (d / "mask_visib").is_dir():
+            return "mask_visib"
+        if (d / "mask_pred_info.json").exists():
+            return "mask_pred"
+    return "fallback"
+
+
+@click.command("batch")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--split", default="test", show_default=True, help="Split folder of a BOP dataset.")
+@click.option("--init", "init_path", type=click.Path(path_type=Path),
+              help="Initial poses: BOP results CSV (default: DATASET/init.csv for a plain folder).")
+@click.option("--masks", default="auto", show_default=True,
+              help=f"Target masks M^P: {', '.join(MASK_MODES)}, a folder of predicted masks "
+                   "(<scene>/mask_pred_info.json), or auto (mask_visib if present, else mask_pred, else fallback).")
+@click.option("--scenes", help="Only these scene ids (comma-separated).")
+@click.option("--objects", help="Only these object ids (comma-separated).")
+@click.option("--max-per-object", type=int, help="Refine at most this many estimates per object and image (best score first).")
+@click.option("--limit", type=int, help="Only the first N instances of the plan (a quick try).")
+@click.option("--shard", help="Run shard i of n (i/n, 1-based): whole images dealt round-robin; merge with `poserefine merge`.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--threads", type=int, default=1, show_default=True, help="Torch threads per worker.")
+@click.option("--decimate", type=int, help="Simplify meshes to about this many faces first.")
+@click.option("--symmetric", default="auto", show_default=True, help="ADD-S objects for the evaluation (as in `eval`).")
+@click.option("--K", "K_text", help="Plain folder: intrinsics fx,fy,cx,cy for all frames (instead of camera.json).")
+@click.option("--depth-scale", type=float, help="Plain folder: millimetres per depth unit (instead of camera.json).")
+@click.option("--model", "model_path", type=click.Path(path_type=Path), help="Plain folder: the mesh (mm), instead of models/.")
+@click.option("--obj-id", type=int, default=1, show_default=True, help="Plain folder: object id of --model.")
+@click.option("--log-iterations", is_flag=True, help="Keep every iteration's losses (and errors with GT) in the records.")
+@click.option("--overwrite", is_flag=True, help="Start over in OUT even if it holds a run with other settings.")
+@refine_options
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@handle_errors
+def batch_cmd(dataset, split, init_path, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
+              symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, seed, optimizer,
+              disable, only, aggregate, alexnet_weights, device, out_dir) -> None:
+    """Refine every initial estimate in DATASET (a BOP root or a plain folder, see README) and write OUT/results.csv.
+
+    Each instance's record goes to OUT/instances/ as soon as it is done; running the same command again skips
+    finished instances. Failing instances are recorded with their reason and the batch goes on. Also writes
+    init.csv, instances.csv (one line per instance), summary.json/.md, and with ground truth the evaluation of the
+    initial and refined poses (init_eval.md, results_eval.md). Exit code 1 when no instance succeeded.
+    """
+    sym_ids, _ = parse_symmetric_spec(symmetric, dataset)
+    spec = DatasetSpec(
+        root=str(dataset), split=split, symmetric_obj_ids=tuple(sym_ids),
+        K=None if K_text is None else tuple(parse_K(K_text).reshape(-1)), depth_scale=depth_scale,
+        model_paths=((obj_id, str(model_path)),) if model_path is not None else (),
+    )
+    ds = spec.open()
+    if init_path is None:
+        if isinstance(ds, FolderDataset) and (ds.root / "init.csv").exists():
+            init_path = ds.root / "init.csv"
+        else:
+            raise InputError("--init", "give the initial poses (a BOP results CSV)")
+    estimates = read_results_csv(init_path, check_times=False)
+    if masks == "auto":
+        masks = default_masks(ds)
+        click.echo(f"masks: {masks}", err=True)
+    items = plan_batch(ds, estimates, masks, parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), max_per_object)
+    items = items[:limit] if limit is not None else items
+    i, n = parse_shard(shard)
+    items = shard_items(items, i, n)
+    if not items:
+        raise InputError(init_path, f"no initial estimate matches a frame of {dataset} (split {split}, filters, shard {i}/{n})")
+    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device)
+    settings = BatchSettings(spec, config, decimate, None if alexnet_weights is None else str(alexnet_weights), log_iterations)
+    run_info = {"argv": sys.argv, "init": str(init_path), "masks": masks, "shard": f"{i}/{n}"}
+    click.echo(f"{len(items)} instances in {len({(t.scene_id, t.im_id) for t in items})} images"
+               + (f" (shard {i}/{n})" if n > 1 else "") + f", {workers} worker(s)", err=True)
+    summary = run_batch(ds, items, settings, out_dir, workers=workers, threads=threads, overwrite=overwrite, run_info=run_info)
+    click.echo(f"{summary.planned} instances: {summary.skipped} already done, {summary.refined} refined now in "
+               f"{summary.wall_seconds:.1f} s; " + ", ".join(f"{k} {v}" for k, v in sorted(summary.statuses.items())))
+    for key, reason in summary.failures[:20]:
+        click.echo(f"failed {key}: {reason}")
+    if len(summary.failures) > 20:
+        click.echo(f"... and {len(summary.failures) - 20} more failures (see {summary.paths['log']})")
+    for table in summary.tables:
+        click.echo(table)
+    click.echo(f"wrote {', '.join(str(p) for p in summary.paths.values())}")
+    if summary.crashed:
+        click.echo(f"{summary.crashed} instances were lost to a crashed worker; run the command again to retry them", err=True)
+    if summary.succeeded == 0:
+        sys.exit(1)
+
+
+@click.command("merge")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", "out_csv", type=click.Path(path_type=Path), required=True, help="Merged BOP results CSV.")
+@handle_errors
+def merge_cmd(inputs, out_csv) -> None:
+    """Combine shard outputs (batch output folders or results CSVs) into one BOP results CSV.
+
+    Refuses overlapping shards (an image in two inputs). With folders, also writes <stem>_instances.csv.
+    """
+    rows, images = merge_results(inputs, out_csv)
+    click.echo(f"merged {len(inputs)} inputs: {rows} estimates in {images} images -> {out_csv}")

@@ -1,0 +1,43 @@
+"""Options shared by the commands that run the refiner (refine, batch, study), and their translation to a config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from poserefine.losses import TERMS, LossWeights
+from poserefine.refine import RefineConfig
+
+
+def refine_options(fn):
+    """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, weights, device."""
+    options = [
+        click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps."),
+        click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
+        click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead",
+                     show_default=True),
+        click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable)."),
+        click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable)."),
+        click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
+                     help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
+                          "RGB-only refinement from drifting away along z)."),
+        click.option("--alexnet-weights", type=click.Path(path_type=Path),
+                     help="ImageNet AlexNet state dict for the perceptual term."),
+        click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda)."),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
+
+
+def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> LossWeights:
+    w = LossWeights()
+    if only:
+        w = w.only(*only)
+    return w.without(*disable) if disable else w
+
+
+def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str) -> RefineConfig:
+    return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
+                        device=device, aggregate=aggregate)

@@ -1,0 +1,127 @@
+"""Run independent work items in worker processes, each on a fixed number of torch threads.
+
+Why processes with one thread each: the refinement loop is many small torch ops, and on a busy machine several
+OpenMP threads per process spin against each other (a render then takes ~1 s instead of ~30 ms). One thread per
+process and one process per core scales instead. Workers are spawned (not forked), so that no torch or OpenMP
+thread state is inherited.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+import sys
+import warnings
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
+from typing import Callable, Sequence, TypeVar
+
+import torch
+
+__all__ = ["run_tasks", "WorkerCrashed", "set_threads"]
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class WorkerCrashed(RuntimeError):
+    """A worker process died (killed, out of memory, segfault) while running an item."""
+
+
+def set_threads(threads: int) -> None:
+    """Pin this process to ``threads`` torch/OpenMP threads."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def _init_worker(threads: int, initializer: Callable[[], None] | None) -> None:
+    warnings.showwarning = _show_warning  # one line per warning, as the CLI prints them
+    set_threads(threads)
+    if initializer is not None:
+        initializer()
+
+
+def run_tasks(
+    tasks: Sequence[T],
+    fn: Callable[[T], R],
+    on_result: Callable[[T, R | BaseException], None],
+    workers: int = 1,
+    threads: int = 1,
+    initializer: Callable[[], None] | None = None,
+) -> None:
+    """Call ``fn(task)`` for every task and hand each outcome to ``on_result(task, result_or_exception)``.
+
+    ``on_result`` runs in this process, in completion order, as soon as an item finishes, so it can write the result
+    to disk: a killed run loses only the items in flight. With ``workers == 1`` the items run here, in order. ``fn``
+    and the tasks must be picklable (module-level function, plain data) when ``workers > 1``. A crashed worker
+    fails only the item that kills it (:class:`WorkerCrashed`): the items in flight with it are rerun one at a time
+    in a fresh pool, then the rest go on.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1:
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            if initializer is not None:
+                initializer()
+            for task in tasks:
+                try:
+                    result = fn(task)
+                except Exception as exc:  # noqa: BLE001 - reported per item, the batch goes on
+                    result = exc
+                on_result(task, result)
+        finally:
+            torch.set_num_threads(before)
+        return
+
+    queue = deque(tasks)
+    suspects: deque = deque()  # in flight when a worker died: rerun one at a time to find the culprit
+    env_before = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by the spawned interpreters at import
+    try:
+        while queue or suspects:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(threads, initializer)) as pool:
+                running: dict[Future, T] = {}
+                alone = False
+                broken = False
+                while (queue or suspects or running) and not broken:
+                    if suspects:
+                        if not running:
+                            task = suspects.popleft()
+                            running[pool.submit(fn, task)] = task
+                            alone = True
+                    else:
+                        alone = False
+                        # each worker busy with one item and one queued, so that a crash involves few items
+                        while queue and len(running) < 2 * workers:
+                            task = queue.popleft()
+                            running[pool.submit(fn, task)] = task
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        try:
+                            result = fut.result()
+                        except BrokenProcessPool:
+                            broken = True
+                            continue
+                        except Exception as exc:  # noqa: BLE001
+                            result = exc
+                        on_result(running.pop(fut), result)
+                if broken:
+                    for task in running.values():
+                        if alone:
+                            on_result(task, WorkerCrashed("a worker process died while running this item"))
+                        else:
+                            suspects.append(task)
+    finally:
+        if env_before is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = env_before
+
