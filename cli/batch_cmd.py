@@ -30,11 +30,31 @@ def default_masks(ds) -> str:
     return "fallback"
 
 
+def predict_initial_poses(checkpoint: Path, ds, out: Path, scene_ids, obj_ids, device: str) -> tuple[Path, Path]:
+    """Run the pose network over the dataset once (kept in OUT/network/ for reruns): results CSV and mask folder."""
+    from poserefine.model.predict import predict_dataset
+
+    csv_path, mask_dir = out / "results.csv", out / "mask_pred"
+    if not csv_path.exists():
+        from tqdm import tqdm
+
+        frames = list(ds.frames(scene_ids))
+        with tqdm(total=len(frames), desc="network", unit="img", file=sys.stderr) as bar:
+            summary = predict_dataset(checkpoint, ds, out, scene_ids=scene_ids, obj_ids=obj_ids, device=device,
+                                      on_image=lambda s, i: bar.update(1))
+        click.echo(f"network: {summary['detections']} detections in {summary['images']} images "
+                   f"({summary['seconds_per_image']:.2f} s per image)", err=True)
+    return csv_path, mask_dir
+
+
 @click.command("batch")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--split", default="test", show_default=True, help="Split folder of a BOP dataset.")
 @click.option("--init", "init_path", type=click.Path(path_type=Path),
               help="Initial poses: BOP results CSV (default: DATASET/init.csv for a plain folder).")
+@click.option("--init-model", type=click.Path(path_type=Path),
+              help="Instead of --init: a pose network checkpoint; its poses and visible masks (OUT/network/) are the "
+                   "initial poses and, with --masks auto, the target masks.")
 @click.option("--masks", default="auto", show_default=True,
               help=f"Target masks M^P: {', '.join(MASK_MODES)}, a folder of predicted masks "
                    "(<scene>/mask_pred_info.json), or auto (mask_visib if present, else mask_pred, else fallback).")
@@ -56,7 +76,7 @@ def default_masks(ds) -> str:
 @refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
-def batch_cmd(dataset, split, init_path, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
+def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
               symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, seed, optimizer,
               disable, only, aggregate, alexnet_weights, device, out_dir) -> None:
     """Refine every initial estimate in DATASET (a BOP root or a plain folder, see README) and write OUT/results.csv.
@@ -73,6 +93,13 @@ def batch_cmd(dataset, split, init_path, masks, scenes, objects, max_per_object,
         model_paths=((obj_id, str(model_path)),) if model_path is not None else (),
     )
     ds = spec.open()
+    if init_model is not None:
+        if init_path is not None:
+            raise InputError("--init/--init-model", "give one of --init or --init-model")
+        init_path, mask_dir = predict_initial_poses(init_model, ds, Path(out_dir) / "network", parse_ids(scenes, "--scenes"),
+                                                    parse_ids(objects, "--objects"), device)
+        if masks == "auto":
+            masks = str(mask_dir)
     if init_path is None:
         if isinstance(ds, FolderDataset) and (ds.root / "init.csv").exists():
             init_path = ds.root / "init.csv"

@@ -7,6 +7,7 @@ import click
 from .batch_cmd import batch_cmd, merge_cmd
 from .demo_cmd import demo_cmd
 from .eval_cmd import eval_cmd
+from .finetune_cmd import finetune_cmd
 from .predict_cmd import predict_cmd
 from .refine_cmd import refine_cmd
 from .render_cmd import render_cmd
@@ -24,5 +25,5 @@ def cli() -> None:
     """
 
 
-for command in (batch_cmd, demo_cmd, eval_cmd, merge_cmd, predict_cmd, refine_cmd, render_cmd, study_cmd, synth_cmd, train_cmd):
+for command in (batch_cmd, demo_cmd, eval_cmd, finetune_cmd, merge_cmd, predict_cmd, refine_cmd, render_cmd, study_cmd, synth_cmd, train_cmd):
     cli.add_command(command)

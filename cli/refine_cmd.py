@@ -37,6 +37,19 @@ def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int
     return est.pose.check(path), (est.scene_id, est.im_id, est.obj_id)
 
 
+def network_initial_pose(checkpoint: Path, frame, obj_id: int | None, device: str):
+    """The pose network's best detection in ``frame``: ``(pose, visible mask, obj_id)``."""
+    from poserefine.model.predict import load_model, predict_frame
+
+    net = load_model(checkpoint, device)
+    dets = predict_frame(net, frame, [obj_id] if obj_id is not None else None)
+    if not dets:
+        raise InputError(checkpoint, f"the network detects no object{f' {obj_id}' if obj_id is not None else ''} in {frame.source}")
+    best = max(dets, key=lambda d: d.score)
+    click.echo(f"network: object {best.obj_id}, score {best.score:.2f}", err=True)
+    return best.pose.check(checkpoint), best.mask, best.obj_id
+
+
 @click.command("refine")
 @click.option("--rgb", "rgb_path", type=click.Path(path_type=Path), required=True, help="RGB image (PNG/JPG).")
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), help="Depth PNG (uint16); without it the geometric term is off.")
@@ -46,7 +59,10 @@ def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int
 @click.option("--model", type=click.Path(path_type=Path), required=True, help="Object mesh (PLY/OBJ; colours or a UV texture).")
 @click.option("--model-units", type=click.Choice(["mm", "m"]), help="Units of the mesh; guessed with a warning when not given.")
 @click.option("--decimate", type=int, help="Simplify the mesh to about this many faces first (the official models have 5000).")
-@click.option("--init", "init_path", type=click.Path(path_type=Path), required=True, help="Initial pose: BOP results CSV, or JSON with R and t_mm.")
+@click.option("--init", "init_path", type=click.Path(path_type=Path), help="Initial pose: BOP results CSV, or JSON with R and t_mm.")
+@click.option("--init-model", type=click.Path(path_type=Path),
+              help="Instead of --init: a pose network checkpoint (poserefine train) that detects the object; its visible "
+                   "mask is then M^P unless --mask is given.")
 @click.option("--obj-id", type=int, help="Object id selecting the row of --init / --gt.")
 @click.option("--im-id", type=int, help="Image id selecting the row (and the --camera entry).")
 @click.option("--scene-id", type=int, help="Scene id selecting the row.")
@@ -56,10 +72,10 @@ def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int
 @refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
-def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, obj_id,
+def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, init_model, obj_id,
                im_id, scene_id, mask_path, gt_path, symmetric, iters, seed, optimizer, disable, only,
                aggregate, alexnet_weights, device, out_dir) -> None:
-    """Refine the pose of MODEL in one frame by minimising L_self, starting from --init.
+    """Refine the pose of MODEL in one frame by minimising L_self, starting from --init (or the network of --init-model).
 
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
     curves.png and overlay.png (ground truth blue, initial red, refined green) and prints a summary.
@@ -73,8 +89,15 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         K, scale = parse_K(K_text), depth_scale if depth_scale is not None else 1.0
     frame = load_frame(rgb_path, K, depth_path, scale)
     mesh = load_mesh(model, units=model_units or "auto", decimate=decimate)
-    init, ids = load_pose_file(init_path, obj_id, im_id, scene_id)
+    if (init_path is None) == (init_model is None):
+        raise InputError("--init/--init-model", "give exactly one of --init or --init-model")
     mask = load_mask(mask_path, shape=(frame.height, frame.width)) if mask_path is not None else None
+    if init_path is not None:
+        init, ids = load_pose_file(init_path, obj_id, im_id, scene_id)
+    else:
+        init, net_mask, found_id = network_initial_pose(init_model, frame, obj_id, device)
+        mask = net_mask if mask is None else mask
+        ids = (scene_id or 0, im_id or 0, found_id)
     gt = None
     if gt_path is not None:
         gt_pose, _ = load_pose_file(gt_path, obj_id, im_id, scene_id)

@@ -115,11 +115,12 @@ def write_mask_predictions(scene_dir: Path, masks: dict[int, list[tuple[Detectio
     return atomic_write_text(scene_dir / "mask_pred_info.json", json.dumps(info, indent=1) + "\n")
 
 
-def predict_dataset(model: Self6DNet | str | Path, root: str | Path, out_dir: str | Path, split: str = "test",
+def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, split: str = "test",
                     scene_ids: Sequence[int] | None = None, obj_ids: Sequence[int] | None = None, device: str = "cpu",
                     score_threshold: float = 0.05, max_per_object: int = 1,
                     on_image: Callable[[int, int], None] | None = None) -> dict:
-    """Run the network on every image of a BOP split and write ``out_dir/results.csv`` (BOP results: poses, scores,
+    """Run the network on every image of a BOP split (``root`` a BOP root, or an opened dataset such as a
+    :class:`poserefine.folder.FolderDataset`) and write ``out_dir/results.csv`` (BOP results: poses, scores,
     per-image seconds) and ``out_dir/mask_pred/<scene:06d>/mask_pred_info.json`` with the predicted visible masks.
 
     Returns a summary dict (images, detections, seconds per image).
@@ -127,7 +128,7 @@ def predict_dataset(model: Self6DNet | str | Path, root: str | Path, out_dir: st
     from ..bop import BopDataset, PoseEstimate, write_results_csv
 
     net = load_model(model, device) if isinstance(model, (str, Path)) else model
-    ds = BopDataset(root, split=split)
+    ds = root if isinstance(root, BopDataset) else BopDataset(root, split=split)
     out_dir = Path(out_dir)
     estimates: list[PoseEstimate] = []
     per_scene: dict[int, dict[int, list]] = {}

@@ -1,0 +1,69 @@
+"""``poserefine finetune``: self-supervised fine-tuning of a stage-1 network on unlabeled RGB-D frames (stage 2)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from poserefine.bop import BopDataset
+from poserefine.errors import InputError
+from poserefine.losses import TERMS
+from poserefine.model import read_checkpoint
+from poserefine.synth.dataset import PoseDataset, UnlabeledFrames
+from poserefine.train.finetune import FinetuneConfig, finetune
+
+from .common import handle_errors, parse_ids
+from .options import weights_from_options
+
+
+@click.command("finetune")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--model", "stage1", type=click.Path(path_type=Path), required=True, help="Stage-1 checkpoint (poserefine train).")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option("--split", default="test", show_default=True, help="Split of DATASET with the unlabeled frames (labels never read).")
+@click.option("--scenes", help="Only these scenes of --split (comma-separated).")
+@click.option("--eval-dataset", type=click.Path(path_type=Path), help="BOP root with ground truth for the curves (default: DATASET).")
+@click.option("--eval-split", help="Split with ground truth evaluated before training and after every epoch.")
+@click.option("--max-eval-images", type=int, default=100, show_default=True)
+@click.option("--epochs", type=int, default=10, show_default=True)
+@click.option("--batch-size", type=int, default=3, show_default=True, help="Frames per step, over all processes.")
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
+@click.option("--score-threshold", type=float, default=0.3, show_default=True, help="Teacher detections used above this score.")
+@click.option("--crop-size", type=int, default=256, show_default=True, help="Render/compare window, pixels (MS-SSIM needs >= 161).")
+@click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
+@click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
+@click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
+@click.option("--workers", type=int, default=0, show_default=True, help="DataLoader worker processes.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
+@handle_errors
+def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
+                 lr, score_threshold, crop_size, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
+    """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT with L_self (Self6D stage 2).
+
+    A frozen copy of the stage-1 network gives the boxes and visible masks M^P; the network's poses are rendered and
+    compared with the frames. Writes OUT/last.pt (every epoch, --resume continues), model.pt, iterations.csv,
+    epochs.csv (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1)
+    and curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
+    """
+    doc = read_checkpoint(stage1)
+    size = doc["config"].get("input_size")
+    size = tuple(size) if size else None
+    obj_ids = list(doc["objects"]["obj_ids"])
+    frames = UnlabeledFrames(dataset, split, scene_ids=parse_ids(scenes, "--scenes"), size=size)
+    if len(frames) == 0:
+        raise InputError(Path(dataset) / split, "no frames")
+    models = BopDataset(dataset, split=split)
+    meshes = {o: models.mesh(o) for o in obj_ids}
+    eval_set = None
+    if eval_split:
+        eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
+    cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
+                         resume=resume, score_threshold=score_threshold, crop_size=crop_size,
+                         weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
+                         alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
+    click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "
+               f"evaluation: {eval_split or 'none'}", err=True)
+    finetune(cfg, stage1, frames, meshes, eval_set, log=lambda s: click.echo(s, err=True))

@@ -1,0 +1,80 @@
+"""Stage-2 fine-tuning: L_self gradients reach the network and a step lowers L_self on its batch; the loop writes
+curves, evaluates before and after, and resumes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from poserefine.losses import LossWeights, SelfLoss
+from poserefine.model import NetworkConfig, ObjectSet, Self6DNet
+from poserefine.model.checkpoint import save_checkpoint
+from poserefine.model.predict import Detection
+from poserefine.refine.optim import make_optimizer
+from poserefine.train.finetune import FinetuneConfig, _collate_frames, finetune, self_supervised_loss
+from poserefine.train.toy import ToyPoseDataset
+
+WEIGHTS = LossWeights().without("perceptual")
+
+
+def tiny(ds: ToyPoseDataset) -> tuple[Self6DNet, ObjectSet]:
+    torch.manual_seed(0)
+    cfg = NetworkConfig(obj_ids=[1], diameters=[ds.mesh.diameter], backbone=18, base_width=8, fpn_channels=16,
+                        fused_channels=8, num_levels=3, head_convs=1, roi_size=8, branch_channels=16, pretrained=False,
+                        fcos_sizes=(32.0, 64.0), input_size=ds.size)
+    objs = ObjectSet([1], [float(ds.mesh.diameter)], ds.mesh.sample_points(60)[None], [np.eye(4, dtype=np.float32)[None]], [False])
+    net = Self6DNet(cfg)
+    net.objects = objs
+    return net, objs
+
+
+def gt_teacher(ds: ToyPoseDataset, indices):
+    """Boxes and masks from the toy ground truth, standing in for a trained stage-1 network."""
+    def teach(images, K):
+        out = []
+        for i in indices:
+            it = ds[i]
+            out.append([Detection(1, 1.0, it["boxes"][0].numpy(), None, it["masks"][0].numpy())])
+        return out
+    return teach
+
+
+def test_one_step_lowers_self_loss_on_its_batch():
+    ds = ToyPoseDataset(3, size=(96, 64), seed=4)
+    net, _ = tiny(ds)
+    net.train()
+    batch = _collate_frames([ds[i] for i in range(3)])
+    cfg = FinetuneConfig(crop_size=176)
+    loss = SelfLoss(WEIGHTS, None, 300)
+    teach = gt_teacher(ds, range(3))
+    before, terms, used = self_supervised_loss(net, teach, batch, {1: ds.mesh}, loss, cfg)
+    assert used == 3 and set(terms) == {"mask", "ab", "ms_ssim", "geom"}
+    # the paper's optimiser and learning rate: RAdam's first steps are plain (momentum) gradient steps
+    opt = make_optimizer([{"params": [p for p in net.parameters() if p.requires_grad], "lr": 1e-4}], "radam_lookahead")
+    opt.zero_grad()
+    before.backward()
+    # the loss reaches the pose branches and the backbone through the renderer, not the detector head
+    assert net.branches.parameters().__next__().grad is not None
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.backbone.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in net.head.parameters())
+    opt.step()
+    with torch.no_grad():
+        after, _, _ = self_supervised_loss(net, teach, batch, {1: ds.mesh}, loss, cfg)
+    assert float(after) < float(before.detach()), (float(before.detach()), float(after))
+
+
+def test_finetune_loop_writes_curves_and_resumes(tmp_path):
+    ds = ToyPoseDataset(3, size=(96, 64), seed=5)
+    net, objs = tiny(ds)
+    stage1 = save_checkpoint(tmp_path / "stage1.pt", net, objs)
+    cfg = FinetuneConfig(out_dir=str(tmp_path / "ft"), epochs=2, stop_after=1, batch_size=3, weights=WEIGHTS,
+                         crop_size=176, score_threshold=0.0, geom_max_points=200, max_eval_images=2)
+    hist = finetune(cfg, stage1, ds, {1: ds.mesh}, eval_set=ds, log=None)
+    assert [r["epoch"] for r in hist["epochs"]] == [0, 1]  # epoch 0: the stage-1 network itself
+    assert "eval_add_recall" in hist["epochs"][0] and "eval_mask_iou" in hist["epochs"][1]
+    for name in ("last.pt", "iterations.csv", "epochs.csv", "curves.png"):
+        assert (tmp_path / "ft" / name).exists(), name
+    cfg.resume, cfg.stop_after = True, None
+    hist2 = finetune(cfg, stage1, ds, {1: ds.mesh}, eval_set=ds, log=None)
+    assert [r["epoch"] for r in hist2["epochs"]] == [0, 1, 2] and len(hist2["iterations"]) == 2
+    assert (tmp_path / "ft" / "model.pt").exists()
