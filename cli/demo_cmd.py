@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from poserefine.bop import PoseEstimate, write_results_csv
+from poserefine.bop import PoseEstimate
 from poserefine.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo
 from poserefine.evaluation import evaluate, format_table, summarize, write_evaluation
 from poserefine.losses import LossWeights, PerceptualLoss

@@ -48,7 +48,12 @@ class Lookahead(torch.optim.Optimizer):
 
     def load_state_dict(self, state) -> None:
         self.inner.load_state_dict(state["inner"])
-        self._slow, self._steps = state["slow"], state["steps"]
+        # torch rebinds the inner optimiser's param_groups and state: share the new ones, or lr changes made through
+        # this wrapper would no longer reach the inner optimiser
+        self.param_groups, self.state = self.inner.param_groups, self.inner.state
+        self._slow = [[s.to(p.device, p.dtype).clone() for s, p in zip(slows, g["params"])]
+                      for slows, g in zip(state["slow"], self.param_groups)]
+        self._steps = state["steps"]
 
 
 def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") -> torch.optim.Optimizer:

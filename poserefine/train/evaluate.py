@@ -7,7 +7,6 @@ image (a missed object counts as wrong, with IoU 0). Poses are model-to-camera, 
 from __future__ import annotations
 
 import numpy as np
-import torch
 from torch.utils.data import Dataset
 
 from ..metrics import add_or_adds_error, is_correct_add, rotation_error_deg, translation_error

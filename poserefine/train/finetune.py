@@ -28,8 +28,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset
-from torch.utils.data.distributed import DistributedSampler
+from torch.utils.data import Dataset
 
 from ..geometry import crop_camera, square_crop_box
 from ..imaging import crop_image, mask_bbox
@@ -43,7 +42,7 @@ from ..refine.optim import make_optimizer
 from ..render import render
 from ..render.mesh_data import cached_render_mesh
 from .evaluate import evaluate
-from .loop import _dist_env, _to_device, lr_at
+from .loop import _to_device, epoch_loader, lr_at, setup_distributed
 
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
 
@@ -96,13 +95,6 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
 
 
 Teacher = Callable[[Tensor, Tensor], list]
-
-
-def _collate_frames(items: list[dict]) -> dict:
-    out = {k: torch.stack([it[k] for it in items]) for k in ("image", "K", "depth")}
-    out["scene_id"] = [int(it["scene_id"]) for it in items]
-    out["im_id"] = [int(it["im_id"]) for it in items]
-    return out
 
 
 def _freeze_batchnorm(net: nn.Module) -> None:
@@ -158,7 +150,7 @@ def self_supervised_loss(
         idx = [i for i, (_, d) in enumerate(keep) if d.obj_id == obj_id]
         R, t = out["R"][idx], out["t"][idx]
         ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1) & (t[:, 2] > 0.05)
-        boxes, sensor, target, sdepth, Kw = [], [], [], [], []
+        sensor, target, sdepth, Kw = [], [], [], []
         for i in idx:
             b, d = keep[i]
             box = square_crop_box(mask_bbox(d.mask), cfg.crop_scale)
@@ -270,15 +262,8 @@ def finetune(
     and ``curves.png`` into ``cfg.out_dir``. ``eval_set`` items are :class:`poserefine.synth.dataset.PoseDataset`
     items (with ground truth, used only for the curves).
     """
-    world, rank, local_rank = _dist_env()
+    world, rank, device = setup_distributed(cfg.device)
     distributed = world > 1
-    device = torch.device(cfg.device)
-    if distributed:
-        if device.type == "cuda":
-            device = torch.device("cuda", local_rank)
-            torch.cuda.set_device(device)
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     say = log if (log is not None and rank == 0) else (lambda s: None)
@@ -307,10 +292,7 @@ def finetune(
     params = [p for p in net.parameters() if p.requires_grad]
     opt = make_optimizer([{"params": params, "lr": cfg.lr}], cfg.optimizer)
 
-    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
-    per_rank = max(1, cfg.batch_size // world)
-    loader = DataLoader(train_set, batch_size=per_rank, sampler=sampler, num_workers=cfg.workers,
-                        collate_fn=_collate_frames, drop_last=True)
+    sampler, loader = epoch_loader(train_set, cfg.batch_size, world, rank, cfg.seed, cfg.workers)
     steps_per_epoch = len(loader)
     if steps_per_epoch == 0:
         raise ValueError(f"{len(train_set)} frames are fewer than one batch of {cfg.batch_size}")
@@ -320,8 +302,6 @@ def finetune(
     if resume_doc is not None and "train" in resume_doc:
         st = resume_doc["train"]
         opt.load_state_dict(_to_device(st["optimizer"], device))
-        if hasattr(opt, "inner"):
-            opt.param_groups, opt.state = opt.inner.param_groups, opt.inner.state
         start_epoch, step, history = st["epoch"], st["step"], st["history"]
         say(f"resumed from {ckpt_path} after epoch {start_epoch} (step {step})")
     board = _Board(out_dir / "tensorboard", rank == 0)

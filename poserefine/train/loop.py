@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
@@ -89,6 +88,29 @@ def _dist_env() -> tuple[int, int, int]:
     return ws, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
 
 
+def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
+    """``(world size, rank, device)``; under torchrun, joins the process group (nccl on CUDA, gloo on CPU) and
+    gives each process its local GPU."""
+    world, rank, local_rank = _dist_env()
+    device = torch.device(device_name)
+    if world > 1:
+        if device.type == "cuda":
+            device = torch.device("cuda", local_rank)
+            torch.cuda.set_device(device)
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return world, rank, device
+
+
+def epoch_loader(dataset: Dataset, batch_size: int, world: int, rank: int, seed: int, workers: int
+                 ) -> tuple[DistributedSampler, DataLoader]:
+    """This process's share of every epoch (shuffled with ``seed``; ``batch_size`` is over all processes)."""
+    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True)
+    loader = DataLoader(dataset, batch_size=max(1, batch_size // world), sampler=sampler, num_workers=workers,
+                        collate_fn=collate_pose_batch, drop_last=True)
+    return sampler, loader
+
+
 def _write_csv(path: Path, rows: list[dict]) -> None:
     if not rows:
         return
@@ -144,15 +166,8 @@ def train(
     log: Callable[[str], None] | None = print,
 ) -> dict:
     """Train (or resume) and return ``{"epochs": [...], "iterations": [...]}`` (rank 0's curves)."""
-    world, rank, local_rank = _dist_env()
+    world, rank, device = setup_distributed(cfg.device)
     distributed = world > 1
-    device = torch.device(cfg.device)
-    if distributed:
-        if device.type == "cuda":
-            device = torch.device("cuda", local_rank)
-            torch.cuda.set_device(device)
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     out_dir = Path(cfg.out_dir)
     say = log if (log is not None and rank == 0) else (lambda s: None)
     ckpt_path = out_dir / "last.pt"
@@ -175,10 +190,7 @@ def train(
     params = [p for p in net.parameters() if p.requires_grad]
     opt = make_optimizer([{"params": params, "lr": cfg.lr}], cfg.optimizer)
 
-    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
-    per_rank_batch = max(1, cfg.batch_size // world)
-    loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, num_workers=cfg.workers,
-                        collate_fn=collate_pose_batch, drop_last=True)
+    sampler, loader = epoch_loader(train_set, cfg.batch_size, world, rank, cfg.seed, cfg.workers)
     steps_per_epoch = len(loader)
     if steps_per_epoch == 0:
         raise ValueError(f"{len(train_set)} training images are fewer than one batch of {cfg.batch_size}")
@@ -188,9 +200,6 @@ def train(
     if resume_doc is not None:
         st = resume_doc["train"]
         opt.load_state_dict(_to_device(st["optimizer"], device))
-        if hasattr(opt, "inner"):
-            # torch's load_state_dict rebinds the inner optimiser's param_groups; Lookahead must share them again
-            opt.param_groups, opt.state = opt.inner.param_groups, opt.inner.state
         start_epoch, step, history = st["epoch"], st["step"], st["history"]
         say(f"resumed from {ckpt_path} after epoch {start_epoch} (step {step})")
     if not net.pretrained_loaded and resume_doc is None:

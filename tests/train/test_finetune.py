@@ -11,7 +11,8 @@ from poserefine.model import NetworkConfig, ObjectSet, Self6DNet
 from poserefine.model.checkpoint import save_checkpoint
 from poserefine.model.predict import Detection
 from poserefine.refine.optim import make_optimizer
-from poserefine.train.finetune import FinetuneConfig, _collate_frames, finetune, self_supervised_loss
+from poserefine.synth.dataset import collate_pose_batch
+from poserefine.train.finetune import FinetuneConfig, finetune, self_supervised_loss
 from poserefine.train.toy import ToyPoseDataset
 
 WEIGHTS = LossWeights().without("perceptual")
@@ -43,7 +44,7 @@ def test_one_step_lowers_self_loss_on_its_batch():
     ds = ToyPoseDataset(3, size=(96, 64), seed=4)
     net, _ = tiny(ds)
     net.train()
-    batch = _collate_frames([ds[i] for i in range(3)])
+    batch = collate_pose_batch([ds[i] for i in range(3)])
     cfg = FinetuneConfig(crop_size=176)
     loss = SelfLoss(WEIGHTS, None, 300)
     teach = gt_teacher(ds, range(3))
