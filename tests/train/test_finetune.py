@@ -79,3 +79,38 @@ def test_finetune_loop_writes_curves_and_resumes(tmp_path):
     hist2 = finetune(cfg, stage1, ds, {1: ds.mesh}, eval_set=ds, log=None)
     assert [r["epoch"] for r in hist2["epochs"]] == [0, 1, 2] and len(hist2["iterations"]) == 2
     assert (tmp_path / "ft" / "model.pt").exists()
+
+
+def test_two_process_cpu_ddp_finetune(tmp_path):
+    """torchrun with 2 CPU processes (gloo): both ranks step, gradients are averaged, rank 0 writes."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    ds = ToyPoseDataset(4, size=(96, 64), seed=6)
+    net, objs = tiny(ds)
+    stage1 = save_checkpoint(tmp_path / "stage1.pt", net, objs)
+    script = tmp_path / "ddp_ft.py"
+    script.write_text(textwrap.dedent(f"""
+        import torch, torch.distributed as dist
+        from poserefine.losses import LossWeights
+        from poserefine.train.finetune import FinetuneConfig, finetune
+        from poserefine.train.toy import ToyPoseDataset
+        torch.set_num_threads(1)
+        ds = ToyPoseDataset(4, size=(96, 64), seed=6)
+        cfg = FinetuneConfig(out_dir={str(tmp_path / 'ft')!r}, epochs=1, batch_size=2, crop_size=176, score_threshold=0.0,
+                             weights=LossWeights().without("perceptual"), geom_max_points=100)
+        h = finetune(cfg, {str(stage1)!r}, ds, {{1: ds.mesh}}, None, log=None)
+        print("RANK", dist.get_rank(), "STEPS", len(h["iterations"]), flush=True)
+        dist.destroy_process_group()
+    """))
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(repo))
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)],
+                         capture_output=True, text=True, env=env, timeout=180)
+    assert res.returncode == 0, res.stderr[-3000:]
+    # 4 frames, 2 ranks x 1 per batch: 2 steps per epoch on each rank
+    assert "RANK 0 STEPS 2" in res.stdout and "RANK 1 STEPS 2" in res.stdout
+    assert (tmp_path / "ft" / "model.pt").exists()
