@@ -246,7 +246,8 @@ def run_study(
     """Run the study (resumable: rerun with the same arguments to go on) and write its outputs into ``out_dir``.
 
     Outputs: ``init_<dataset>.csv`` (the initial poses), ``runs/<config>/<dataset>/`` (batch outputs with per-iteration
-    records), ``study_<config>.csv`` (per-iteration statistics), ``study.png`` (the figure), ``ablation.md`` /
+    records), ``study_<config>.csv`` (per-iteration statistics), ``study.png`` (the figure; with several datasets also
+    ``study_<dataset>.png`` and ``study_full_<dataset>.csv``), ``ablation.md`` /
     ``ablation.csv`` (the table), ``study.json`` (settings and final numbers).
 
     Returns:
@@ -317,6 +318,12 @@ def run_study(
     title = ("; ".join(notes) + "\n" if notes else "") + (f"{n_total} instances of {', '.join(names)}, {base.iters} iterations, init: "
              + (f"{study.perturb_rot_deg:g} deg / {study.perturb_trans_mm:g} mm perturbed GT" if init_csv is None else Path(init_csv).name))
     paths["figure"] = plot_study(out / "study.png", stats, title)
+    if len(names) > 1:  # datasets can behave differently (RGB-only vs RGB-D): one figure and CSV each
+        for name in names:
+            sub = {c: iteration_stats([r for r in recs if r["key"].startswith(name + "/")], diameters, base.iters)
+                   for c, recs in records.items()}
+            paths[f"stats_full_{name}"] = write_stats_csv(out / f"study_full_{name}.csv", sub["full"])
+            paths[f"figure_{name}"] = plot_study(out / f"study_{name}.png", sub, title.replace(", ".join(names), name))
     table, rows = ablation_table(records, objects, diameters)
     header = f"ADD(-S) recall [%] at 0.1 d of the refined poses ({title})\n\n"
     paths["table_md"] = atomic_write_text(out / "ablation.md", header + table)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import LMO, YCBV
+from tests.conftest import LMO, YCBV
 from poserefine.batch import (
     BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
 )

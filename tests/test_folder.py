@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import FOAM_BRICK, YCBV
+from tests.conftest import FOAM_BRICK, YCBV
 from poserefine.bop import BopDataset
 from poserefine.errors import InputError
 from poserefine.folder import FolderDataset, open_dataset

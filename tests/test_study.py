@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import YCBV
+from tests.conftest import YCBV
 from poserefine.batch import DatasetSpec
 from poserefine.bop import BopDataset
 from poserefine.losses import LossWeights
@@ -75,19 +75,18 @@ def test_loss_configs_remove_one_term_each():
 
 def test_tiny_study_end_to_end(tmp_path):
     base = RefineConfig(iters=2, weights=LossWeights().only("mask", "geom"), geom_max_points=200)
-    res = run_study([DatasetSpec(str(YCBV), "test", (14, 21))], base, StudyConfig(n=2, ablate=True), tmp_path,
-                    progress=False)
+    specs = [DatasetSpec(str(YCBV), "test", (14, 21))] * 2  # two datasets (here the same one twice): one instance each
+    res = run_study(specs, base, StudyConfig(n=2, ablate=True), tmp_path, progress=False)
     assert set(res["stats"]) == {"full", "no_mask", "no_geom"}
     full = res["stats"]["full"]
     assert len(full["iter"]) == 3 and full["count"][0] == 2
     assert full["rot_err_deg_mean"][0] == pytest.approx(15.0, abs=1e-4)  # the default perturbation (float32 poses)
     for name in ("study_full.csv", "study_no_mask.csv", "study.png", "ablation.md", "ablation.csv", "study.json",
-                 "init_ycbv-real.csv"):
+                 "init_ycbv-real.csv", "init_ycbv-real_1.csv", "study_ycbv-real_1.png", "study_full_ycbv-real.csv"):
         assert (tmp_path / name).exists(), name
     doc = json.loads((tmp_path / "study.json").read_text())
     assert doc["instances"] == 2 and not math.isnan(doc["final_iteration"]["full"]["rot_err_deg_mean"])
     assert "w/o L_geom" in res["table"]
     # resumable: a rerun only reads the records back
-    again = run_study([DatasetSpec(str(YCBV), "test", (14, 21))], base, StudyConfig(n=2, ablate=True), tmp_path,
-                      progress=False)
+    again = run_study(specs, base, StudyConfig(n=2, ablate=True), tmp_path, progress=False)
     np.testing.assert_array_equal(again["stats"]["full"]["rot_err_deg_mean"], full["rot_err_deg_mean"])
