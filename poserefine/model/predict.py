@@ -52,7 +52,9 @@ def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, ob
     try:
         dev = next(network.parameters()).device
         images, K = images.to(dev, torch.float32), K.to(dev, torch.float32)
-        out = network(images, K, score_threshold=score_threshold)
+        # the ROI branches run on every kept detection: keep a few per object, not FCOS's usual 100
+        keep = max(10, 3 * max_per_object * len(network.config.obj_ids))
+        out = network(images, K, score_threshold=score_threshold, max_detections=keep)
     finally:
         network.train(was_training)
     B, _, H, W = images.shape

@@ -80,6 +80,8 @@ class FinetuneConfig:
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
     workers: int = 0
+    # total gradient norm cap (as in stage 1: RAdam's first steps are un-normalised, and 100 L_geom is steep)
+    max_grad_norm: float | None = 5.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -330,6 +332,8 @@ def finetune(
             total, terms, used = self_supervised_loss(model, teacher, batch, meshes, loss, cfg, seed=cfg.seed + step)
             opt.zero_grad(set_to_none=True)
             total.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             opt.step()
             step += 1
             rec = {"step": step, "epoch": epoch + 1, "lr": lr, "detections": used,

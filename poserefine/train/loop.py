@@ -69,6 +69,10 @@ class TrainConfig:
     max_val_images: int | None = 200
     backbone_weights: str | None = None
     weights: LossWeights = field(default_factory=LossWeights)
+    # total gradient norm cap: RAdam's first steps are un-normalised momentum SGD, and the pose term's gradient
+    # through the flattened-ROI fully connected layers reaches norms of several hundred (measured), which
+    # otherwise throws the pose branches far off in the first few steps
+    max_grad_norm: float | None = 5.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -223,6 +227,8 @@ def train(
             terms = crit(out, gt, net.strides)
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             opt.step()
             vals = {k: float(terms[k].detach()) for k in TERMS}
             if distributed:

@@ -104,13 +104,14 @@ def test_two_process_cpu_ddp_finetune(tmp_path):
         cfg = FinetuneConfig(out_dir={str(tmp_path / 'ft')!r}, epochs=1, batch_size=2, crop_size=176, score_threshold=0.0,
                              weights=LossWeights().without("perceptual"), geom_max_points=100)
         h = finetune(cfg, {str(stage1)!r}, ds, {{1: ds.mesh}}, None, log=None)
-        print("RANK", dist.get_rank(), "STEPS", len(h["iterations"]), flush=True)
+        open({str(tmp_path)!r} + f"/rank{{dist.get_rank()}}.txt", "w").write(f"STEPS {{len(h['iterations'])}}")
         dist.destroy_process_group()
     """))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(repo))
     res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)],
                          capture_output=True, text=True, env=env, timeout=180)
-    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     # 4 frames, 2 ranks x 1 per batch: 2 steps per epoch on each rank
-    assert "RANK 0 STEPS 2" in res.stdout and "RANK 1 STEPS 2" in res.stdout
+    for rank in (0, 1):
+        assert (tmp_path / f"rank{rank}.txt").read_text() == "STEPS 2"
     assert (tmp_path / "ft" / "model.pt").exists()
