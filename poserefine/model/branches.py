@@ -47,8 +47,10 @@ class PoseBranches(nn.Module):
         self.z_fc = nn.Linear(flat, num_classes)
         self.mask = ConvStack(in_channels, channels, 4)
         self.mask_out = nn.Conv2d(channels, num_classes, 3, padding=1)
+        # zero weights: every ROI starts at the prior pose below (with random weights on ~10^4-10^5 flattened
+        # features the outputs start, and under Adam keep, jumping around it: measured pose loss 0.1 -> 0.6 m)
         for fc in (self.rot_fc, self.ctr_fc, self.z_fc):
-            nn.init.normal_(fc.weight, std=1e-3)
+            nn.init.zeros_(fc.weight)
             nn.init.zeros_(fc.bias)
         # start at the identity allocentric rotation, the ROI centre and the diameter-filling distance
         with torch.no_grad():

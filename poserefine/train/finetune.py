@@ -42,7 +42,7 @@ from ..refine.optim import make_optimizer
 from ..render import render
 from ..render.mesh_data import cached_render_mesh
 from .evaluate import evaluate
-from .loop import _to_device, epoch_loader, lr_at, setup_distributed
+from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distributed
 
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
 
@@ -292,7 +292,7 @@ def finetune(
     perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
     loss = SelfLoss(cfg.weights, perceptual, cfg.geom_max_points).to(device)
     params = [p for p in net.parameters() if p.requires_grad]
-    opt = make_optimizer([{"params": params, "lr": cfg.lr}], cfg.optimizer)
+    opt = make_optimizer(parameter_groups(net, cfg.lr), cfg.optimizer)
 
     sampler, loader = epoch_loader(train_set, cfg.batch_size, world, rank, cfg.seed, cfg.workers)
     steps_per_epoch = len(loader)
@@ -327,7 +327,7 @@ def finetune(
         for it, batch in enumerate(loader):
             lr = lr_at(step, total_steps, cfg.lr, cfg.decay_start)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
             total, terms, used = self_supervised_loss(model, teacher, batch, meshes, loss, cfg, seed=cfg.seed + step)
             opt.zero_grad(set_to_none=True)

@@ -92,6 +92,25 @@ def _dist_env() -> tuple[int, int, int]:
     return ws, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
 
 
+FC_REFERENCE_FAN_IN = 1024
+
+
+def parameter_groups(net: Self6DNet, lr: float) -> list[dict]:
+    """Optimiser groups: the pose branches' fully connected layers (on flattened ROI maps, fan-in C x S x S) get
+    ``lr * min(1, 1024 / fan_in)``. Adam-type steps move every weight by about ``lr``, so a layer's output moves by up
+    to ``lr * fan_in`` per step; scaling keeps that at the level of a 1024-input layer."""
+    scale_of: dict[int, float] = {}
+    for m in net.branches.modules():
+        if isinstance(m, torch.nn.Linear):
+            for p in m.parameters():
+                scale_of[id(p)] = min(1.0, FC_REFERENCE_FAN_IN / m.in_features)
+    groups: dict[float, list] = {}
+    for p in net.parameters():
+        if p.requires_grad:
+            groups.setdefault(scale_of.get(id(p), 1.0), []).append(p)
+    return [{"params": ps, "lr": lr * scale, "lr_scale": scale} for scale, ps in sorted(groups.items())]
+
+
 def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
     """``(world size, rank, device)``; under torchrun, joins the process group (nccl on CUDA, gloo on CPU) and
     gives each process its local GPU."""
@@ -192,7 +211,7 @@ def train(
     if distributed:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     params = [p for p in net.parameters() if p.requires_grad]
-    opt = make_optimizer([{"params": params, "lr": cfg.lr}], cfg.optimizer)
+    opt = make_optimizer(parameter_groups(net, cfg.lr), cfg.optimizer)
 
     sampler, loader = epoch_loader(train_set, cfg.batch_size, world, rank, cfg.seed, cfg.workers)
     steps_per_epoch = len(loader)
@@ -218,7 +237,7 @@ def train(
         for it, batch in enumerate(loader):
             lr = lr_at(step, total, cfg.lr, cfg.decay_start)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             gt = _ground_truth(batch, net, device)
             # ROI noise from a generator of (seed, step, rank): a resumed run draws exactly what a continuous one would
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 131 + rank)

@@ -54,10 +54,12 @@ def test_one_step_lowers_self_loss_on_its_batch():
     opt = make_optimizer([{"params": [p for p in net.parameters() if p.requires_grad], "lr": 1e-4}], "radam_lookahead")
     opt.zero_grad()
     before.backward()
-    # the loss reaches the pose branches and the backbone through the renderer, not the detector head
-    assert net.branches.parameters().__next__().grad is not None
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.backbone.parameters())
+    # the loss reaches the pose branches through the renderer (their output layers start at zero, so the features
+    # below get gradients from the second step on), not the detector head
+    for fc in (net.branches.rot_fc, net.branches.ctr_fc, net.branches.z_fc):
+        assert fc.weight.grad is not None and fc.weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in net.head.parameters())
+    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)  # as the fine-tuning loop does
     opt.step()
     with torch.no_grad():
         after, _, _ = self_supervised_loss(net, teach, batch, {1: ds.mesh}, loss, cfg)

@@ -81,3 +81,18 @@ def test_two_process_cpu_ddp_run(tmp_path):
     # 8 images, 2 ranks x 2 per batch: 2 steps per epoch on each rank
     assert "RANK 0 WORLD 2 STEPS 2" in res.stdout and "RANK 1 WORLD 2 STEPS 2" in res.stdout
     assert load_model(tmp_path / "out" / "model.pt").config.backbone == 18
+
+
+def test_fully_connected_pose_layers_get_a_fan_in_scaled_learning_rate():
+    from poserefine.model import Self6DNet
+    from poserefine.train.loop import parameter_groups
+
+    _, _, ncfg = setup(2)
+    ncfg.roi_size, ncfg.branch_channels = 16, 16  # fan-in 16 * 16 * 16 = 4096
+    net = Self6DNet(ncfg)
+    groups = parameter_groups(net, 1e-3)
+    fc = {id(p) for m in (net.branches.rot_fc, net.branches.ctr_fc, net.branches.z_fc) for p in m.parameters()}
+    by_scale = {g["lr_scale"]: {id(p) for p in g["params"]} for g in groups}
+    assert by_scale[0.25] == fc and abs(groups[0]["lr"] - 2.5e-4) < 1e-12
+    assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in net.parameters())
+    assert all(float(m.weight.abs().sum()) == 0 for m in (net.branches.rot_fc, net.branches.z_fc))  # start at the prior
