@@ -42,7 +42,7 @@ from ..refine.optim import make_optimizer
 from ..render import render
 from ..render.mesh_data import cached_render_mesh
 from .evaluate import evaluate
-from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distributed
+from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distributed, write_rows_csv
 
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
 
@@ -85,15 +85,6 @@ class FinetuneConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def _write_rows(path: Path, rows: list[dict]) -> None:
-    """CSV of dict rows whose keys vary (the union of keys, in first-seen order; blanks where a row has none)."""
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    lines = [",".join(keys)] + [",".join(f"{r[k]}" if k in r else "" for k in keys) for r in rows]
-    atomic_write(path, lambda p: p.write_text("\n".join(lines) + "\n"))
 
 
 Teacher = Callable[[Tensor, Tensor], list]
@@ -354,8 +345,8 @@ def finetune(
             state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(), "history": history,
                      "finetune_config": cfg.to_dict(), "stage1": str(stage1)}
             save_checkpoint(ckpt_path, net, objects, state)
-            _write_rows(out_dir / "iterations.csv", history["iterations"])
-            _write_rows(out_dir / "epochs.csv", history["epochs"])
+            write_rows_csv(out_dir / "iterations.csv", history["iterations"])
+            write_rows_csv(out_dir / "epochs.csv", history["epochs"])
             plot_finetune_curves(out_dir / "curves.png", history["iterations"], history["epochs"])
         if distributed:
             dist.barrier()

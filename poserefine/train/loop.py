@@ -6,7 +6,8 @@ Runs on one process, or on several (CPU: gloo, CUDA: nccl) when started by ``tor
 share of every epoch (``DistributedSampler``), gradients are averaged by DDP, rank 0 evaluates and writes.
 
 Writes to ``out_dir``: ``last.pt`` (after every epoch, resumable), ``model.pt`` (the final network),
-``iterations.csv`` (per-step losses and lr), ``epochs.csv`` (mean losses and held-out metrics per epoch) and
+``iterations.csv`` (per-step losses and lr), ``epochs.csv`` (mean losses and held-out metrics per epoch; epoch 0 is
+the network before training) and
 ``curves.png``.
 """
 
@@ -134,22 +135,27 @@ def epoch_loader(dataset: Dataset, batch_size: int, world: int, rank: int, seed:
     return sampler, loader
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
+def write_rows_csv(path: Path, rows: list[dict]) -> None:
+    """CSV of dict rows whose keys may differ (the union of keys in first-seen order, blank where a row has none),
+    written atomically."""
     if not rows:
         return
-    keys = list(rows[0])
-    lines = [",".join(keys)] + [",".join(f"{r.get(k, '')}" for k in keys) for r in rows]
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    lines = [",".join(keys)] + [",".join(f"{r[k]}" if k in r else "" for k in keys) for r in rows]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def plot_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> None:
-    """``curves.png``: the loss terms per step (log scale) and the held-out metrics per epoch."""
+    """``curves.png``: the loss terms per step (log scale), and per epoch the held-out recalls / mask IoU and the median
+    rotation and translation errors."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     steps = [r["step"] for r in iterations]
     for k in TERMS:
         axes[0].plot(steps, [max(r[k], 1e-6) for r in iterations], label=k, lw=1 if k != "total" else 2)
@@ -165,6 +171,15 @@ def plot_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> None:
     axes[1].set_xlabel("epoch")
     axes[1].set_title("held-out split")
     axes[1].legend(fontsize=8)
+    for k, lab in (("val_rot_err_deg", "median rotation error [deg]"), ("val_trans_err_cm", "median translation error [cm]")):
+        if epochs and k in epochs[0]:
+            axes[2].plot(ep, [r[k] for r in epochs], marker="o", label=lab)
+    axes[2].set_xlabel("epoch")
+    axes[2].set_title("held-out split: errors")
+    if epochs and "val_rot_err_deg" in epochs[0]:
+        axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     atomic_write(path, lambda p: fig.savefig(p, dpi=90))
     plt.close(fig)
@@ -227,6 +242,14 @@ def train(
         say(f"resumed from {ckpt_path} after epoch {start_epoch} (step {step})")
     if not net.pretrained_loaded and resume_doc is None:
         say("note: backbone randomly initialised")
+    if resume_doc is None and val_set is not None:
+        # epoch 0: the network before training, the baseline every later epoch is read against
+        if rank == 0:
+            metrics = evaluate(net, val_set, objects, device, cfg.max_val_images)
+            history["epochs"].append({"epoch": 0, "step": 0, **{f"val_{k}": v for k, v in metrics.items()}})
+            say("epoch 0 (before training): " + " ".join(f"{k} {v:.4f}" for k, v in metrics.items()))
+        if distributed:
+            dist.barrier()
 
     for epoch in range(start_epoch, min(cfg.epochs, cfg.stop_after or cfg.epochs)):
         sampler.set_epoch(epoch)
@@ -273,8 +296,8 @@ def train(
             state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(), "history": history,
                      "train_config": cfg.to_dict()}
             save_checkpoint(ckpt_path, net, objects, state)
-            _write_csv(out_dir / "iterations.csv", history["iterations"])
-            _write_csv(out_dir / "epochs.csv", history["epochs"])
+            write_rows_csv(out_dir / "iterations.csv", history["iterations"])
+            write_rows_csv(out_dir / "epochs.csv", history["epochs"])
             plot_curves(out_dir / "curves.png", history["iterations"], history["epochs"])
         if distributed:
             dist.barrier()

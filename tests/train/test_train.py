@@ -52,7 +52,8 @@ def test_train_writes_curves_and_resume_equals_continuing(tmp_path):
     train(TrainConfig(out_dir=str(tmp_path / "b"), stop_after=1, **base), ncfg, objs, ds, val, log=None)
     assert read_checkpoint(tmp_path / "b" / "last.pt")["train"]["epoch"] == 1
     h = train(TrainConfig(out_dir=str(tmp_path / "b"), resume=True, **base), ncfg, objs, ds, val, log=None)
-    assert [r["epoch"] for r in h["epochs"]] == [1, 2] and len(h["iterations"]) == 4
+    # epoch 0 is the network before training, evaluated once (not again on resume)
+    assert [r["epoch"] for r in h["epochs"]] == [0, 1, 2] and len(h["iterations"]) == 4
     a, b = load_model(tmp_path / "a" / "model.pt").state_dict(), load_model(tmp_path / "b" / "model.pt").state_dict()
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
     for name in ("last.pt", "iterations.csv", "epochs.csv", "curves.png"):
