@@ -170,7 +170,8 @@ def plot_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> None:
     axes[1].set_ylim(0, 1)
     axes[1].set_xlabel("epoch")
     axes[1].set_title("held-out split")
-    axes[1].legend(fontsize=8)
+    if epochs and "val_mask_iou" in epochs[0]:
+        axes[1].legend(fontsize=8)
     for k, lab in (("val_rot_err_deg", "median rotation error [deg]"), ("val_trans_err_cm", "median translation error [cm]")):
         if epochs and k in epochs[0]:
             axes[2].plot(ep, [r[k] for r in epochs], marker="o", label=lab)

@@ -67,12 +67,15 @@ def test_train_writes_curves_and_resume_equals_continuing(tmp_path):
 def test_two_process_cpu_ddp_run(tmp_path):
     script = tmp_path / "ddp.py"
     script.write_text(SETUP + textwrap.dedent(f"""
+        from pathlib import Path
         import torch.distributed as dist
         from poserefine.train import TrainConfig, train
         torch.set_num_threads(1)
         ds, objs, ncfg = setup(8)
         h = train(TrainConfig(out_dir={str(tmp_path / 'out')!r}, epochs=1, batch_size=4, lr=1e-3), ncfg, objs, ds, None, log=None)
-        print("RANK", dist.get_rank(), "WORLD", dist.get_world_size(), "STEPS", len(h["iterations"]), flush=True)
+        # one file per rank: two processes printing to one pipe can interleave their lines
+        Path({str(tmp_path)!r}, f"rank{{dist.get_rank()}}.txt").write_text(
+            f"RANK {{dist.get_rank()}} WORLD {{dist.get_world_size()}} STEPS {{len(h['iterations'])}}")
         dist.destroy_process_group()
     """))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
@@ -80,7 +83,7 @@ def test_two_process_cpu_ddp_run(tmp_path):
                          capture_output=True, text=True, env=env, timeout=120)
     assert res.returncode == 0, res.stderr[-3000:]
     # 8 images, 2 ranks x 2 per batch: 2 steps per epoch on each rank
-    assert "RANK 0 WORLD 2 STEPS 2" in res.stdout and "RANK 1 WORLD 2 STEPS 2" in res.stdout
+    assert [(tmp_path / f"rank{r}.txt").read_text() for r in (0, 1)] == ["RANK 0 WORLD 2 STEPS 2", "RANK 1 WORLD 2 STEPS 2"]
     assert load_model(tmp_path / "out" / "model.pt").config.backbone == 18
 
 
