@@ -29,3 +29,19 @@ python docs/evidence/network/eval_stage1.py "$DATA" 5 "$OUT/stage1/model.pt" val
 # before training and after every epoch. No AlexNet weights can be downloaded here, so the perceptual term is off.
 poserefine finetune "$DATA" --split train_target --model "$OUT/stage1/model.pt" --eval-split test_target --epochs 4 \
     --max-eval-images 100 --disable perceptual --score-threshold 0.05 --out "$OUT/stage2"
+
+# The same two stages on a narrower set of views (elevation 20..50 deg, azimuth 0..90 deg, in-plane +-15 deg,
+# 0.6-0.9 m), where a CPU-trained stage-1 network gets most rotations within L_self's basin.
+NARROW=(poserefine synth --dataset samples/lmo-unlabeled --objects 5 --out "$DATA" --width 256 --height 192
+        --K 228.9646,229.4282,130.1044,96.8196 --distance 0.6,0.9 --elevation 20,50 --azimuth 0,90 --inplane -15,15
+        --workers 2)
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 100 --seed 21 --light default --split val_narrow
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 300 --seed 22 --light harsh --depth-noise kinect --split train_target_narrow
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 100 --seed 23 --light harsh --depth-noise kinect --split test_target_narrow
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 1500 --seed 20 --light default --objects-per-image 3,4 --split train_narrow
+poserefine train "$DATA" --split train_narrow --val-split val_narrow --objects 5 --backbone resnet18 \
+    --freeze-stages 0 --batch-size 4 --branch-channels 64 --roi-size 16 --lr 3e-4 --epochs 4 --max-val-images 100 \
+    --out "$OUT/stage1_narrow"
+poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_narrow/model.pt" \
+    --eval-split test_target_narrow --epochs 4 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
+    --out "$OUT/stage2_narrow"
