@@ -31,6 +31,9 @@ from .options import weights_from_options
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
 @click.option("--score-threshold", type=float, default=0.3, show_default=True, help="Teacher detections used above this score.")
 @click.option("--crop-size", type=int, default=256, show_default=True, help="Render/compare window, pixels (MS-SSIM needs >= 161).")
+@click.option("--geom-extent", default="1.0", show_default=True,
+              help="L_geom uses the observed points within this many object diameters of their median (drops M^P "
+                   "pixels on the background); 'none': all of them, as in the paper.")
 @click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
 @click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
@@ -40,7 +43,7 @@ from .options import weights_from_options
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
-                 lr, score_threshold, crop_size, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
+                 lr, score_threshold, crop_size, geom_extent, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT with L_self (Self6D stage 2).
 
     A frozen copy of the stage-1 network gives the boxes and visible masks M^P; the network's poses are rendered and
@@ -48,6 +51,9 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     epochs.csv (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1)
     and curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
     """
+    extent = None if geom_extent.strip().lower() == "none" else float(geom_extent)
+    if extent is not None and not extent > 0:
+        raise click.BadParameter(f"must be positive or 'none', got {geom_extent}", param_hint="--geom-extent")
     doc = read_checkpoint(stage1)
     size = doc["config"].get("input_size")
     size = tuple(size) if size else None
@@ -62,6 +68,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
     cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
                          resume=resume, score_threshold=score_threshold, crop_size=crop_size,
+                         geom_extent=extent,
                          weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
                          alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
     click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "

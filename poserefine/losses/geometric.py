@@ -3,8 +3,9 @@
 P^S = backproject(D^S, M^P, K) and P^R = backproject(D^R, M^R, K) in camera space (metres). Nearest neighbours are
 found without gradient (a SciPy KD-tree on CPU, a chunked ``cdist`` on other devices); the distances to them are
 differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap with a
-seeded generator, and an optional outlier threshold drops pairs farther apart than it (for noisy depth and imperfect
-masks).
+seeded generator. Two optional robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor
+points farther than it from the median observed point (M^P pixels that spill onto a background lie farther from the
+object than the object is large), and ``max_distance`` drops pairs farther apart than it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from torch import Tensor, nn
 
 from ..geometry import backproject_depth
 
-__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss", "SensorCloud", "sensor_clouds"]
+__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss", "SensorCloud", "sensor_clouds", "within_extent"]
 
 
 def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
@@ -64,6 +65,15 @@ def _subsample(points: Tensor, cap: int, generator: torch.Generator) -> Tensor:
     return points[idx]
 
 
+def within_extent(points: Tensor, max_extent: float | None) -> Tensor:
+    """The points of ``(N, 3)`` no farther than ``max_extent`` (metres) from their coordinate-wise median; all of them
+    when ``max_extent`` is None or none would be left. The median lies on the object while most points do."""
+    if max_extent is None or len(points) == 0:
+        return points
+    keep = (points - points.median(dim=0).values).norm(dim=1) <= max_extent
+    return points[keep] if keep.any() else points
+
+
 @dataclass
 class SensorCloud:
     """The observed visible surface of one image, subsampled once, with its KD-tree (CPU) for repeated queries."""
@@ -73,15 +83,18 @@ class SensorCloud:
 
 
 def sensor_clouds(
-    sensor_depth: Tensor, target_mask: Tensor, K: Tensor, max_points: int = 2000, seed: int = 0
+    sensor_depth: Tensor, target_mask: Tensor, K: Tensor, max_points: int = 2000, seed: int = 0,
+    max_extent: float | None = None,
 ) -> list[SensorCloud]:
-    """P^S = backproject(D^S, M^P, K) per image of the batch, subsampled to ``max_points`` (seeded)."""
+    """P^S = backproject(D^S, M^P, K) per image of the batch, :func:`within_extent` ``max_extent``, subsampled to
+    ``max_points`` (seeded)."""
     B = sensor_depth.shape[0]
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
     out = []
     for i in range(B):
         gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
-        pts = _subsample(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5).detach(), max_points, gen)
+        observed = within_extent(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5).detach(), max_extent)
+        pts = _subsample(observed, max_points, gen)
         tree = None
         if pts.device.type == "cpu" and len(pts):
             from scipy.spatial import cKDTree
@@ -101,6 +114,7 @@ def geom_loss(
     max_distance: float | None = None,
     seed: int = 0,
     sensor: list[SensorCloud] | None = None,
+    max_extent: float | None = None,
 ) -> Tensor:
     """Chamfer distance between back-projected sensor and rendered depth, ``(B,)`` metres.
 
@@ -112,8 +126,9 @@ def geom_loss(
         K: ``(3, 3)`` or ``(B, 3, 3)`` intrinsics of these images (of the crop, for crops).
         max_points: cap on each cloud (seeded subsampling).
         max_distance: optional outlier threshold in metres.
-        sensor: ``sensor_clouds(sensor_depth, target_mask, K, max_points)`` when the sensor side is fixed over
+        sensor: ``sensor_clouds(sensor_depth, target_mask, K, max_points, seed, max_extent)`` when the sensor side is fixed over
             many calls (the sensor cloud is then subsampled once).
+        max_extent: drop sensor points farther than this (metres) from their median (:func:`within_extent`).
 
     An image whose sensor or rendered cloud is empty gets 0 (the mask term still acts on it).
     """
@@ -123,7 +138,8 @@ def geom_loss(
     for i in range(B):
         gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
         if sensor is None:
-            ps, tree = _subsample(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5), max_points, gen), None
+            observed = within_extent(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5), max_extent)
+            ps, tree = _subsample(observed, max_points, gen), None
         else:
             ps, tree = sensor[i].points, sensor[i].tree
         pr = backproject_depth(rendered_depth[i], Ks[i], rendered_mask[i] > 0.5)
@@ -137,9 +153,11 @@ def geom_loss(
 class GeomLoss(nn.Module):
     """Module form of :func:`geom_loss`."""
 
-    def __init__(self, max_points: int = 2000, max_distance: float | None = None, seed: int = 0):
+    def __init__(self, max_points: int = 2000, max_distance: float | None = None, seed: int = 0,
+                 max_extent: float | None = None):
         super().__init__()
-        self.max_points, self.max_distance, self.seed = max_points, max_distance, seed
+        self.max_points, self.max_distance, self.seed, self.max_extent = max_points, max_distance, seed, max_extent
 
     def forward(self, sensor_depth: Tensor, target_mask: Tensor, rendered_depth: Tensor, rendered_mask: Tensor, K: Tensor) -> Tensor:
-        return geom_loss(sensor_depth, target_mask, rendered_depth, rendered_mask, K, self.max_points, self.max_distance, self.seed)
+        return geom_loss(sensor_depth, target_mask, rendered_depth, rendered_mask, K, self.max_points, self.max_distance,
+                         self.seed, max_extent=self.max_extent)

@@ -83,6 +83,8 @@ class SelfLoss(nn.Module):
         perceptual: a :class:`PerceptualLoss` (pass one to share the network); built on demand when the weight
             is non-zero. When its weights are missing the term is reported as disabled.
         geom_max_points, geom_max_distance: see :func:`geom_loss`.
+        geom_max_extent: ``max_extent`` of :func:`geom_loss` in metres (None: every M^P point counts); ``prepare``
+            can override it per call (per object).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class SelfLoss(nn.Module):
         perceptual: PerceptualLoss | None = None,
         geom_max_points: int = 2000,
         geom_max_distance: float | None = None,
+        geom_max_extent: float | None = None,
     ):
         super().__init__()
         self.weights = weights or LossWeights()
@@ -99,6 +102,7 @@ class SelfLoss(nn.Module):
             self.perceptual = PerceptualLoss()
         self.geom_max_points = geom_max_points
         self.geom_max_distance = geom_max_distance
+        self.geom_max_extent = geom_max_extent
 
     def active_terms(self, has_depth: bool) -> tuple[str, ...]:
         """The terms that contribute, given whether sensor depth is available."""
@@ -114,14 +118,19 @@ class SelfLoss(nn.Module):
         return tuple(out)
 
     @torch.no_grad()
-    def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0) -> SensorCache:
-        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features)."""
+    def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0,
+                geom_max_extent: float | None = None) -> SensorCache:
+        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features).
+
+        ``geom_max_extent``: for these clouds instead of the module's (e.g. a multiple of this object's diameter).
+        """
+        extent = self.geom_max_extent if geom_max_extent is None else geom_max_extent
         active = self.active_terms(sensor_depth is not None)
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
         return SensorCache(
             ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
             pyramid=reference_pyramid(masked) if "ms_ssim" in active else None,
-            clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed) if "geom" in active else None,
+            clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed, extent) if "geom" in active else None,
             features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
         )
 
@@ -152,7 +161,7 @@ class SelfLoss(nn.Module):
             elif term == "geom":
                 terms[term] = geom_loss(
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
-                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
+                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds, self.geom_max_extent,
                 )
             if timings is not None:
                 timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start

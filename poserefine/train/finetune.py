@@ -57,6 +57,9 @@ class FinetuneConfig:
         score_threshold: teacher detections below this score are not used.
         crop_size, crop_scale: render/compare window (pixels) and its size relative to the M^P box.
         weights: the L_self weights (the refinement's defaults).
+        geom_extent: L_geom keeps the observed points within this many object diameters of their median
+            (:func:`poserefine.losses.geometric.within_extent`): teacher-mask pixels on the background behind the
+            object would otherwise pull it backwards. None: every M^P point counts, as in the paper.
         max_eval_images: images of the evaluation split per evaluation (None: all).
         stop_after: stop after this epoch (the lr schedule still spans ``epochs``).
     """
@@ -76,6 +79,7 @@ class FinetuneConfig:
     crop_scale: float = 1.5
     weights: LossWeights = field(default_factory=LossWeights)
     geom_max_points: int = 1000
+    geom_extent: float | None = 1.0
     aggregate: str = "product"
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
@@ -164,7 +168,8 @@ def self_supervised_loss(
         ok = ok & rend.hard_mask.flatten(1).any(1)
         inputs = LossInputs(sensor_rgb, target_t, rend.rgb, rend.soft_mask, rend.hard_mask, K_win,
                             sensor_depth if has_depth else None, rend.depth if has_depth else None)
-        cache = loss.prepare(sensor_rgb, target_t, sensor_depth if has_depth else None, K_win, seed)
+        extent = None if cfg.geom_extent is None else cfg.geom_extent * meshes[obj_id].diameter
+        cache = loss.prepare(sensor_rgb, target_t, sensor_depth if has_depth else None, K_win, seed, geom_max_extent=extent)
         total, terms = loss(inputs, seed=seed, cache=cache)
         ok = ok & torch.isfinite(total)
         if ok.any():

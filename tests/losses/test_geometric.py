@@ -86,3 +86,25 @@ def test_prepared_sensor_clouds_match_direct_loss_at_full_resolution():
     direct = geom_loss(sensor, m, rendered, m, K, max_points=5000)
     prepared = geom_loss(sensor, m, rendered, m, K, max_points=5000, sensor=sensor_clouds(sensor, m, K, 5000))
     assert torch.allclose(direct, prepared, rtol=1e-6)
+
+
+def test_max_extent_drops_a_mask_spill_onto_the_background():
+    from poserefine.losses import sensor_clouds
+
+    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+    sensor = torch.full((1, 64, 64), 1.0)  # a wall 1 m away
+    sensor[0, 16:48, 16:48] = 0.6  # the object: a 4 cm square at 0.6 m
+    obj = torch.zeros(1, 64, 64, dtype=torch.bool)
+    obj[0, 16:48, 16:48] = True
+    spill = obj.clone()
+    spill[0, 16:48, 48:54] = True  # M^P reaches 6 px onto the wall: 16 % of its pixels
+    rendered = torch.where(obj, sensor, torch.zeros_like(sensor))  # the render at the true pose
+    exact = geom_loss(sensor, spill, rendered, obj, K, max_points=10_000)
+    # the wall points are ~0.4 m from the object: they dominate the chamfer distance of a perfect pose
+    assert exact.item() > 0.05
+    robust = geom_loss(sensor, spill, rendered, obj, K, max_points=10_000, max_extent=0.1)
+    assert robust.item() == pytest.approx(0.0, abs=1e-6)
+    cloud = sensor_clouds(sensor, spill, K, 10_000, max_extent=0.1)[0].points
+    assert len(cloud) == 32 * 32 and torch.allclose(cloud[:, 2], torch.tensor(0.6))
+    # nothing is dropped from a cloud that lies within the extent
+    assert len(sensor_clouds(sensor, obj, K, 10_000, max_extent=0.1)[0].points) == 32 * 32
