@@ -117,3 +117,40 @@ def test_two_process_cpu_ddp_finetune(tmp_path):
     for rank in (0, 1):
         assert (tmp_path / f"rank{rank}.txt").read_text() == "STEPS 2"
     assert (tmp_path / "ft" / "model.pt").exists()
+
+
+class _FixedPose(torch.nn.Module):
+    """A student that returns given poses: isolates the loss from the network."""
+
+    def __init__(self, R: torch.Tensor, t: torch.Tensor):
+        super().__init__()
+        self.R, self.t, self.branches = R, t, torch.nn.Linear(1, 1)
+
+    def label_of(self, ids: torch.Tensor) -> torch.Tensor:
+        return ids * 0
+
+    def forward(self, images, K, rois, labels):
+        return {"R": self.R, "t": self.t}
+
+
+def test_geom_extent_ignores_teacher_mask_pixels_on_the_background():
+    import cv2
+
+    ds = ToyPoseDataset(1, size=(96, 64), seed=6)
+    it = ds[0]
+    batch = collate_pose_batch([it])
+    batch["depth"] = torch.where(batch["depth"] > 0, batch["depth"], torch.tensor(1.2))  # a wall behind the object
+    spilled = cv2.dilate(it["masks"][0].numpy().astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+
+    def teach(images, K):
+        return [[Detection(1, 1.0, it["boxes"][0].numpy(), None, spilled)]]
+
+    at_gt = _FixedPose(it["R"][:1].float(), it["t"][:1].float())
+    loss = SelfLoss(LossWeights().only("geom"), None, 2000)
+    geom = {}
+    for extent in (None, 1.0):
+        cfg = FinetuneConfig(crop_size=176, geom_extent=extent, geom_max_points=2000)
+        _, terms, used = self_supervised_loss(at_gt, teach, batch, {1: ds.mesh}, loss, cfg)
+        geom[extent] = terms["geom"]
+    # the wall points, ~0.8 m behind the object, dominate the chamfer distance of the true pose unless dropped
+    assert geom[None] > 0.05 and geom[1.0] < 0.005, geom
