@@ -34,6 +34,8 @@ from .options import weights_from_options
 @click.option("--geom-extent", default="1.0", show_default=True,
               help="L_geom uses the observed points within this many object diameters of their median (drops M^P "
                    "pixels on the background); 'none': all of them, as in the paper.")
+@click.option("--train", "trainable", type=click.Choice(["all", "branches"]), default="all", show_default=True,
+              help="What learns: the whole network (the paper), or only the ROI pose branches on stage-1 features.")
 @click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
 @click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
@@ -43,7 +45,7 @@ from .options import weights_from_options
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
-                 lr, score_threshold, crop_size, geom_extent, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
+                 lr, score_threshold, crop_size, geom_extent, trainable, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT with L_self (Self6D stage 2).
 
     A frozen copy of the stage-1 network gives the boxes and visible masks M^P; the network's poses are rendered and
@@ -68,7 +70,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
     cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
                          resume=resume, score_threshold=score_threshold, crop_size=crop_size,
-                         geom_extent=extent,
+                         geom_extent=extent, trainable=trainable,
                          weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
                          alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
     click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "

@@ -47,6 +47,7 @@ from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distr
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
 
 SELF_TERMS = ("total", "mask", "ab", "ms_ssim", "perceptual", "geom")
+TRAINABLE = ("all", "branches")
 
 
 @dataclass
@@ -61,6 +62,9 @@ class FinetuneConfig:
             (:func:`poserefine.losses.geometric.within_extent`): teacher-mask pixels on the background behind the
             object would otherwise pull it backwards. None: every M^P point counts, as in the paper.
         max_eval_images: images of the evaluation split per evaluation (None: all).
+        trainable: ``"all"`` (the paper) or ``"branches"``: only the ROI pose branches learn, the backbone, FPN and
+            detector stay as in stage 1, so the rotation branch moves only by its own gradient and not with features
+            shared with the translation (which L_geom drives far harder).
         stop_after: stop after this epoch (the lr schedule still spans ``epochs``).
     """
 
@@ -83,6 +87,7 @@ class FinetuneConfig:
     aggregate: str = "product"
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
+    trainable: str = "all"
     workers: int = 0
     # total gradient norm cap (as in stage 1: RAdam's first steps are un-normalised, and 100 L_geom is steep)
     max_grad_norm: float | None = 5.0
@@ -207,15 +212,16 @@ def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict])
     axes[1].set_ylim(0, 1)
     axes[1].set_xlabel("epoch")
     axes[1].set_title("evaluation split")
-    axes[1].legend(fontsize=8)
     for k, label in (("eval_rot_err_deg", "median rotation error [deg]"), ("eval_trans_err_cm", "median translation error [cm]")):
         if any(k in r for r in epochs):
             axes[2].plot(ep, [r.get(k, math.nan) for r in epochs], marker="o", label=label)
     axes[2].set_xlabel("epoch")
     axes[2].set_title("evaluation split: errors")
-    axes[2].legend(fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3)
+    for ax in axes[1:]:
+        if ax.get_lines():  # no evaluation split: no legend to draw
+            ax.legend(fontsize=8)
     fig.tight_layout()
     atomic_write(path, lambda p: fig.savefig(p, dpi=90))
     plt.close(fig)
@@ -278,6 +284,11 @@ def finetune(
     missing = [o for o in objects.obj_ids if o not in meshes]
     if missing:
         raise ValueError(f"no mesh for objects {missing}")
+    if cfg.trainable not in TRAINABLE:
+        raise ValueError(f"trainable must be one of {TRAINABLE}, got {cfg.trainable!r}")
+    if cfg.trainable == "branches":
+        for name, p in net.named_parameters():
+            p.requires_grad_(name.startswith("branches."))
     net.train()
     _freeze_batchnorm(net)
     model = net

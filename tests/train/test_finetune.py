@@ -4,6 +4,7 @@ curves, evaluates before and after, and resumes."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from poserefine.losses import LossWeights, SelfLoss
@@ -154,3 +155,25 @@ def test_geom_extent_ignores_teacher_mask_pixels_on_the_background():
         geom[extent] = terms["geom"]
     # the wall points, ~0.8 m behind the object, dominate the chamfer distance of the true pose unless dropped
     assert geom[None] > 0.05 and geom[1.0] < 0.005, geom
+
+
+def test_train_branches_only_keeps_the_stage1_features(tmp_path):
+    from poserefine.model.checkpoint import load_model
+
+    ds = ToyPoseDataset(3, size=(96, 64), seed=5)
+    net, objs = tiny(ds)
+    stage1 = save_checkpoint(tmp_path / "stage1.pt", net, objs)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    changed = {}
+    for trainable in ("all", "branches"):
+        # two steps: the pose outputs start at zero weights, so the layers below them get gradients from the second on
+        cfg = FinetuneConfig(out_dir=str(tmp_path / trainable), epochs=2, batch_size=3, weights=WEIGHTS, crop_size=176,
+                             score_threshold=0.0, geom_max_points=200, trainable=trainable)
+        finetune(cfg, stage1, ds, {1: ds.mesh}, log=None)
+        after = load_model(tmp_path / trainable / "model.pt").state_dict()
+        changed[trainable] = {k.split(".")[0] for k, v in after.items()
+                              if v.is_floating_point() and not torch.equal(v, before[k])}
+    assert {"backbone", "branches"} <= changed["all"]
+    assert changed["branches"] == {"branches"}
+    with pytest.raises(ValueError, match="trainable"):
+        finetune(FinetuneConfig(out_dir=str(tmp_path / "bad"), trainable="everything"), stage1, ds, {1: ds.mesh}, log=None)
