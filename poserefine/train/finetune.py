@@ -188,22 +188,37 @@ def self_supervised_loss(
     return mean, {k: v / used for k, v in term_sums.items()}, used
 
 
+def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over up to ``window`` finite values (NaN where a step used no detection is skipped)."""
+    finite = np.isfinite(values)
+    csum = np.concatenate([[0.0], np.cumsum(np.where(finite, values, 0.0))])
+    count = np.concatenate([[0], np.cumsum(finite)])
+    lo = np.maximum(np.arange(len(values)) + 1 - window, 0)
+    n = count[1:] - count[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (csum[1:] - csum[lo]) / n, np.nan)
+
+
 def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> Path:
     """Loss terms against the step, and the evaluation metrics against the epoch (epoch 0 = the stage-1 model)."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    steps = [r["step"] for r in iterations]
+    steps = np.array([r["step"] for r in iterations], dtype=float)
+    window = max(1, len(steps) // 25)  # batches of 3 frames are noisy: the trend is the running mean
     for k in SELF_TERMS:
-        vals = [r.get(k, math.nan) for r in iterations]
-        if any(math.isfinite(v) for v in vals):
-            axes[0].plot(steps, vals, label=f"L_{k}" if k != "total" else "L_self", lw=2 if k == "total" else 1)
+        vals = np.array([r.get(k, math.nan) for r in iterations], dtype=float)
+        if np.isfinite(vals).any():
+            line, = axes[0].plot(steps, vals, lw=0.5, alpha=0.3)
+            axes[0].plot(steps, _running_mean(vals, window), color=line.get_color(), lw=2 if k == "total" else 1.2,
+                         label=f"L_{k}" if k != "total" else "L_self")
     axes[0].set_yscale("log")
     axes[0].set_xlabel("step")
-    axes[0].set_title("self-supervised loss (training batches)")
+    axes[0].set_title(f"self-supervised loss (training batches; lines: mean of {window})")
     axes[0].legend(fontsize=7)
     ep = [r["epoch"] for r in epochs]
     for k, label in (("eval_add_recall", "ADD(-S) recall"), ("eval_mask_iou", "mask IoU"), ("eval_det_recall", "detection recall")):
@@ -211,6 +226,8 @@ def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict])
             axes[1].plot(ep, [r.get(k, math.nan) for r in epochs], marker="o", label=label)
     axes[1].set_ylim(0, 1)
     axes[1].set_xlabel("epoch")
+    for ax in axes[1:]:
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     axes[1].set_title("evaluation split")
     for k, label in (("eval_rot_err_deg", "median rotation error [deg]"), ("eval_trans_err_cm", "median translation error [cm]")):
         if any(k in r for r in epochs):

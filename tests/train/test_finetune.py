@@ -177,3 +177,11 @@ def test_train_branches_only_keeps_the_stage1_features(tmp_path):
     assert changed["branches"] == {"branches"}
     with pytest.raises(ValueError, match="trainable"):
         finetune(FinetuneConfig(out_dir=str(tmp_path / "bad"), trainable="everything"), stage1, ds, {1: ds.mesh}, log=None)
+
+
+def test_running_mean_of_the_loss_curve_skips_steps_without_detections():
+    from poserefine.train.finetune import _running_mean
+
+    got = _running_mean(np.array([1.0, np.nan, 3.0, 5.0]), 2)
+    assert np.allclose(got, [1.0, 1.0, 3.0, 4.0])
+    assert np.isnan(_running_mean(np.array([np.nan, np.nan]), 2)).all()
