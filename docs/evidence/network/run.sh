@@ -27,8 +27,9 @@ python docs/evidence/network/eval_stage1.py "$DATA" 5 "$OUT/stage1/model.pt" val
 
 # stage 2: fine-tune on the 300 unlabeled target frames (no label read), evaluated on the 100 held-out target frames
 # before training and after every epoch. No AlexNet weights can be downloaded here, so the perceptual term is off.
+# (These runs predate --geom-extent: `--geom-extent none` gives what they ran.)
 poserefine finetune "$DATA" --split train_target --model "$OUT/stage1/model.pt" --eval-split test_target --epochs 4 \
-    --max-eval-images 100 --disable perceptual --score-threshold 0.05 --out "$OUT/stage2"
+    --max-eval-images 100 --disable perceptual --score-threshold 0.05 --geom-extent none --out "$OUT/stage2"
 
 # The same two stages on a narrower set of views (elevation 20..50 deg, azimuth 0..90 deg, in-plane +-15 deg,
 # 0.6-0.9 m), where a CPU-trained stage-1 network gets most rotations within L_self's basin.
@@ -44,4 +45,47 @@ poserefine train "$DATA" --split train_narrow --val-split val_narrow --objects 5
     --out "$OUT/stage1_narrow"
 poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_narrow/model.pt" \
     --eval-split test_target_narrow --epochs 4 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
-    --out "$OUT/stage2_narrow"
+    --geom-extent none --out "$OUT/stage2_narrow"
+
+# Why stage 2 did not help, measured on the held-out target frames at the stage-1 poses (1 thread, ~2 min each):
+# L_self per term at the stage-1 and at the true pose, without and with the geometric extent, and whether each
+# term's gradient points towards the truth.
+python docs/evidence/network/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 none \
+    docs/evidence/network/stage2_loss_at_gt_extent_none.json
+python docs/evidence/network/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 1.0 \
+    docs/evidence/network/stage2_loss_at_gt_extent_1.json
+python docs/evidence/network/descent_directions.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 \
+    docs/evidence/network/stage2_descent_directions.json
+# per-frame refinement of the stage-1 poses with the teacher's masks (60 held-out frames, 2 workers, 9 min)
+OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-model "$OUT/stage1_narrow/model.pt" \
+    --iters 100 --disable perceptual --limit 60 --workers 2 --out "$OUT/refine_narrow"
+
+# the 300-frame network of above on the 300 frames it trained on (their labels read only here); the 300-frame run
+# again with the geometric extent (the default now; stopped by hand after epoch 2)
+python docs/evidence/network/compare_checkpoints.py "$DATA" train_target_narrow 300 "$OUT/stage1_narrow/model.pt" \
+    "$OUT/stage2_narrow/model.pt" docs/evidence/network/stage2_narrow_300_trainframes.json
+poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_narrow/model.pt" \
+    --eval-split test_target_narrow --epochs 4 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
+    --out "$OUT/stage2_narrow_extent"
+
+# Stage 2 that works: 2400 unlabeled target frames (8x more, so the network cannot fit each frame's error), the
+# geometric extent (default 1 diameter), lr 3e-5; 2 epochs = 1600 steps of 3 frames (63 min beside other runs).
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 2400 --seed 24 --light harsh --depth-noise kinect \
+    --split train_target_narrow_2400
+OMP_NUM_THREADS=1 "${NARROW[@]}" --n-images 500 --seed 25 --light harsh --depth-noise kinect --split test_target_narrow_500
+OMP_NUM_THREADS=1 poserefine finetune "$DATA" --split train_target_narrow_2400 --model "$OUT/stage1_narrow/model.pt" \
+    --eval-split test_target_narrow --epochs 2 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
+    --lr 3e-5 --out "$OUT/stage2_narrow_2400"
+# the same with the paper's lr 1e-4, and with only the ROI branches learning (both worse at epoch 1; stopped by hand
+# after that evaluation to give the CPU to the run above)
+OMP_NUM_THREADS=1 poserefine finetune "$DATA" --split train_target_narrow_2400 --model "$OUT/stage1_narrow/model.pt" \
+    --eval-split test_target_narrow --epochs 2 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
+    --out "$OUT/stage2_narrow_2400_lr1e-4"
+OMP_NUM_THREADS=1 poserefine finetune "$DATA" --split train_target_narrow_2400 --model "$OUT/stage1_narrow/model.pt" \
+    --eval-split test_target_narrow --epochs 2 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
+    --train branches --out "$OUT/stage2_narrow_2400_branches"
+# paired check on 500 further held-out frames, and on 300 of the frames it trained on (their labels used only here)
+python docs/evidence/network/compare_checkpoints.py "$DATA" test_target_narrow_500 500 "$OUT/stage1_narrow/model.pt" \
+    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_heldout500.json
+python docs/evidence/network/compare_checkpoints.py "$DATA" train_target_narrow_2400 300 "$OUT/stage1_narrow/model.pt" \
+    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_trainframes300.json
