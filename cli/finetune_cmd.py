@@ -14,7 +14,7 @@ from poserefine.synth.dataset import PoseDataset, UnlabeledFrames
 from poserefine.train.finetune import FinetuneConfig, finetune
 
 from .common import handle_errors, parse_ids
-from .options import weights_from_options
+from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 
 
 @click.command("finetune")
@@ -31,9 +31,7 @@ from .options import weights_from_options
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
 @click.option("--score-threshold", type=float, default=0.3, show_default=True, help="Teacher detections used above this score.")
 @click.option("--crop-size", type=int, default=256, show_default=True, help="Render/compare window, pixels (MS-SSIM needs >= 161).")
-@click.option("--geom-extent", default="1.0", show_default=True,
-              help="L_geom uses the observed points within this many object diameters of their median (drops M^P "
-                   "pixels on the background); 'none': all of them, as in the paper.")
+@click.option("--geom-extent", type=GEOM_EXTENT, default="1.0", show_default=True, help=GEOM_EXTENT_HELP)
 @click.option("--train", "trainable", type=click.Choice(["all", "branches"]), default="all", show_default=True,
               help="What learns: the whole network (the paper), or only the ROI pose branches on stage-1 features.")
 @click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
@@ -53,9 +51,6 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     epochs.csv (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1)
     and curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
     """
-    extent = None if geom_extent.strip().lower() == "none" else float(geom_extent)
-    if extent is not None and not extent > 0:
-        raise click.BadParameter(f"must be positive or 'none', got {geom_extent}", param_hint="--geom-extent")
     doc = read_checkpoint(stage1)
     size = doc["config"].get("input_size")
     size = tuple(size) if size else None
@@ -70,7 +65,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
     cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
                          resume=resume, score_threshold=score_threshold, crop_size=crop_size,
-                         geom_extent=extent, trainable=trainable,
+                         geom_extent=geom_extent, trainable=trainable,
                          weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
                          alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
     click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "

@@ -10,8 +10,33 @@ from poserefine.losses import TERMS, LossWeights
 from poserefine.refine import RefineConfig
 
 
+class GeomExtentType(click.ParamType):
+    """``--geom-extent``: a positive multiple of the object diameter, or ``none``."""
+
+    name = "diameters|none"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, float):
+            return value
+        if str(value).strip().lower() == "none":
+            return None
+        try:
+            extent = float(value)
+        except ValueError:
+            self.fail(f"expected a number of diameters or 'none', got {value!r}", param, ctx)
+        if not extent > 0:
+            self.fail(f"must be positive or 'none', got {value!r}", param, ctx)
+        return extent
+
+
+GEOM_EXTENT = GeomExtentType()
+GEOM_EXTENT_HELP = ("L_geom uses the observed points within this many object diameters of their median (drops M^P "
+                    "pixels on a background behind the object); 'none': all of them, as in the paper.")
+
+
 def refine_options(fn):
-    """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, weights, device."""
+    """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, geometric extent, weights,
+    device."""
     options = [
         click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
@@ -22,6 +47,7 @@ def refine_options(fn):
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
                      help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
                           "RGB-only refinement from drifting away along z)."),
+        click.option("--geom-extent", type=GEOM_EXTENT, default="none", show_default=True, help=GEOM_EXTENT_HELP),
         click.option("--alexnet-weights", type=click.Path(path_type=Path),
                      help="ImageNet AlexNet state dict for the perceptual term."),
         click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda)."),
@@ -38,6 +64,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
     return w.without(*disable) if disable else w
 
 
-def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str) -> RefineConfig:
+def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
+                        geom_extent: float | None = None) -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
-                        device=device, aggregate=aggregate)
+                        device=device, aggregate=aggregate, geom_extent=geom_extent)

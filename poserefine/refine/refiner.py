@@ -53,6 +53,9 @@ class RefineConfig:
     crop_scale: float = 1.5
     geom_max_points: int = 2000
     geom_max_distance: float | None = None
+    # L_geom keeps the observed points within this many object diameters of their median (None: all, as in the
+    # paper); predicted masks that spill onto a background behind the object otherwise pull it backwards
+    geom_extent: float | None = None
     seed: int = 0
     device: str = "cpu"
     # silhouette blur in squared crop pixels (None: the renderer's DIB-R default)
@@ -225,7 +228,8 @@ class Refiner:
             for n in notes:
                 n.append("perceptual term off: no ImageNet AlexNet weights")
 
-        cache = self.loss.prepare(sensor_rgb, target_t, sensor_depth, K_win, cfg.seed)
+        extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter
+        cache = self.loss.prepare(sensor_rgb, target_t, sensor_depth, K_win, cfg.seed, geom_max_extent=extent)
         torch.manual_seed(cfg.seed)
         w = torch.zeros(B, 3, **f32, requires_grad=True)
         t = t_init.clone().requires_grad_(True)

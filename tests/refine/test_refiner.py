@@ -103,3 +103,19 @@ def test_nearest_aggregation_is_passed_to_the_renderer(case):
     b = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
     # the nearest-edge band is narrower on this 16k-face mesh, so the background half of L_mask is lower
     assert b.iterations[0]["mask"] < a.iterations[0]["mask"]
+
+
+def test_geom_extent_drops_mask_pixels_on_a_far_background(case):
+    import cv2
+
+    frame, mesh, inst, mask = case
+    # the object in front of a wall 1 m behind it, and a target mask that spills 6 px onto the wall
+    depth = np.where(mask, frame.depth, np.float32(frame.depth[mask].mean() + 1.0)).astype(np.float32)
+    far = Frame(frame.rgb, frame.K, depth, "wall")
+    spilled = cv2.dilate(mask.astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
+    geom = {}
+    for extent in (None, 1.0):
+        res = Refiner(RefineConfig(iters=1, weights=LossWeights().only("geom"), geom_extent=extent)).refine(
+            far, mesh, inst.pose, spilled)
+        geom[extent] = res.iterations[0]["geom"]  # at the true pose
+    assert geom[None] > 0.05 and geom[1.0] < 0.01, geom
