@@ -59,6 +59,8 @@ python docs/evidence/network/descent_directions.py "$DATA" test_target_narrow "$
 # per-frame refinement of the stage-1 poses with the teacher's masks (60 held-out frames, 2 workers, 9 min)
 OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-model "$OUT/stage1_narrow/model.pt" \
     --iters 100 --disable perceptual --limit 60 --workers 2 --out "$OUT/refine_narrow"
+OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-model "$OUT/stage1_narrow/model.pt" \
+    --iters 100 --disable perceptual --limit 60 --workers 1 --geom-extent 1 --out "$OUT/refine_narrow_extent"
 
 # the 300-frame network of above on the 300 frames it trained on (their labels read only here); the 300-frame run
 # again with the geometric extent (the default now; stopped by hand after epoch 2)
