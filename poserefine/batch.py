@@ -113,6 +113,8 @@ class BatchSettings:
         """The settings that change results (a rerun must match them to resume)."""
         cfg = dataclasses.asdict(self.config)
         cfg.pop("device", None)
+        if cfg.get("geom_extent") is None:  # off, as before the option existed: runs started then still resume
+            cfg.pop("geom_extent", None)
         doc = {"dataset": dataclasses.asdict(self.dataset), "config": cfg, "decimate": self.decimate,
                "log_iterations": self.log_iterations}
         return json.loads(json.dumps(doc, default=str))  # the form it has when read back from batch.json

@@ -135,3 +135,13 @@ def test_two_workers_give_the_same_poses_and_shards_merge(sample, tmp_path):
     assert len(read_results_csv(tmp_path / "merged.csv")) == 4
     with pytest.raises(InputError, match="overlapping"):
         merge_results([one.out_dir, p1], tmp_path / "bad.csv")
+
+
+def test_fingerprint_has_the_geometric_extent_only_when_it_is_on(sample):
+    import dataclasses
+
+    spec = sample[0]
+    off = BatchSettings(spec, FAST).fingerprint()
+    assert "geom_extent" not in off["config"]  # runs from before the option resume unchanged
+    on = BatchSettings(spec, dataclasses.replace(FAST, geom_extent=1.0)).fingerprint()
+    assert on["config"]["geom_extent"] == 1.0 and on != off
