@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
-from poserefine.pose import perturb_pose
+from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from poserefine.bop import BopDataset
-from poserefine.icp import icp_refine
+from poserefine.io.bop import BopDataset
+from poserefine.refine.icp import icp_refine
 from poserefine.losses import LossWeights
-from poserefine.metrics import add_error, adds_error, rotation_error_deg, translation_error
-from poserefine.pose import perturb_pose
+from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
+from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
 
 LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import click
 
-from poserefine.batch import (
+from poserefine.runs.batch import (
     MASK_MODES, BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
 )
-from poserefine.bop import parse_symmetric_spec, read_results_csv
+from poserefine.io.bop import parse_symmetric_spec, read_results_csv
 from poserefine.errors import InputError
-from poserefine.folder import FolderDataset
+from poserefine.io.folder import FolderDataset
 from poserefine.io.frame import parse_K
 
 from .common import handle_errors, parse_ids

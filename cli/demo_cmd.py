@@ -6,12 +6,12 @@ from pathlib import Path
 
 import click
 
-from poserefine.bop import PoseEstimate
-from poserefine.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo
-from poserefine.evaluation import evaluate, format_table, summarize, write_evaluation
+from poserefine.io.bop import PoseEstimate
+from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo
+from poserefine.eval.evaluation import evaluate, format_table, summarize, write_evaluation
 from poserefine.losses import LossWeights, PerceptualLoss
 from poserefine.refine import GroundTruth, RefineConfig, Refiner
-from poserefine.report import summary_lines, write_refine_outputs
+from poserefine.runs.report import summary_lines, write_refine_outputs
 
 from .common import IterationBar, handle_errors
 

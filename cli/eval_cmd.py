@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from poserefine.bop import BopDataset, parse_symmetric_spec, read_results_csv
-from poserefine.evaluation import evaluate, format_table, summarize, write_evaluation
+from poserefine.io.bop import BopDataset, parse_symmetric_spec, read_results_csv
+from poserefine.eval.evaluation import evaluate, format_table, summarize, write_evaluation
 
 from .common import handle_errors, parse_ids
 

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import click
 
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
 from poserefine.losses import TERMS
 from poserefine.model import read_checkpoint
-from poserefine.synth.dataset import PoseDataset, UnlabeledFrames
+from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.train.finetune import FinetuneConfig, finetune
 
 from .common import handle_errors, parse_ids

@@ -8,14 +8,14 @@ from pathlib import Path
 import click
 import numpy as np
 
-from poserefine.bop import read_results_csv, select_estimate
+from poserefine.io.bop import read_results_csv, select_estimate
 from poserefine.errors import InputError, require_file
 from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
 from poserefine.io.mesh import load_mesh
 from poserefine.losses import PerceptualLoss
-from poserefine.pose import Pose
+from poserefine.geometry.pose import Pose
 from poserefine.refine import GroundTruth, Refiner
-from poserefine.report import summary_lines, write_refine_outputs
+from poserefine.runs.report import summary_lines, write_refine_outputs
 
 from .common import IterationBar, handle_errors
 from .options import config_from_options, refine_options

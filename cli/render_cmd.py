@@ -7,13 +7,13 @@ from pathlib import Path
 import click
 import numpy as np
 
-from poserefine.bop import read_results_csv, select_estimate
+from poserefine.io.bop import read_results_csv, select_estimate
 from poserefine.errors import InputError
 from poserefine.io.files import atomic_write
 from poserefine.io.frame import load_rgb, parse_K
 from poserefine.io.mesh import load_mesh
 from poserefine.render import render_mesh
-from poserefine.visualize import PoseLayer, draw_pose_overlay, save_png
+from poserefine.viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
 from .common import handle_errors
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import click
 
-from poserefine.batch import DatasetSpec
-from poserefine.bop import parse_symmetric_spec
+from poserefine.runs.batch import DatasetSpec
+from poserefine.io.bop import parse_symmetric_spec
 from poserefine.errors import InputError
-from poserefine.study import StudyConfig, run_study
+from poserefine.runs.study import StudyConfig, run_study
 
 from .common import handle_errors, parse_ids
 from .options import config_from_options, refine_options

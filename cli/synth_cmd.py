@@ -8,7 +8,7 @@ import click
 
 from poserefine.errors import InputError
 from poserefine.io.frame import load_camera, parse_K
-from poserefine.synth.augment import PhotometricAugment
+from poserefine.data.augment import PhotometricAugment
 from poserefine.synth.generate import (
     DEPTH_NOISE_PRESETS,
     LIGHTING_PRESETS,

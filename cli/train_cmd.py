@@ -9,7 +9,7 @@ import click
 from poserefine.errors import InputError
 from poserefine.model import NetworkConfig, ObjectSet
 from poserefine.train import TrainConfig, train
-from poserefine.train.data import open_pose_dataset
+from poserefine.data.loading import open_pose_dataset
 
 from .common import handle_errors, parse_ids
 

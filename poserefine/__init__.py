@@ -1,0 +1,68 @@
+"""poserefine: refine the 6D pose of a known object in an RGB-D frame by differentiable rendering (Self6D).
+
+Poses are model-to-camera (``X_cam = R @ X_model + t``), in metres, in the OpenCV camera (x right, y down,
+z forward). The public API is importable from here; names load on first use, so ``import poserefine`` stays cheap
+(and the CLI can set thread policies before torch starts)::
+
+    from poserefine import BopDataset, Refiner, RefineConfig, read_results_csv
+
+See ``docs/architecture.md`` for the package map and the data path.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    # geometry
+    "Pose": "geometry.pose",
+    "perturb_pose": "geometry.pose",
+    # io
+    "Frame": "io.frame",
+    "load_frame": "io.frame",
+    "Mesh": "io.mesh",
+    "load_mesh": "io.mesh",
+    "BopDataset": "io.bop",
+    "PoseEstimate": "io.bop",
+    "read_results_csv": "io.bop",
+    "write_results_csv": "io.bop",
+    "FolderDataset": "io.folder",
+    "open_dataset": "io.folder",
+    # render
+    "Renderer": "render.renderer",
+    "RenderMesh": "render.mesh_data",
+    # losses
+    "LossWeights": "losses.self_loss",
+    "SelfLoss": "losses.self_loss",
+    # refine
+    "Refiner": "refine.refiner",
+    "RefineConfig": "refine.refiner",
+    "RefineResult": "refine.refiner",
+    "GroundTruth": "refine.refiner",
+    "icp_refine": "refine.icp",
+    # eval
+    "evaluate": "eval.evaluation",
+    "summarize": "eval.evaluation",
+    "format_table": "eval.evaluation",
+    # runs
+    "run_batch": "runs.batch",
+    "run_study": "runs.study",
+    # errors
+    "InputError": "errors",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'poserefine' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

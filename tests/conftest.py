@@ -20,7 +20,7 @@ def ycbv_root() -> Path:
 
 @pytest.fixture(scope="session")
 def ycbv():
-    from poserefine.bop import BopDataset
+    from poserefine.io.bop import BopDataset
 
     return BopDataset(YCBV, symmetric_obj_ids=(14, 21))
 

@@ -45,7 +45,7 @@ class ObjectSet:
     def from_bop(cls, root: str | Path, obj_ids: Sequence[int] | None = None, split: str = "test", n_points: int = 500,
                  symmetric_obj_ids: Sequence[int] = (), seed: int = 0) -> "ObjectSet":
         """Objects of a BOP root (``models/``); all of models_info.json when ``obj_ids`` is None."""
-        from ..bop import BopDataset
+        from ..io.bop import BopDataset
 
         ds = BopDataset(root, split=split, symmetric_obj_ids=symmetric_obj_ids)
         ids = sorted(ds.objects) if obj_ids is None else [int(i) for i in obj_ids]

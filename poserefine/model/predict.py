@@ -17,7 +17,7 @@ import torch
 
 from ..io.files import atomic_write, atomic_write_text
 from ..io.frame import Frame
-from ..pose import Pose
+from ..geometry.pose import Pose
 from .checkpoint import load_model
 from .network import Self6DNet
 from .roi import paste_masks
@@ -122,12 +122,12 @@ def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, sp
                     score_threshold: float = 0.05, max_per_object: int = 1,
                     on_image: Callable[[int, int], None] | None = None) -> dict:
     """Run the network on every image of a BOP split (``root`` a BOP root, or an opened dataset such as a
-    :class:`poserefine.folder.FolderDataset`) and write ``out_dir/results.csv`` (BOP results: poses, scores,
+    :class:`poserefine.io.folder.FolderDataset`) and write ``out_dir/results.csv`` (BOP results: poses, scores,
     per-image seconds) and ``out_dir/mask_pred/<scene:06d>/mask_pred_info.json`` with the predicted visible masks.
 
     Returns a summary dict (images, detections, seconds per image).
     """
-    from ..bop import BopDataset, PoseEstimate, write_results_csv
+    from ..io.bop import BopDataset, PoseEstimate, write_results_csv
 
     net = load_model(model, device) if isinstance(model, (str, Path)) else model
     ds = root if isinstance(root, BopDataset) else BopDataset(root, split=split)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..imaging import dilate_mask, largest_component, mask_bbox
+from ..geometry.image import dilate_mask, largest_component, mask_bbox
 
 __all__ = ["fallback_mask"]
 

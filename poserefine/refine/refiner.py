@@ -24,12 +24,12 @@ import torch
 
 from ..errors import InputError
 from ..geometry import crop_camera, rotvec_to_matrix, square_crop_box
-from ..imaging import crop_image, mask_bbox
+from ..geometry.image import crop_image, mask_bbox
 from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import LossInputs, LossWeights, PerceptualLoss, SelfLoss
-from ..metrics import add_or_adds_error, rotation_error_deg, translation_error
-from ..pose import Pose
+from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
+from ..geometry.pose import Pose
 from ..render import render
 from ..render.mesh_data import cached_render_mesh
 from .masks import fallback_mask

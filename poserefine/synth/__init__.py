@@ -4,7 +4,7 @@
 Poses are model-to-camera in the OpenCV camera (x right, y down, z forward); metres inside, millimetres in files.
 """
 
-from .augment import PhotometricAugment
-from .dataset import PoseDataset, UnlabeledFrames, collate_pose_batch
+from ..data.augment import PhotometricAugment
+from ..data.datasets import PoseDataset, UnlabeledFrames, collate_pose_batch
 
 __all__ = ["PoseDataset", "UnlabeledFrames", "collate_pose_batch", "PhotometricAugment"]

@@ -8,7 +8,7 @@ depth over a random plane, with an optional sensor-like noise model), optional p
 Output ``ROOT/<split>/<scene:06d>/`` with ``rgb/``, ``depth/``, ``mask/`` (each object rendered alone),
 ``mask_visib/`` (its visible part), ``scene_gt.json``, ``scene_gt_info.json`` (as bop_toolkit's ``calc_gt_info``)
 and ``scene_camera.json``, plus ``ROOT/models/`` (``obj_*.ply`` in mm, ``models_info.json``), so that
-``BopDataset(ROOT, split="train_synth")`` and :class:`~poserefine.synth.dataset.PoseDataset` read it.
+``BopDataset(ROOT, split="train_synth")`` and :class:`~poserefine.data.datasets.PoseDataset` read it.
 
 Poses are model-to-camera in the OpenCV camera (x right, y down, z forward); metres here, millimetres in files.
 Every image is drawn from its own generator seeded by ``(seed, image index)``: the same arguments give the same bytes,
@@ -32,10 +32,10 @@ import torch
 from ..errors import InputError
 from ..io.files import atomic_write, atomic_write_text
 from ..io.mesh import Mesh
-from ..pose import Pose
+from ..geometry.pose import Pose
 from ..render import render_mesh
 from ..render.interpolate import Fragments, interpolate
-from .augment import PhotometricAugment
+from ..data.augment import PhotometricAugment
 
 __all__ = [
     "LightingConfig",

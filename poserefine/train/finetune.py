@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..geometry import crop_camera, square_crop_box
-from ..imaging import crop_image, mask_bbox
+from ..geometry.image import crop_image, mask_bbox
 from ..io.files import atomic_write
 from ..io.mesh import Mesh
 from ..losses import LossInputs, LossWeights, PerceptualLoss, SelfLoss
@@ -41,7 +41,7 @@ from ..model.predict import predict_images
 from ..refine.optim import make_optimizer
 from ..render import render
 from ..render.mesh_data import cached_render_mesh
-from .evaluate import evaluate
+from ..eval.network_eval import evaluate
 from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distributed, write_rows_csv
 
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
@@ -280,7 +280,7 @@ def finetune(
     """Fine-tune the network of the checkpoint ``stage1`` on ``train_set`` (unlabeled frames) and return the curves.
 
     Writes ``last.pt`` (every epoch; ``resume`` continues from it), ``model.pt``, ``iterations.csv``, ``epochs.csv``
-    and ``curves.png`` into ``cfg.out_dir``. ``eval_set`` items are :class:`poserefine.synth.dataset.PoseDataset`
+    and ``curves.png`` into ``cfg.out_dir``. ``eval_set`` items are :class:`poserefine.data.datasets.PoseDataset`
     items (with ground truth, used only for the curves).
     """
     world, rank, device = setup_distributed(cfg.device)

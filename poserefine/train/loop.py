@@ -31,8 +31,8 @@ from ..model.checkpoint import ObjectSet, read_checkpoint, save_checkpoint
 from ..model.loss import LossWeights, Stage1Loss, jitter_boxes
 from ..model.network import NetworkConfig, Self6DNet
 from ..refine.optim import make_optimizer
-from .data import collate_pose_batch
-from .evaluate import evaluate
+from ..data.loading import collate_pose_batch
+from ..eval.network_eval import evaluate
 
 __all__ = ["TrainConfig", "train", "lr_at", "TERMS"]
 

@@ -4,9 +4,9 @@ import shutil
 
 from click.testing import CliRunner
 
-from poserefine.bop import PoseEstimate, read_results_csv, write_results_csv
+from poserefine.io.bop import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.cli.main import cli
-from poserefine.study import perturbed_estimates
+from poserefine.runs.study import perturbed_estimates
 from tests.conftest import FOAM_BRICK, YCBV
 
 FAST = ["--iters", "2", "--disable", "perceptual"]

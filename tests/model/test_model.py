@@ -199,8 +199,8 @@ def test_point_matching_loss_values_and_symmetry():
 
 
 def _batch(n=2, seed=0):
-    from poserefine.train.toy import ToyPoseDataset
-    from poserefine.train.data import collate_pose_batch
+    from tests.toy import ToyPoseDataset
+    from poserefine.data.loading import collate_pose_batch
 
     ds = ToyPoseDataset(n, size=(128, 96), seed=seed)
     return ds, collate_pose_batch([ds[i] for i in range(n)])

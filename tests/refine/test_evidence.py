@@ -9,8 +9,8 @@ errors at least halve. The brick is evaluated with strict ADD here (bop_toolkit 
 import numpy as np
 
 from poserefine.losses import LossWeights
-from poserefine.metrics import add_error, adds_error, rotation_error_deg, translation_error
-from poserefine.pose import perturb_pose
+from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
+from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
 from tests.conftest import FOAM_BRICK
 

@@ -6,7 +6,7 @@ import pytest
 from poserefine.errors import InputError
 from poserefine.io.frame import Frame
 from poserefine.losses import LossWeights
-from poserefine.pose import Pose, perturb_pose
+from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, fallback_mask
 from tests.conftest import FOAM_BRICK
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
-from poserefine.pose import Pose
-from poserefine.synth.dataset import PoseDataset
+from poserefine.geometry.pose import Pose
+from poserefine.data.datasets import PoseDataset
 from poserefine.synth.generate import (
     DEFAULT_K,
     DEPTH_NOISE_PRESETS,

@@ -12,9 +12,9 @@ from poserefine.model import NetworkConfig, ObjectSet, Self6DNet
 from poserefine.model.checkpoint import save_checkpoint
 from poserefine.model.predict import Detection
 from poserefine.refine.optim import make_optimizer
-from poserefine.synth.dataset import collate_pose_batch
+from poserefine.data.datasets import collate_pose_batch
 from poserefine.train.finetune import FinetuneConfig, finetune, self_supervised_loss
-from poserefine.train.toy import ToyPoseDataset
+from tests.toy import ToyPoseDataset
 
 WEIGHTS = LossWeights().without("perceptual")
 
@@ -101,7 +101,7 @@ def test_two_process_cpu_ddp_finetune(tmp_path):
         import torch, torch.distributed as dist
         from poserefine.losses import LossWeights
         from poserefine.train.finetune import FinetuneConfig, finetune
-        from poserefine.train.toy import ToyPoseDataset
+        from tests.toy import ToyPoseDataset
         torch.set_num_threads(1)
         ds = ToyPoseDataset(4, size=(96, 64), seed=6)
         cfg = FinetuneConfig(out_dir={str(tmp_path / 'ft')!r}, epochs=1, batch_size=2, crop_size=176, score_threshold=0.0,

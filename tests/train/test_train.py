@@ -15,14 +15,14 @@ import torch
 
 from poserefine.model import NetworkConfig, ObjectSet, load_model, read_checkpoint
 from poserefine.train import TrainConfig, lr_at, train
-from poserefine.train.toy import ToyPoseDataset
+from tests.toy import ToyPoseDataset
 
 REPO = Path(__file__).resolve().parents[2]
 
 SETUP = """
 import numpy as np, torch
 from poserefine.model import NetworkConfig, ObjectSet
-from poserefine.train.toy import ToyPoseDataset
+from tests.toy import ToyPoseDataset
 
 def setup(n=8):
     ds = ToyPoseDataset(n, size=(96, 64))

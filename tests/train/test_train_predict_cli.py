@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 from click.testing import CliRunner
 
-from poserefine.bop import read_results_csv
+from poserefine.io.bop import read_results_csv
 from poserefine.cli.main import cli
 from poserefine.model import load_model
 from poserefine.model.predict import predict_frame
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 
 
 def test_train_then_predict_writes_results_and_masks(tmp_path, ycbv_root, monkeypatch):

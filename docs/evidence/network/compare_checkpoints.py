@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import torch
 
-from poserefine.metrics import add_or_adds_error, is_correct_add, rotation_error_deg, translation_error
+from poserefine.eval.metrics import add_or_adds_error, is_correct_add, rotation_error_deg, translation_error
 from poserefine.model import load_model
 from poserefine.model.predict import predict_images
-from poserefine.train.data import open_pose_dataset
+from poserefine.data.loading import open_pose_dataset
 
 torch.set_num_threads(1)
 root, split, n, before, after, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5], sys.argv[6]

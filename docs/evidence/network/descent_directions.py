@@ -15,12 +15,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 from poserefine.geometry import matrix_to_rotvec, rotvec_to_matrix
 from poserefine.losses import LossWeights, SelfLoss
 from poserefine.model import load_model
 from poserefine.model.predict import Detection, predict_images
-from poserefine.train.data import open_pose_dataset
+from poserefine.data.loading import open_pose_dataset
 from poserefine.train.finetune import FinetuneConfig, self_supervised_loss
 
 torch.set_num_threads(1)

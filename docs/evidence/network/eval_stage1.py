@@ -12,8 +12,8 @@ import torch
 
 from poserefine.model import NetworkConfig, Self6DNet, load_model
 from poserefine.model.checkpoint import read_checkpoint
-from poserefine.train.data import open_pose_dataset
-from poserefine.train.evaluate import evaluate
+from poserefine.data.loading import open_pose_dataset
+from poserefine.eval.network_eval import evaluate
 
 
 def main(root: str, obj_id: int, ckpt: str, splits: list[str]) -> dict:

@@ -13,12 +13,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from poserefine.bop import BopDataset
+from poserefine.io.bop import BopDataset
 from poserefine.losses import LossWeights, SelfLoss
-from poserefine.metrics import rotation_error_deg, translation_error
+from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.model import load_model
 from poserefine.model.predict import Detection, predict_images
-from poserefine.train.data import open_pose_dataset
+from poserefine.data.loading import open_pose_dataset
 from poserefine.train.finetune import FinetuneConfig, self_supervised_loss
 
 torch.set_num_threads(1)

@@ -1,0 +1,179 @@
+"""Evaluate pose estimates against a BOP dataset's ground truth: per-instance errors and a per-object table.
+
+The table follows the paper's Table 2: objects as columns, the mean over objects last; rows are ADD(-S) recall at
+``k x diameter``, 5 deg 5 cm recall, and mean rotation / translation / ADD(-S) errors. A ground-truth instance without an
+estimate counts as a failure (it is in the recall denominators, not in the mean errors).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..io.bop import BopDataset, PoseEstimate
+from ..io.files import atomic_write_text
+from .metrics import add_or_adds_error, is_correct_5deg5cm, is_correct_add, rotation_error_deg, translation_error
+
+__all__ = ["InstanceResult", "evaluate", "summarize", "format_table", "write_evaluation"]
+
+
+@dataclass
+class InstanceResult:
+    """Errors of one ground-truth instance (NaN when it has no estimate); lengths in metres."""
+
+    scene_id: int
+    im_id: int
+    gt_idx: int
+    obj_id: int
+    symmetric: bool
+    diameter: float
+    found: bool
+    add: float = math.nan
+    rot_err_deg: float = math.nan
+    trans_err: float = math.nan
+    correct_add: bool = False
+    correct_5deg5cm: bool = False
+
+
+def evaluate(
+    dataset: BopDataset,
+    estimates: Sequence[PoseEstimate],
+    k: float = 0.1,
+    scene_ids: Sequence[int] | None = None,
+    obj_ids: Sequence[int] | None = None,
+) -> list[InstanceResult]:
+    """Errors of ``estimates`` for every ground-truth instance of the dataset split (optionally filtered).
+
+    With several instances of one object in an image, each ground truth takes the remaining estimate with the lowest
+    ADD(-S) error (greedy, in scene_gt order).
+    """
+    by_key: dict[tuple[int, int, int], list[PoseEstimate]] = {}
+    for e in estimates:
+        by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
+    points: dict[int, np.ndarray] = {}
+    results = []
+    for inst in dataset.all_instances(scene_ids, obj_ids):
+        info = dataset.object_info(inst.obj_id)
+        symmetric = dataset.is_symmetric(inst.obj_id)
+        res = InstanceResult(inst.scene_id, inst.im_id, inst.gt_idx, inst.obj_id, symmetric, info.diameter, False)
+        candidates = by_key.get((inst.scene_id, inst.im_id, inst.obj_id), [])
+        if candidates:
+            if inst.obj_id not in points:
+                points[inst.obj_id] = dataset.mesh(inst.obj_id).vertices.astype(np.float64)
+            pts = points[inst.obj_id]
+            g = inst.pose
+            errs = [add_or_adds_error(e.pose.R, e.pose.t, g.R, g.t, pts, symmetric) for e in candidates]
+            best = int(np.argmin(errs))
+            est = candidates.pop(best)
+            res.found = True
+            res.add = errs[best]
+            res.rot_err_deg = rotation_error_deg(est.pose.R, g.R)
+            res.trans_err = translation_error(est.pose.t, g.t)
+            res.correct_add = is_correct_add(res.add, info.diameter, k)
+            res.correct_5deg5cm = is_correct_5deg5cm(res.rot_err_deg, res.trans_err)
+        results.append(res)
+    return results
+
+
+ROWS = (
+    ("ADD(-S) recall [%]", "add_recall"),
+    ("5deg 5cm recall [%]", "recall_5deg5cm"),
+    ("mean rot. error [deg]", "mean_rot_err_deg"),
+    ("mean trans. error [mm]", "mean_trans_err_mm"),
+    ("mean ADD(-S) [mm]", "mean_add_mm"),
+    ("instances", "instances"),
+    ("with estimate", "found"),
+)
+
+
+def summarize(results: Sequence[InstanceResult]) -> dict[str, dict[str, float]]:
+    """Per-object statistics (keys ``"obj_<id>"``) and ``"mean"`` = the mean over objects (counts: sums)."""
+
+    def stats(rs: Sequence[InstanceResult]) -> dict[str, float]:
+        found = [r for r in rs if r.found]
+        mean = lambda xs: float(np.mean(xs)) if xs else math.nan  # noqa: E731
+        return {
+            "add_recall": 100.0 * sum(r.correct_add for r in rs) / len(rs),
+            "recall_5deg5cm": 100.0 * sum(r.correct_5deg5cm for r in rs) / len(rs),
+            "mean_rot_err_deg": mean([r.rot_err_deg for r in found]),
+            "mean_trans_err_mm": mean([1e3 * r.trans_err for r in found]),
+            "mean_add_mm": mean([1e3 * r.add for r in found]),
+            "instances": float(len(rs)),
+            "found": float(len(found)),
+        }
+
+    per_obj: dict[str, dict[str, float]] = {}
+    for obj_id in sorted({r.obj_id for r in results}):
+        per_obj[f"obj_{obj_id}"] = stats([r for r in results if r.obj_id == obj_id])
+    if per_obj:
+        keys = next(iter(per_obj.values())).keys()
+        mean_row = {}
+        for key in keys:
+            vals = [v[key] for v in per_obj.values()]
+            if key in ("instances", "found"):
+                mean_row[key] = float(sum(vals))
+            else:
+                finite = [v for v in vals if not math.isnan(v)]
+                mean_row[key] = float(np.mean(finite)) if finite else math.nan
+        per_obj["mean"] = mean_row
+    return per_obj
+
+
+def _cell(key: str, value: float) -> str:
+    if math.isnan(value):
+        return "-"
+    if key in ("instances", "found"):
+        return str(int(value))
+    return f"{value:.1f}" if "recall" in key else f"{value:.2f}"
+
+
+def format_table(summary: dict[str, dict[str, float]], markdown: bool = False, title: str = "") -> str:
+    """The summary as a text table (objects as columns, mean last); Markdown when asked."""
+    cols = list(summary)
+    header = ["metric"] + [c.replace("obj_", "obj ") for c in cols]
+    body = [[label] + [_cell(key, summary[c][key]) for c in cols] for label, key in ROWS]
+    if markdown:
+        lines = [f"**{title}**", ""] if title else []
+        lines.append("| " + " | ".join(header) + " |")
+        lines.append("|" + "|".join("---" for _ in header) + "|")
+        lines += ["| " + " | ".join(r) + " |" for r in body]
+        return "\n".join(lines) + "\n"
+    widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
+    fmt = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    lines = ([title] if title else []) + [fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in body]
+    return "\n".join(lines) + "\n"
+
+
+def write_evaluation(
+    results: Sequence[InstanceResult], results_csv: str | Path, title: str = ""
+) -> dict[str, Path]:
+    """Write ``<stem>_eval.csv``, ``<stem>_eval.md`` and ``<stem>_errors.csv`` beside the results CSV."""
+    results_csv = Path(results_csv)
+    stem = results_csv.with_suffix("")
+    summary = summarize(results)
+    paths = {
+        "table_csv": Path(f"{stem}_eval.csv"),
+        "table_md": Path(f"{stem}_eval.md"),
+        "errors_csv": Path(f"{stem}_errors.csv"),
+    }
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["metric"] + list(summary))
+    for label, key in ROWS:
+        w.writerow([key] + [summary[c][key] for c in summary])
+    atomic_write_text(paths["table_csv"], buf.getvalue())
+    atomic_write_text(paths["table_md"], format_table(summary, markdown=True, title=title))
+    buf = io.StringIO()
+    if results:
+        w = csv.DictWriter(buf, fieldnames=list(asdict(results[0])))
+        w.writeheader()
+        for r in results:
+            w.writerow(asdict(r))
+    atomic_write_text(paths["errors_csv"], buf.getvalue())
+    return paths

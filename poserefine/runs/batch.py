@@ -1,0 +1,628 @@
+"""Batch refinement of a BOP dataset or a plain folder: plan -> shard -> refine in workers -> records -> outputs.
+
+Data path: initial estimates (BOP results CSV) + dataset -> :func:`plan_batch` (one :class:`BatchItem` per estimate,
+with its mask source and, when the dataset has ground truth, the matching GT instance) -> :func:`shard_items`
+(whole images, round-robin, so an image's BOP time stays in one shard) -> :func:`run_batch`: each item is refined by
+:func:`refine_item` in a worker process and its record is written at once to ``OUT/instances/<key>.json``
+(atomically), so a rerun skips finished items and a killed run loses only the items in flight -> ``results.csv``
+(refined poses, BOP format, time = seconds spent on the image), ``init.csv``, ``instances.csv`` (one line per item),
+``summary.json``/``summary.md`` and, with ground truth, the evaluation before and after refinement.
+
+Poses are model-to-camera in the OpenCV camera, metres inside, millimetres in the CSV files.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..io.bop import BopDataset, GtInstance, PoseEstimate, read_results_csv, write_results_csv
+from ..errors import InputError
+from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
+from ..io.folder import open_dataset, read_mask_pred_info
+from ..io.files import atomic_write_text
+from ..io.frame import Frame, load_mask
+from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
+from .parallel import WorkerCrashed, run_tasks
+from ..geometry.pose import Pose
+from ..refine import GroundTruth, RefineConfig, Refiner
+
+__all__ = [
+    "DatasetSpec", "BatchItem", "BatchSettings", "plan_batch", "shard_items", "parse_shard", "refine_item",
+    "run_batch", "BatchSummary", "merge_results", "MASK_MODES",
+]
+
+MASK_MODES = ("mask_visib", "mask_pred", "fallback")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# What to run
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DatasetSpec:
+    """How to (re)open a dataset in a worker process (plain data, picklable)."""
+
+    root: str
+    split: str = "test"
+    symmetric_obj_ids: tuple[int, ...] = ()
+    K: tuple[float, ...] | None = None
+    depth_scale: float | None = None
+    model_paths: tuple[tuple[int, str], ...] = ()
+
+    def open(self) -> BopDataset:
+        return open_dataset(
+            self.root, self.split, self.symmetric_obj_ids,
+            K=None if self.K is None else np.asarray(self.K).reshape(3, 3), depth_scale=self.depth_scale,
+            model_paths=dict(self.model_paths) or None,
+        )
+
+
+@dataclass(frozen=True)
+class BatchItem:
+    """One object instance to refine: an initial estimate, where its mask comes from, and its ground truth if any.
+
+    ``mask`` is ``("given", path)``, ``("candidates", (path, ...))`` (predicted masks of that object in the image;
+    the one overlapping the initial pose's silhouette most is used), ``("fallback", "")`` (estimated from depth), or
+    ``("error", reason)`` (the item fails with that reason). Poses are model-to-camera, metres.
+    """
+
+    key: str
+    scene_id: int
+    im_id: int
+    obj_id: int
+    est_idx: int
+    score: float
+    init_R: tuple[float, ...]
+    init_t: tuple[float, ...]
+    mask: tuple
+    gt_idx: int | None = None
+    gt_R: tuple[float, ...] | None = None
+    gt_t: tuple[float, ...] | None = None
+    symmetric: bool = False
+
+    @property
+    def init_pose(self) -> Pose:
+        return Pose(np.asarray(self.init_R).reshape(3, 3), np.asarray(self.init_t))
+
+    @property
+    def gt_pose(self) -> Pose | None:
+        return None if self.gt_R is None else Pose(np.asarray(self.gt_R).reshape(3, 3), np.asarray(self.gt_t))
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """Everything a worker needs besides the item (plain data, picklable)."""
+
+    dataset: DatasetSpec
+    config: RefineConfig = field(default_factory=RefineConfig)
+    decimate: int | None = None
+    alexnet_weights: str | None = None
+    log_iterations: bool = False
+
+    def fingerprint(self) -> dict:
+        """The settings that change results (a rerun must match them to resume)."""
+        cfg = dataclasses.asdict(self.config)
+        cfg.pop("device", None)
+        if cfg.get("geom_extent") is None:  # off, as before the option existed: runs started then still resume
+            cfg.pop("geom_extent", None)
+        doc = {"dataset": dataclasses.asdict(self.dataset), "config": cfg, "decimate": self.decimate,
+               "log_iterations": self.log_iterations}
+        return json.loads(json.dumps(doc, default=str))  # the form it has when read back from batch.json
+
+
+def item_key(scene_id: int, im_id: int, obj_id: int, est_idx: int) -> str:
+    return f"{scene_id:06d}_{im_id:06d}_{obj_id:06d}_{est_idx:02d}"
+
+
+def _match_gt(gts: list[GtInstance], obj_id: int, t: np.ndarray) -> GtInstance | None:
+    """The GT instance of the object nearest to translation ``t`` (several hypotheses may share one; the
+    evaluation pairs estimates and ground truth one to one)."""
+    cands = [g for g in gts if g.obj_id == obj_id]
+    if not cands:
+        return None
+    return min(cands, key=lambda g: float(np.linalg.norm(g.pose.t - t)))
+
+
+def _mask_pred_root(ds: BopDataset, masks: str) -> Callable[[int], Path]:
+    """Scene id -> folder holding that scene's ``mask_pred_info.json``."""
+    if masks == "mask_pred":
+        return ds.scene_dir
+    root = Path(masks)
+    if not root.is_dir():
+        raise InputError(root, f"--masks must be one of {', '.join(MASK_MODES)} or a folder of predicted masks")
+    if (root / "mask_pred_info.json").exists():
+        return lambda scene_id: root
+    return lambda scene_id: root / f"{scene_id:06d}"
+
+
+def plan_batch(
+    ds: BopDataset,
+    estimates: Sequence[PoseEstimate],
+    masks: str = "mask_visib",
+    scene_ids: Sequence[int] | None = None,
+    obj_ids: Sequence[int] | None = None,
+    max_per_object: int | None = None,
+) -> list[BatchItem]:
+    """One item per initial estimate of an existing frame (filters by scene and object), in (scene, image) order.
+
+    Args:
+        ds: the dataset (BOP or folder).
+        estimates: initial poses (BOP results rows).
+        masks: ``"mask_visib"`` (ground-truth visible masks, matched by object and nearest translation),
+            ``"mask_pred"`` (the split's own ``mask_pred_info.json``), a folder of predicted masks
+            (``<scene:06d>/mask_pred_info.json`` or one ``mask_pred_info.json``), or ``"fallback"`` (from depth).
+        max_per_object: keep at most this many estimates per object and image, highest score first.
+    """
+    frames = {(f.scene_id, f.im_id) for f in ds.frames(scene_ids)}
+    if not frames:
+        raise InputError(ds.split_dir, "no frames (with the given scene filter)")
+    mask_root = None if masks in ("mask_visib", "fallback") else _mask_pred_root(ds, masks)
+    groups: dict[tuple[int, int, int], list[PoseEstimate]] = {}
+    for e in estimates:
+        if (e.scene_id, e.im_id) in frames and (obj_ids is None or e.obj_id in obj_ids):
+            groups.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
+    items: list[BatchItem] = []
+    pred_cache: dict[int, dict[int, list[dict]]] = {}
+    for scene_id, im_id in sorted({k[:2] for k in groups}):
+        gts = ds.instances(scene_id, im_id)
+        for (s, i, obj_id), ests in sorted(groups.items()):
+            if (s, i) != (scene_id, im_id):
+                continue
+            ests = sorted(ests, key=lambda e: -e.score)[:max_per_object]
+            for k, e in enumerate(ests):
+                gt = _match_gt(gts, obj_id, e.pose.t)
+                if masks == "fallback":
+                    mask = ("fallback", "")
+                elif masks == "mask_visib":
+                    if gt is None:
+                        mask = ("error", f"--masks mask_visib: no ground-truth instance of object {obj_id} in this image")
+                    elif gt.mask_visib_path is None:
+                        mask = ("error", f"--masks mask_visib: {ds.scene_dir(scene_id) / 'mask_visib'} has no mask for instance {gt.gt_idx}")
+                    else:
+                        mask = ("given", str(gt.mask_visib_path))
+                else:
+                    if scene_id not in pred_cache:
+                        pred_cache[scene_id] = read_mask_pred_info(mask_root(scene_id))
+                    files = tuple(str(p["file"]) for p in pred_cache[scene_id].get(im_id, []) if p["obj_id"] == obj_id)
+                    mask = ("candidates", files) if files else (
+                        "error", f"no predicted mask of object {obj_id} for image {im_id} in {mask_root(scene_id)}")
+                symmetric = ds.is_symmetric(obj_id) if gt is not None else False
+                items.append(BatchItem(
+                    key=item_key(scene_id, im_id, obj_id, k), scene_id=scene_id, im_id=im_id, obj_id=obj_id,
+                    est_idx=k, score=e.score, init_R=tuple(e.pose.R.reshape(-1)), init_t=tuple(e.pose.t),
+                    mask=mask, gt_idx=None if gt is None else gt.gt_idx,
+                    gt_R=None if gt is None else tuple(gt.pose.R.reshape(-1)),
+                    gt_t=None if gt is None else tuple(gt.pose.t), symmetric=symmetric,
+                ))
+    return items
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)``; shards are numbered 1..n (None: the whole plan, ``(1, 1)``)."""
+    if text is None:
+        return 1, 1
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise InputError("--shard", f"expected i/n (e.g. 2/8), got {text!r}") from None
+    if n < 1 or not 1 <= i <= n:
+        raise InputError("--shard", f"expected 1 <= i <= n, got {text!r}")
+    return i, n
+
+
+def shard_items(items: Sequence[BatchItem], shard: int, num_shards: int) -> list[BatchItem]:
+    """The items of shard ``shard`` (1-based) of ``num_shards``: whole images, dealt round-robin in (scene, image)
+    order, so the shards are disjoint, cover everything, and depend only on the plan."""
+    images = sorted({(it.scene_id, it.im_id) for it in items})
+    mine = {im for j, im in enumerate(images) if j % num_shards == shard - 1}
+    return [it for it in items if (it.scene_id, it.im_id) in mine]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# One item (runs in a worker)
+# ---------------------------------------------------------------------------------------------------------------
+class _WorkerState:
+    """Per-process caches: datasets, refiners and the last few frames."""
+
+    def __init__(self) -> None:
+        self.datasets: dict[DatasetSpec, BopDataset] = {}
+        self.refiners: dict[tuple, Refiner] = {}
+        self.frames: OrderedDict[tuple, Frame] = OrderedDict()
+
+    def dataset(self, spec: DatasetSpec) -> BopDataset:
+        if spec not in self.datasets:
+            self.datasets[spec] = spec.open()
+        return self.datasets[spec]
+
+    def refiner(self, config: RefineConfig, alexnet_weights: str | None) -> Refiner:
+        key = (json.dumps(dataclasses.asdict(config), sort_keys=True, default=str), alexnet_weights)
+        if key not in self.refiners:
+            perceptual = None
+            if config.weights.perceptual > 0:
+                from ..losses import PerceptualLoss
+
+                perceptual = PerceptualLoss(alexnet_weights)
+            self.refiners[key] = Refiner(config, perceptual)
+        return self.refiners[key]
+
+    def frame(self, spec: DatasetSpec, scene_id: int, im_id: int) -> Frame:
+        key = (spec, scene_id, im_id)
+        if key not in self.frames:
+            self.frames[key] = self.dataset(spec).load_frame(scene_id, im_id)
+            while len(self.frames) > 4:
+                self.frames.popitem(last=False)
+        self.frames.move_to_end(key)
+        return self.frames[key]
+
+
+_STATE: _WorkerState | None = None
+
+
+def _state() -> _WorkerState:
+    global _STATE
+    if _STATE is None:
+        _STATE = _WorkerState()
+    return _STATE
+
+
+def _pose_json(pose: Pose) -> dict:
+    return {"R": [float(v) for v in pose.R.reshape(-1)], "t_mm": [float(v) * 1e3 for v in pose.t]}
+
+
+def _pose_from_json(doc: dict) -> Pose:
+    return Pose(np.asarray(doc["R"], float).reshape(3, 3), np.asarray(doc["t_mm"], float) * 1e-3)
+
+
+def _choose_mask(files: Sequence[str], mesh, pose: Pose, frame: Frame) -> tuple[np.ndarray, str]:
+    """The candidate mask overlapping the initial pose's silhouette most (IoU)."""
+    from ..render import render_mesh
+
+    sil = render_mesh(mesh, pose.R, pose.t, frame.K, frame.width, frame.height).hard_mask[0].numpy()
+    best, best_iou, best_file = None, -1.0, ""
+    for f in files:
+        m = load_mask(f, shape=(frame.height, frame.width))
+        iou = float((m & sil).sum()) / max(float((m | sil).sum()), 1.0)
+        if iou > best_iou:
+            best, best_iou, best_file = m, iou, f
+    return best, f"{best_file} (IoU {best_iou:.2f} with the initial pose)"
+
+
+def _errors(pose: Pose, gt: Pose, points: np.ndarray, symmetric: bool) -> dict:
+    return {
+        "rot_err_deg": rotation_error_deg(pose.R, gt.R),
+        "trans_err_mm": 1e3 * translation_error(pose.t, gt.t),
+        "add_mm": 1e3 * add_or_adds_error(pose.R, pose.t, gt.R, gt.t, points, symmetric),
+    }
+
+
+def refine_item(job: tuple[BatchSettings, BatchItem]) -> dict:
+    """Refine one item; return its record (JSON-ready). Input problems raise :class:`InputError`."""
+    settings, item = job
+    start = time.perf_counter()
+    st = _state()
+    if item.mask[0] == "error":
+        raise InputError(f"scene {item.scene_id} image {item.im_id} object {item.obj_id}", item.mask[1])
+    ds = st.dataset(settings.dataset)
+    frame = st.frame(settings.dataset, item.scene_id, item.im_id)
+    mesh = ds.mesh(item.obj_id, settings.decimate)
+    init = item.init_pose.check(f"initial pose of {item.key}")
+    mask, mask_note = None, ""
+    if item.mask[0] == "given":
+        mask = load_mask(item.mask[1], shape=(frame.height, frame.width))
+        mask_note = item.mask[1]
+    elif item.mask[0] == "candidates":
+        mask, mask_note = _choose_mask(item.mask[1], mesh, init, frame)
+    gt_pose = item.gt_pose
+    gt = GroundTruth(gt_pose, item.symmetric) if (gt_pose is not None and settings.log_iterations) else None
+    result = st.refiner(settings.config, settings.alexnet_weights).refine(frame, mesh, init, mask=mask, gt=gt)
+    record = {
+        "key": item.key, "scene_id": item.scene_id, "im_id": item.im_id, "obj_id": item.obj_id,
+        "est_idx": item.est_idx, "score": item.score, "status": result.status, "message": result.message,
+        "best_iter": result.best_iter, "best_loss": result.best_loss, "init_loss": result.iterations[0]["total"],
+        "iterations_run": len(result.iterations) - 1, "mask_source": result.mask_source, "mask_file": mask_note,
+        "active_terms": list(result.active_terms), "notes": result.notes,
+        "init": _pose_json(result.init_pose), "refined": _pose_json(result.pose),
+    }
+    if gt_pose is not None:
+        points = mesh.vertices.astype(np.float64)
+        record["gt_idx"] = item.gt_idx
+        record["errors"] = {"init": _errors(init, gt_pose, points, item.symmetric),
+                            "refined": _errors(result.pose, gt_pose, points, item.symmetric)}
+    if settings.log_iterations:
+        record["iterations"] = result.iterations
+    record["seconds"] = time.perf_counter() - start
+    return record
+
+
+def failure_record(item: BatchItem, exc: BaseException) -> dict:
+    """The record of an item that could not be refined."""
+    reason = str(exc) if isinstance(exc, (InputError, WorkerCrashed)) else f"{type(exc).__name__}: {exc}"
+    return {
+        "key": item.key, "scene_id": item.scene_id, "im_id": item.im_id, "obj_id": item.obj_id,
+        "est_idx": item.est_idx, "score": item.score, "status": "failed", "message": reason,
+        "init": _pose_json(item.init_pose), "refined": None, "seconds": 0.0,
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class BatchSummary:
+    """What a batch run did; ``tables`` holds the printed evaluation tables (before/after) when GT exists."""
+
+    out_dir: Path
+    planned: int
+    skipped: int
+    refined: int
+    failed: int
+    crashed: int
+    statuses: dict[str, int]
+    wall_seconds: float
+    paths: dict[str, Path]
+    tables: list[str] = field(default_factory=list)
+    failures: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def succeeded(self) -> int:
+        return sum(v for k, v in self.statuses.items() if k != "failed")
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Dotted names of the settings that differ, with old and new values."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a} -> {b}")
+    return out
+
+
+def _check_run_settings(out_dir: Path, doc: dict, overwrite: bool) -> None:
+    path = out_dir / "batch.json"
+    if path.exists() and not overwrite:
+        old = json.loads(path.read_text())
+        if old.get("fingerprint") != doc["fingerprint"]:
+            diff = _differences(old.get("fingerprint", {}), doc["fingerprint"])
+            raise InputError(out_dir, f"holds a run with other settings ({', '.join(diff)} differ); use another --out, "
+                                      "or --overwrite to start over")
+    atomic_write_text(path, json.dumps(doc, indent=2, default=str) + "\n")
+
+
+def _load_records(records_dir: Path, items: Sequence[BatchItem]) -> dict[str, dict]:
+    """Finished records of these items; one whose initial pose differs from the item's (another init file) is redone."""
+    done = {}
+    for it in items:
+        p = records_dir / f"{it.key}.json"
+        if not p.exists():
+            continue
+        try:
+            rec = json.loads(p.read_text())
+        except json.JSONDecodeError:
+            continue  # written atomically, so only a foreign file can be broken: redo the item
+        init = rec.get("init") or {}
+        same = np.allclose(init.get("R", []), it.init_R, atol=1e-9) and np.allclose(
+            np.asarray(init.get("t_mm", [np.nan] * 3)) * 1e-3, it.init_t, atol=1e-9)
+        if same:
+            done[it.key] = rec
+    return done
+
+
+def _image_times(records: Sequence[dict]) -> dict[tuple[int, int], float]:
+    times: dict[tuple[int, int], float] = {}
+    for r in records:
+        key = (r["scene_id"], r["im_id"])
+        times[key] = times.get(key, 0.0) + float(r.get("seconds", 0.0))
+    return times
+
+
+def records_to_estimates(records: Sequence[dict], which: str = "refined") -> list[PoseEstimate]:
+    """BOP rows of the records' ``refined`` (time = seconds spent on the image) or ``init`` poses (time -1)."""
+    times = _image_times(records)
+    out = []
+    for r in sorted(records, key=lambda r: r["key"]):
+        doc = r.get(which)
+        if doc is None:
+            continue
+        time_s = times[(r["scene_id"], r["im_id"])] if which == "refined" else -1.0
+        out.append(PoseEstimate(r["scene_id"], r["im_id"], r["obj_id"], _pose_from_json(doc), float(r["score"]), time_s))
+    return out
+
+
+LOG_FIELDS = ("key", "scene_id", "im_id", "obj_id", "est_idx", "score", "status", "message", "seconds", "best_iter",
+              "init_loss", "best_loss", "mask_source", "mask_file", "init_rot_err_deg", "rot_err_deg",
+              "init_trans_err_mm", "trans_err_mm", "init_add_mm", "add_mm")
+
+
+def write_instance_log(path: Path, records: Sequence[dict]) -> Path:
+    """One CSV line per item: status, reason, time, losses and (with GT) errors before and after."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    for r in sorted(records, key=lambda r: r["key"]):
+        row = dict(r)
+        for stage, prefix in (("init", "init_"), ("refined", "")):
+            for k, v in r.get("errors", {}).get(stage, {}).items():
+                row[prefix + k] = v
+        w.writerow(row)
+    return atomic_write_text(path, buf.getvalue())
+
+
+def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], records: Sequence[dict],
+                  wall_seconds: float, title: str, evaluate_gt: bool = True) -> tuple[dict[str, Path], list[str]]:
+    """results.csv, init.csv, instances.csv, summary.json/.md and, with ground truth, the evaluation tables."""
+    paths = {"results": out_dir / "results.csv", "init": out_dir / "init.csv", "log": out_dir / "instances.csv",
+             "summary_json": out_dir / "summary.json", "summary_md": out_dir / "summary.md"}
+    write_results_csv(paths["results"], records_to_estimates(records, "refined"))
+    init_records = [{"key": it.key, "scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id,
+                     "score": it.score, "init": _pose_json(it.init_pose)} for it in items]
+    write_results_csv(paths["init"], records_to_estimates(init_records, "init"))
+    write_instance_log(paths["log"], records)
+    tables: list[str] = []
+    frames = {(it.scene_id, it.im_id) for it in items}
+    if evaluate_gt and any(it.gt_R is not None for it in items):
+        obj_ids = sorted({it.obj_id for it in items})
+        for name, stage in (("init", "initial poses"), ("results", "refined poses")):
+            ests = read_results_csv(paths[name], check_times=False)
+            res = [r for r in evaluate(ds, ests, obj_ids=obj_ids, scene_ids=sorted({s for s, _ in frames}))
+                   if (r.scene_id, r.im_id) in frames]
+            t = f"{title}: {stage}, ADD(-S) at 0.1 x diameter"
+            write_evaluation(res, paths[name], title=t)
+            tables.append(format_table(summarize(res), title=t))
+    statuses: dict[str, int] = {}
+    for r in records:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    refine_s = [r["seconds"] for r in records if r["status"] != "failed"]
+    summary = {
+        "title": title, "planned": len(items), "finished": len(records), "statuses": statuses,
+        "seconds_per_instance_mean": float(np.mean(refine_s)) if refine_s else math.nan,
+        "refine_seconds_total": float(np.sum(refine_s)) if refine_s else 0.0,
+        "wall_seconds_this_run": wall_seconds,
+        "failures": [{"key": r["key"], "reason": r["message"]} for r in records if r["status"] == "failed"],
+        "not_completed": [{"key": r["key"], "status": r["status"], "reason": r["message"]}
+                          for r in records if r["status"] not in ("failed", "completed")],
+    }
+    atomic_write_text(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
+    md = [f"# {title}", "", f"- planned instances: {len(items)}, finished: {len(records)}",
+          "- statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())),
+          f"- mean seconds per instance: {summary['seconds_per_instance_mean']:.2f}", ""]
+    if summary["failures"]:
+        md += ["## Failures", ""] + [f"- `{f['key']}`: {f['reason']}" for f in summary["failures"]] + [""]
+    for t in tables:
+        md += ["```", t.rstrip(), "```", ""]
+    atomic_write_text(paths["summary_md"], "\n".join(md))
+    return paths, tables
+
+
+def run_batch(
+    ds: BopDataset,
+    items: Sequence[BatchItem],
+    settings: BatchSettings,
+    out_dir: str | Path,
+    workers: int = 1,
+    threads: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    run_info: dict | None = None,
+    flush_seconds: float = 20.0,
+    evaluate: bool = True,
+    title: str | None = None,
+) -> BatchSummary:
+    """Refine ``items`` (resuming from ``out_dir``), writing every record as it finishes, then the outputs.
+
+    Args:
+        ds: the dataset the items were planned on (for the evaluation).
+        items: what to run (usually one shard of :func:`plan_batch`).
+        settings: refinement settings; a rerun in the same ``out_dir`` must use the same ones.
+        workers: worker processes (1 = in this process).
+        threads: torch threads per worker.
+        overwrite: discard an earlier run with other settings instead of refusing.
+        run_info: extra JSON-able facts stored in ``batch.json`` (command line arguments).
+        flush_seconds: rewrite results.csv / instances.csv at most this often while running (and at the end).
+        evaluate: with ground truth, evaluate the initial and refined poses (BOP protocol, one estimate per GT).
+        title: heading of the summary and tables (default ``<dataset>/<split>``).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    records_dir = out / "instances"
+    keys = {it.key for it in items}
+    if len(keys) != len(items):
+        raise ValueError("duplicate item keys")
+    _check_run_settings(out, {"fingerprint": settings.fingerprint(), "run": run_info or {}}, overwrite)
+    if overwrite and records_dir.is_dir():
+        for p in records_dir.glob("*.json"):
+            p.unlink()
+    records = _load_records(records_dir, items)
+    skipped = len(records)
+    todo = [it for it in items if it.key not in records]
+    title = title or f"{Path(settings.dataset.root).resolve().name}/{settings.dataset.split}"
+    crashed: list[tuple[str, str]] = []
+    start = last_flush = time.perf_counter()
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(items), initial=skipped, desc=title, unit="inst", dynamic_ncols=True)
+
+    def on_result(job: tuple[BatchSettings, BatchItem], result) -> None:
+        nonlocal last_flush
+        item = job[1]
+        if isinstance(result, WorkerCrashed):
+            crashed.append((item.key, str(result)))  # no record: a rerun retries it
+        else:
+            record = failure_record(item, result) if isinstance(result, BaseException) else result
+            atomic_write_text(records_dir / f"{item.key}.json", json.dumps(record) + "\n")
+            records[item.key] = record
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=sum(r["status"] == "failed" for r in records.values()), refresh=False)
+        if time.perf_counter() - last_flush > flush_seconds:
+            write_results_csv(out / "results.csv", records_to_estimates(list(records.values())))
+            write_instance_log(out / "instances.csv", list(records.values()))
+            last_flush = time.perf_counter()
+
+    try:
+        run_tasks([(settings, it) for it in todo], refine_item, on_result, workers=workers, threads=threads)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - start
+    recs = [records[k] for k in sorted(records)]
+    paths, tables = write_outputs(out, ds, items, recs, wall, title, evaluate)
+    statuses: dict[str, int] = {}
+    for r in recs:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return BatchSummary(
+        out_dir=out, planned=len(items), skipped=skipped, refined=len(recs) - skipped, failed=statuses.get("failed", 0),
+        crashed=len(crashed), statuses=statuses, wall_seconds=wall, paths=paths, tables=tables,
+        failures=[(r["key"], r["message"]) for r in recs if r["status"] == "failed"] + crashed,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Shards
+# ---------------------------------------------------------------------------------------------------------------
+def merge_results(inputs: Sequence[str | Path], out_csv: str | Path) -> tuple[int, int]:
+    """Concatenate shard outputs (batch output folders or results CSVs) into one BOP results CSV.
+
+    Also writes ``<stem>_instances.csv`` from the folders' instance records. Returns ``(rows, images)``.
+
+    Raises:
+        InputError: a missing input, or an image present in two inputs (overlapping shards).
+    """
+    rows: list[PoseEstimate] = []
+    records: list[dict] = []
+    owner: dict[tuple[int, int], Path] = {}
+    for inp in inputs:
+        p = Path(inp)
+        csv_path = p / "results.csv" if p.is_dir() else p
+        ests = read_results_csv(csv_path)
+        for key in {(e.scene_id, e.im_id) for e in ests}:
+            if key in owner:
+                raise InputError(csv_path, f"scene {key[0]} image {key[1]} is also in {owner[key]} (overlapping shards?)")
+            owner[key] = csv_path
+        rows += ests
+        if p.is_dir() and (p / "instances").is_dir():
+            records += [json.loads(f.read_text()) for f in sorted((p / "instances").glob("*.json"))]
+    if not inputs:
+        raise InputError("merge", "no inputs given")
+    out_csv = Path(out_csv)
+    rows.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id))
+    write_results_csv(out_csv, rows)
+    if records:
+        write_instance_log(out_csv.with_name(out_csv.stem + "_instances.csv"), records)
+    return len(rows), len(owner)
+

@@ -1,0 +1,143 @@
+"""Outputs of a refinement people look at: the pose as JSON and BOP CSV, the per-iteration log, curves and overlay."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..io.bop import PoseEstimate, write_results_csv
+from ..io.files import atomic_write, atomic_write_text
+from ..io.frame import Frame
+from ..io.mesh import Mesh
+from ..losses import TERMS
+from ..geometry.pose import Pose
+from ..refine import RefineResult
+from ..viz.overlay import PoseLayer, draw_pose_overlay, save_png
+
+__all__ = ["pose_to_json", "write_iterations_csv", "plot_curves", "write_refine_outputs", "summary_lines"]
+
+
+def pose_to_json(pose: Pose) -> dict:
+    """``{"R": 3x3 rows, "t_m": [3], "t_mm": [3]}`` (model-to-camera)."""
+    return {"R": pose.R.tolist(), "t_m": pose.t.tolist(), "t_mm": (pose.t * 1e3).tolist()}
+
+
+def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
+    """One row per evaluated pose, columns ``iter, total, <terms>, [rot_err_deg, trans_err_mm, add_mm]``."""
+    keys: list[str] = []
+    for rec in iterations:
+        keys += [k for k in rec if k not in keys]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for rec in iterations:
+        w.writerow(rec)
+    return atomic_write_text(path, buf.getvalue())
+
+
+def plot_curves(path: str | Path, iterations: list[dict], title: str = "", best_iter: int | None = None) -> Path:
+    """Loss terms (log scale) and, with ground truth, rotation / translation / ADD errors against iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    its = np.array([r["iter"] for r in iterations])
+    has_gt = "rot_err_deg" in iterations[0]
+    fig, axes = plt.subplots(1, 3 if has_gt else 1, figsize=(15 if has_gt else 6, 4), squeeze=False)
+    ax = axes[0, 0]
+    ax.plot(its, [r["total"] for r in iterations], "k", lw=2, label="L_self")
+    for term in TERMS:
+        if term in iterations[0]:
+            ax.plot(its, [max(r[term], 1e-8) for r in iterations], lw=1, label=term)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (terms unweighted)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    if has_gt:
+        axes[0, 1].plot(its, [r["rot_err_deg"] for r in iterations], "tab:red", label="rotation [deg]")
+        axes[0, 1].plot(its, [r["trans_err_mm"] for r in iterations], "tab:blue", label="translation [mm]")
+        axes[0, 1].set_xlabel("iteration")
+        axes[0, 1].set_ylabel("error")
+        axes[0, 1].legend(fontsize=8)
+        axes[0, 1].grid(alpha=0.3)
+        axes[0, 2].plot(its, [r["add_mm"] for r in iterations], "tab:green", label="ADD(-S) [mm]")
+        axes[0, 2].set_xlabel("iteration")
+        axes[0, 2].set_ylabel("ADD(-S) [mm]")
+        axes[0, 2].legend(fontsize=8)
+        axes[0, 2].grid(alpha=0.3)
+    if best_iter is not None:
+        for a in axes[0]:
+            a.axvline(best_iter, color="grey", ls="--", lw=1)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+
+    def write(p: Path) -> None:
+        fig.savefig(p, dpi=100)
+
+    atomic_write(path, write)
+    plt.close(fig)
+    return Path(path)
+
+
+def summary_lines(result: RefineResult) -> list[str]:
+    """A short human summary of a refinement."""
+    first, best = result.iterations[0], result.iterations[result.best_iter]
+    lines = [
+        f"status: {result.status} ({result.message}); best iteration {result.best_iter}, {result.seconds:.1f} s",
+        f"M^P: {result.mask_source}; loss terms: {', '.join(result.active_terms)}",
+        f"L_self: {first['total']:.4f} -> {best['total']:.4f}",
+    ]
+    if "rot_err_deg" in first:
+        lines.append(
+            f"errors vs ground truth: rotation {first['rot_err_deg']:.2f} -> {best['rot_err_deg']:.2f} deg, "
+            f"translation {first['trans_err_mm']:.1f} -> {best['trans_err_mm']:.1f} mm, "
+            f"ADD(-S) {first['add_mm']:.1f} -> {best['add_mm']:.1f} mm"
+        )
+    lines += [f"note: {n}" for n in result.notes]
+    return lines
+
+
+def write_refine_outputs(
+    out_dir: str | Path,
+    result: RefineResult,
+    frame: Frame,
+    mesh: Mesh,
+    ids: tuple[int, int, int] = (0, 0, 0),
+    gt_pose: Pose | None = None,
+    device: str = "cpu",
+) -> dict[str, Path]:
+    """Write ``refined.csv`` (one BOP row, time = seconds), ``refined.json``, ``iterations.csv``, ``curves.png`` and
+    ``overlay.png`` (ground truth blue, initial red, refined green) into ``out_dir``."""
+    out = Path(out_dir)
+    scene_id, im_id, obj_id = ids
+    paths = {name: out / name for name in ("refined.csv", "refined.json", "iterations.csv", "curves.png", "overlay.png")}
+    write_results_csv(
+        paths["refined.csv"],
+        [PoseEstimate(scene_id, im_id, obj_id, result.pose, score=float(np.exp(-result.best_loss)), time=result.seconds)],
+    )
+    doc = {
+        "scene_id": scene_id, "im_id": im_id, "obj_id": obj_id,
+        "pose": pose_to_json(result.pose), "init_pose": pose_to_json(result.init_pose),
+        "status": result.status, "message": result.message, "best_iter": result.best_iter,
+        "best_loss": result.best_loss, "iterations_run": len(result.iterations) - 1, "seconds": result.seconds,
+        "mask_source": result.mask_source, "active_terms": list(result.active_terms), "notes": result.notes,
+        "crop_box": list(result.crop_box), "timings_s": result.timings,
+        "convention": "model-to-camera, OpenCV camera; R row-major; t in metres (t_m) and millimetres (t_mm)",
+    }
+    if "rot_err_deg" in result.iterations[0]:
+        doc["errors"] = {k: {"init": result.iterations[0][k], "refined": result.iterations[result.best_iter][k]}
+                         for k in ("rot_err_deg", "trans_err_mm", "add_mm")}
+    atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
+    write_iterations_csv(paths["iterations.csv"], result.iterations)
+    plot_curves(paths["curves.png"], result.iterations, title=f"obj {obj_id}: {result.status}", best_iter=result.best_iter)
+    layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
+        PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
+    save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))
+    return paths

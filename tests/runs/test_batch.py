@@ -1,0 +1,147 @@
+"""Batch refinement: planning, shards, records, resume, failures, outputs and merging, on the bundled sample."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import LMO, YCBV
+from poserefine.runs.batch import (
+    BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
+)
+from poserefine.io.bop import BopDataset, PoseEstimate, read_results_csv, write_results_csv
+from poserefine.errors import InputError
+from poserefine.losses import LossWeights
+from poserefine.geometry.pose import Pose
+from poserefine.refine import RefineConfig
+from poserefine.runs.study import perturbed_estimates
+
+FAST = RefineConfig(iters=3, weights=LossWeights().without("perceptual"), geom_max_points=300)
+
+
+@pytest.fixture(scope="module")
+def sample():
+    spec = DatasetSpec(str(YCBV), "test", (14, 21))
+    ds = spec.open()
+    return spec, ds, perturbed_estimates(ds, 3, 10.0, 10.0, seed=0)
+
+
+def test_plan_matches_ground_truth_and_masks(sample):
+    spec, ds, ests = sample
+    items = plan_batch(ds, ests, "mask_visib")
+    assert [it.obj_id for it in items] == [8, 14, 21]
+    for it, gt in zip(items, ds.instances(1, 1)):
+        assert it.gt_idx == gt.gt_idx and it.mask == ("given", str(gt.mask_visib_path))
+        np.testing.assert_allclose(it.gt_t, gt.pose.t)
+    assert [it.symmetric for it in items] == [False, True, True]
+    # an estimate of an object that is not in the image has no visible mask: the item carries the reason
+    stray = PoseEstimate(1, 1, 5, ests[0].pose, 1.0)
+    bad = plan_batch(ds, [stray], "mask_visib")[0]
+    assert bad.mask[0] == "error" and "object 5" in bad.mask[1]
+    assert plan_batch(ds, ests, "fallback")[0].mask == ("fallback", "")
+    assert plan_batch(ds, ests, "mask_visib", obj_ids=[21])[0].obj_id == 21
+    assert plan_batch(ds, ests + ests, "mask_visib", max_per_object=1) == items
+
+
+def test_plan_reads_predicted_masks():
+    ds = BopDataset(LMO)
+    ests = read_results_csv(LMO / "init_poses.csv")
+    item = plan_batch(ds, ests, "mask_pred")[0]
+    assert item.mask[0] == "candidates" and item.mask[1][0].endswith("mask_pred/000000_000000.png")
+    assert item.gt_R is None
+
+
+def test_shards_are_disjoint_whole_images_and_cover_the_plan():
+    ests = []
+    for im in range(7):
+        for obj in (1, 2):
+            ests.append(PoseEstimate(0, im, obj, Pose(np.eye(3), np.array([0, 0, 1.0]))))
+    from poserefine.runs.batch import BatchItem
+
+    items = [BatchItem(f"{e.im_id}_{e.obj_id}", e.scene_id, e.im_id, e.obj_id, 0, 1.0, (), (), ("fallback", ""))
+             for e in ests]
+    shards = [shard_items(items, i, 3) for i in (1, 2, 3)]
+    keys = [{it.key for it in s} for s in shards]
+    assert set().union(*keys) == {it.key for it in items} and sum(map(len, keys)) == len(items)
+    for s in shards:  # both objects of an image in the same shard
+        assert all(sum(o.im_id == it.im_id for o in s) == 2 for it in s)
+    assert [len(s) for s in shards] == [6, 4, 4]
+    assert parse_shard("2/3") == (2, 3) and parse_shard(None) == (1, 1)
+    for text in ("0/3", "4/3", "x"):
+        with pytest.raises(InputError):
+            parse_shard(text)
+
+
+def test_run_resume_failures_and_outputs(sample, tmp_path):
+    spec, ds, ests = sample
+    stray = PoseEstimate(1, 1, 5, ests[0].pose, 0.5)  # no mask: fails, the batch goes on
+    items = plan_batch(ds, ests + [stray], "mask_visib")
+    settings = BatchSettings(spec, FAST)
+    out = tmp_path / "run"
+    s1 = run_batch(ds, items, settings, out, progress=False)
+    assert s1.statuses == {"completed": 3, "failed": 1} and s1.refined == 4
+    assert "object 5" in dict(s1.failures)["000001_000001_000005_00"]
+    rows = read_results_csv(out / "results.csv")  # BOP time check: one time per image
+    assert sorted(r.obj_id for r in rows) == [8, 14, 21]
+    recs = [json.loads(p.read_text()) for p in (out / "instances").glob("*.json")]
+    assert rows[0].time == pytest.approx(sum(r["seconds"] for r in recs))
+    for r in recs:
+        if r["status"] == "completed":
+            assert r["errors"]["init"]["rot_err_deg"] == pytest.approx(10.0, abs=1e-6)
+            assert r["iterations_run"] == 3
+    assert len(s1.tables) == 2 and "refined poses" in s1.tables[1]
+    for name in ("init.csv", "instances.csv", "summary.json", "summary.md", "results_eval.md", "init_eval.md"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["statuses"] == {"completed": 3, "failed": 1}
+
+    # a rerun does nothing new and writes the same results
+    before = (out / "results.csv").read_text()
+    s2 = run_batch(ds, items, settings, out, progress=False)
+    assert s2.skipped == 4 and s2.refined == 0
+    assert (out / "results.csv").read_text() == before
+    # a killed run: the record of the instance in flight is missing; the rerun refines only that one
+    (out / "instances" / "000001_000001_000014_00.json").unlink()
+    s3 = run_batch(ds, items, settings, out, progress=False)
+    assert s3.skipped == 3 and s3.refined == 1
+    new = {r.obj_id: r.pose for r in read_results_csv(out / "results.csv")}
+    old = {r.obj_id: r.pose for r in read_results_csv(tmp_path / "run" / "results.csv")}
+    np.testing.assert_allclose(new[14].t, old[14].t, atol=1e-7)
+    # other settings in the same folder are refused
+    with pytest.raises(InputError, match="config.iters: 3 -> 4"):
+        run_batch(ds, items, BatchSettings(spec, RefineConfig(iters=4)), out, progress=False)
+
+
+def test_two_workers_give_the_same_poses_and_shards_merge(sample, tmp_path):
+    spec, ds, ests = sample
+    items = plan_batch(ds, ests, "mask_visib")
+    settings = BatchSettings(spec, RefineConfig(iters=2, weights=FAST.weights, geom_max_points=300))
+    one = run_batch(ds, items, settings, tmp_path / "one", progress=False, evaluate=False)
+    two = run_batch(ds, items, settings, tmp_path / "two", workers=2, progress=False, evaluate=False)
+    assert one.statuses == two.statuses == {"completed": 3}
+    a = {r.obj_id: r.pose for r in read_results_csv(one.paths["results"])}
+    b = {r.obj_id: r.pose for r in read_results_csv(two.paths["results"])}
+    for k in a:
+        np.testing.assert_allclose(a[k].R, b[k].R, atol=1e-6)
+        np.testing.assert_allclose(a[k].t, b[k].t, atol=1e-7)
+    # merging: two one-image CSVs merge; the same image twice is an overlap
+    p1, p2 = tmp_path / "s1.csv", tmp_path / "s2.csv"
+    rows = read_results_csv(one.paths["results"])
+    write_results_csv(p1, rows)
+    write_results_csv(p2, [PoseEstimate(2, 5, 1, rows[0].pose, 1.0, 3.0)])
+    assert merge_results([p1, p2], tmp_path / "merged.csv") == (4, 2)
+    assert len(read_results_csv(tmp_path / "merged.csv")) == 4
+    with pytest.raises(InputError, match="overlapping"):
+        merge_results([one.out_dir, p1], tmp_path / "bad.csv")
+
+
+def test_fingerprint_has_the_geometric_extent_only_when_it_is_on(sample):
+    import dataclasses
+
+    spec = sample[0]
+    off = BatchSettings(spec, FAST).fingerprint()
+    assert "geom_extent" not in off["config"]  # runs from before the option resume unchanged
+    on = BatchSettings(spec, dataclasses.replace(FAST, geom_extent=1.0)).fingerprint()
+    assert on["config"]["geom_extent"] == 1.0 and on != off
