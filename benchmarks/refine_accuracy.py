@@ -73,7 +73,7 @@ def main() -> None:
                 poses = [icp_refine(frame, mesh, p, mask) for p in inits]
             else:
                 refiner = Refiner(RefineConfig(iters=args.iters, weights=VARIANTS[variant], lr_rot=args.lr_rot, lr_trans=args.lr_trans))
-                poses = [r.pose for r in refiner.refine_batch(frame, mesh, inits, mask=mask)]
+                poses = [r.pose for r in refiner.refine_hypotheses(frame, mesh, inits, mask=mask)]
             sec = (time.perf_counter() - start) / len(inits)
             report[level][variant] = {**scores(poses, inst.pose, pts, mesh.diameter), "seconds_per_pose": sec}
             print(f"[{level}] {variant}: {report[level][variant]}", flush=True)

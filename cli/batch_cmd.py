@@ -8,43 +8,17 @@ from pathlib import Path
 import click
 
 from poserefine.runs.batch import (
-    MASK_MODES, BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
+    MASK_MODES, BatchSettings, DatasetSpec, default_masks, merge_results, parse_shard, plan_batch, run_batch,
+    shard_items,
 )
-from poserefine.io.bop import parse_symmetric_spec, read_results_csv
+from poserefine.runs.initial import folder_initial_poses, predict_initial_poses
+from poserefine.io.bop import parse_symmetric_spec
+from poserefine.io.bop_files import read_results_csv
 from poserefine.errors import InputError
-from poserefine.io.folder import FolderDataset
 from poserefine.io.frame import parse_K
 
 from .common import handle_errors, parse_ids
 from .options import config_from_options, refine_options
-
-
-def default_masks(ds) -> str:
-    """mask_visib when the split has ground-truth visible masks, mask_pred when it has predicted ones, else fallback."""
-    for scene_id in ds.scene_ids():
-        d = ds.scene_dir(scene_id)
-        if (d / "mask_visib").is_dir():
-            return "mask_visib"
-        if (d / "mask_pred_info.json").exists():
-            return "mask_pred"
-    return "fallback"
-
-
-def predict_initial_poses(checkpoint: Path, ds, out: Path, scene_ids, obj_ids, device: str) -> tuple[Path, Path]:
-    """Run the pose network over the dataset once (kept in OUT/network/ for reruns): results CSV and mask folder."""
-    from poserefine.model.predict import predict_dataset
-
-    csv_path, mask_dir = out / "results.csv", out / "mask_pred"
-    if not csv_path.exists():
-        from tqdm import tqdm
-
-        frames = list(ds.frames(scene_ids))
-        with tqdm(total=len(frames), desc="network", unit="img", file=sys.stderr) as bar:
-            summary = predict_dataset(checkpoint, ds, out, scene_ids=scene_ids, obj_ids=obj_ids, device=device,
-                                      on_image=lambda s, i: bar.update(1))
-        click.echo(f"network: {summary['detections']} detections in {summary['images']} images "
-                   f"({summary['seconds_per_image']:.2f} s per image)", err=True)
-    return csv_path, mask_dir
 
 
 @click.command("batch")
@@ -79,7 +53,7 @@ def predict_initial_poses(checkpoint: Path, ds, out: Path, scene_ids, obj_ids, d
 def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
               symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, seed, optimizer,
               disable, only, aggregate, geom_extent, alexnet_weights, device, out_dir) -> None:
-    """Refine every initial estimate in DATASET (a BOP root or a plain folder, see README) and write OUT/results.csv.
+    """Refine every initial estimate in DATASET (a BOP root or a plain folder, see docs/formats.md) and write OUT/results.csv.
 
     Each instance's record goes to OUT/instances/ as soon as it is done; running the same command again skips
     finished instances. Failing instances are recorded with their reason and the batch goes on. Also writes
@@ -96,15 +70,16 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     if init_model is not None:
         if init_path is not None:
             raise InputError("--init/--init-model", "give one of --init or --init-model")
-        init_path, mask_dir = predict_initial_poses(init_model, ds, Path(out_dir) / "network", parse_ids(scenes, "--scenes"),
-                                                    parse_ids(objects, "--objects"), device)
+        init_path, mask_dir, predicted = predict_initial_poses(init_model, ds, Path(out_dir) / "network",
+                                                               parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), device)
+        if predicted is not None:
+            click.echo(f"network: {predicted['detections']} detections in {predicted['images']} images "
+                       f"({predicted['seconds_per_image']:.2f} s per image)", err=True)
         if masks == "auto":
             masks = str(mask_dir)
+    init_path = init_path or folder_initial_poses(ds)
     if init_path is None:
-        if isinstance(ds, FolderDataset) and (ds.root / "init.csv").exists():
-            init_path = ds.root / "init.csv"
-        else:
-            raise InputError("--init", "give the initial poses (a BOP results CSV)")
+        raise InputError("--init", "give the initial poses (a BOP results CSV)")
     estimates = read_results_csv(init_path, check_times=False)
     if masks == "auto":
         masks = default_masks(ds)

@@ -15,8 +15,36 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     click.echo(f"warning: {message}", err=True)
 
 
+# Library errors name an input by its parameter or settings field; the user gave it as a command-line flag.
+FLAGS = {
+    # runs: batch, study, demo
+    "shard": "--shard", "masks": "--masks", "init": "--init", "init_csv": "--init", "out_dir": "--out",
+    "sample_root": "--sample",
+    # io: cameras, pose rows, symmetric objects
+    "K": "--K", "im_id": "--im-id", "scene_id": "--scene-id", "obj_id": "--obj-id",
+    "symmetric": "--symmetric", "depth_scale": "--depth-scale", "split": "--split",
+    # synth: models and SynthConfig
+    "models": "--models", "obj_ids": "--obj-ids", "models_info": "--models-info", "units": "--model-units",
+    "n_images": "--n-images", "out_root": "--out", "backgrounds": "--backgrounds", "width": "--width",
+    "height": "--height", "distance": "--distance", "elevation": "--elevation", "azimuth": "--azimuth",
+    "inplane": "--inplane", "objects_per_image": "--objects-per-image", "in_view": "--in-view",
+    "lighting": "--light", "depth_noise": "--depth-noise", "background_depth": "--background-depth",
+    "images_per_scene": "--images-per-scene",
+    # train
+    "image_size": "--image-size",
+}
+
+
+def error_line(exc: InputError) -> str:
+    """``error: <source>: <problem>``, an input the library names by its field shown as its flag (``shard`` ->
+    ``--shard``)."""
+    if exc.source in FLAGS:
+        return f"error: {FLAGS[exc.source]}: {exc.problem}"
+    return f"error: {exc}"
+
+
 def handle_errors(fn):
-    """Decorator: report :class:`InputError` as ``error: <file>: <problem>`` on stderr and exit with code 2."""
+    """Decorator: report :class:`InputError` as ``error: <file or flag>: <problem>`` on stderr and exit with code 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -24,7 +52,7 @@ def handle_errors(fn):
         try:
             return fn(*args, **kwargs)
         except InputError as exc:
-            click.echo(f"error: {exc}", err=True)
+            click.echo(error_line(exc), err=True)
             sys.exit(2)
 
     return wrapper

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from poserefine.io.bop import BopDataset, parse_symmetric_spec, read_results_csv
+from poserefine.io.bop import BopDataset, parse_symmetric_spec
+from poserefine.io.bop_files import read_results_csv
 from poserefine.eval.evaluation import evaluate, format_table, summarize, write_evaluation
 
 from .common import handle_errors, parse_ids

@@ -8,7 +8,7 @@ import click
 
 from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
-from poserefine.losses import TERMS
+from poserefine.losses import LOSS_TERMS
 from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.train.finetune import FinetuneConfig, finetune
@@ -34,8 +34,8 @@ from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 @click.option("--geom-extent", type=GEOM_EXTENT, default="1.0", show_default=True, help=GEOM_EXTENT_HELP)
 @click.option("--train", "trainable", type=click.Choice(["all", "branches"]), default="all", show_default=True,
               help="What learns: the whole network (the paper), or only the ROI pose branches on stage-1 features.")
-@click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable).")
-@click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable).")
+@click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable).")
+@click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
 @click.option("--workers", type=int, default=0, show_default=True, help="DataLoader worker processes.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from poserefine.losses import TERMS, LossWeights
+from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
 
 
@@ -42,8 +42,8 @@ def refine_options(fn):
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
         click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead",
                      show_default=True),
-        click.option("--disable", multiple=True, type=click.Choice(TERMS), help="Switch a loss term off (repeatable)."),
-        click.option("--only", multiple=True, type=click.Choice(TERMS), help="Use only these loss terms (repeatable)."),
+        click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable)."),
+        click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable)."),
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
                      help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
                           "RGB-only refinement from drifting away along z)."),

@@ -2,52 +2,21 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
-import numpy as np
 
-from poserefine.io.bop import read_results_csv, select_estimate
-from poserefine.errors import InputError, require_file
+from poserefine.errors import InputError
 from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
 from poserefine.io.mesh import load_mesh
+from poserefine.io.pose_file import read_pose_file
 from poserefine.losses import PerceptualLoss
-from poserefine.geometry.pose import Pose
 from poserefine.refine import GroundTruth, Refiner
+from poserefine.runs.initial import network_initial_pose
 from poserefine.runs.report import summary_lines, write_refine_outputs
 
 from .common import IterationBar, handle_errors
 from .options import config_from_options, refine_options
-
-
-def load_pose_file(path: Path, obj_id, im_id, scene_id) -> tuple[Pose, tuple[int, int, int]]:
-    """A pose from a BOP results CSV (ids select the row) or a JSON ``{"R": 3x3 or 9, "t_mm" | "t_m": 3}``."""
-    require_file(path, "pose file")
-    if path.suffix.lower() == ".json":
-        try:
-            doc = json.loads(path.read_text())
-            doc = doc.get("pose", doc)
-            R = np.asarray(doc["R"], float).reshape(3, 3)
-            t = np.asarray(doc["t_m"], float) if "t_m" in doc else np.asarray(doc["t_mm"], float) * 1e-3
-        except (ValueError, KeyError, TypeError) as exc:
-            raise InputError(path, f"expected JSON with R and t_mm (or t_m): {exc!r}") from exc
-        return Pose(R, t).check(path), (scene_id or 0, im_id or 0, obj_id or 0)
-    est = select_estimate(read_results_csv(path, check_times=False), obj_id, im_id, scene_id, source=path)
-    return est.pose.check(path), (est.scene_id, est.im_id, est.obj_id)
-
-
-def network_initial_pose(checkpoint: Path, frame, obj_id: int | None, device: str):
-    """The pose network's best detection in ``frame``: ``(pose, visible mask, obj_id)``."""
-    from poserefine.model.predict import load_model, predict_frame
-
-    net = load_model(checkpoint, device)
-    dets = predict_frame(net, frame, [obj_id] if obj_id is not None else None)
-    if not dets:
-        raise InputError(checkpoint, f"the network detects no object{f' {obj_id}' if obj_id is not None else ''} in {frame.source}")
-    best = max(dets, key=lambda d: d.score)
-    click.echo(f"network: object {best.obj_id}, score {best.score:.2f}", err=True)
-    return best.pose.check(checkpoint), best.mask, best.obj_id
 
 
 @click.command("refine")
@@ -93,14 +62,15 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         raise InputError("--init/--init-model", "give exactly one of --init or --init-model")
     mask = load_mask(mask_path, shape=(frame.height, frame.width)) if mask_path is not None else None
     if init_path is not None:
-        init, ids = load_pose_file(init_path, obj_id, im_id, scene_id)
+        init, ids = read_pose_file(init_path, obj_id, im_id, scene_id)
     else:
-        init, net_mask, found_id = network_initial_pose(init_model, frame, obj_id, device)
-        mask = net_mask if mask is None else mask
-        ids = (scene_id or 0, im_id or 0, found_id)
+        found = network_initial_pose(init_model, frame, obj_id, device)
+        click.echo(f"network: object {found.obj_id}, score {found.score:.2f}", err=True)
+        init, mask = found.pose, found.mask if mask is None else mask
+        ids = (scene_id or 0, im_id or 0, found.obj_id)
     gt = None
     if gt_path is not None:
-        gt_pose, _ = load_pose_file(gt_path, obj_id, im_id, scene_id)
+        gt_pose, _ = read_pose_file(gt_path, obj_id, im_id, scene_id)
         gt = GroundTruth(gt_pose, symmetric)
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent)
     perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from poserefine.io.bop import read_results_csv, select_estimate
+from poserefine.io.bop_files import read_results_csv, select_estimate
 from poserefine.errors import InputError
 from poserefine.io.files import atomic_write
 from poserefine.io.frame import load_rgb, parse_K

@@ -25,9 +25,9 @@ _EXPORTS = {
     "Mesh": "io.mesh",
     "load_mesh": "io.mesh",
     "BopDataset": "io.bop",
-    "PoseEstimate": "io.bop",
-    "read_results_csv": "io.bop",
-    "write_results_csv": "io.bop",
+    "PoseEstimate": "io.bop_files",
+    "read_results_csv": "io.bop_files",
+    "write_results_csv": "io.bop_files",
     "FolderDataset": "io.folder",
     "open_dataset": "io.folder",
     # render

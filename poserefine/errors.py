@@ -1,4 +1,8 @@
-"""Error types. Every error about user input names the file (or argument) and the problem."""
+"""Error types. Every error about user input names the input and the problem.
+
+The input is a file, or the parameter or settings field that carries the value (``"shard"``, ``"masks"``,
+``"n_images"``), never a command-line flag: the CLI shows a known field as its flag (``cli/common.py``).
+"""
 
 from __future__ import annotations
 
@@ -8,13 +12,18 @@ from pathlib import Path
 class InputError(ValueError):
     """Unusable input: a missing or unreadable file, a wrong shape, an empty mask, a bad pose...
 
-    ``str(err)`` is one line, ``"<source>: <problem>"``, fit for a CLI's stderr.
+    ``str(err)`` is one line, ``"<source>: <problem>"``, fit for a CLI's stderr. ``source`` is a file path or the
+    name of the parameter / settings field holding the bad value.
     """
 
     def __init__(self, source: str | Path | None, problem: str):
         self.source = None if source is None else str(source)
         self.problem = problem
         super().__init__(problem if source is None else f"{source}: {problem}")
+
+    def __reduce__(self):
+        # rebuilt from both arguments: an error raised in a worker process must reach the parent intact
+        return type(self), (self.source, self.problem)
 
 
 def require_file(path: str | Path, what: str = "file") -> Path:

@@ -12,14 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
 import torch
 
 from ..io.bop import BopDataset, FrameRef, GtInstance
-from ..errors import InputError
 from ..geometry.image import crop_image, mask_bbox
-from ..io.frame import load_mask, load_rgb
+from ..io.frame import load_mask
 
 __all__ = ["PoseDataset", "UnlabeledFrames", "collate_pose_batch", "Augment"]
 
@@ -38,18 +36,6 @@ def _parse_size(size) -> tuple[int, int] | None:
     return w, h
 
 
-def _read_depth(path: Path | None, depth_scale: float | None, source: Path) -> np.ndarray | None:
-    """Depth PNG as float32 metres (an all-zero image is allowed here, unlike :func:`~poserefine.io.frame.load_depth`)."""
-    if path is None:
-        return None
-    if depth_scale is None:
-        raise InputError(source, f"{path.name} has depth but scene_camera.json gives no depth_scale")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.ndim != 2:
-        raise InputError(path, "cannot read a single-channel depth image")
-    return img.astype(np.float32) * np.float32(depth_scale * 1e-3)
-
-
 class _Frames:
     """Shared frame loading: image, depth and K, resized to ``size`` when given."""
 
@@ -65,16 +51,10 @@ class _Frames:
 
     def _load(self, ref: FrameRef) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
         """``(image (H, W, 3) float32, depth (H, W) float32 m, K (3, 3) float64, (W0, H0))`` at the output size."""
-        K, scale = self.bop.camera(ref.scene_id, ref.im_id)
-        rgb = load_rgb(self.bop.rgb_path(ref.scene_id, ref.im_id)).astype(np.float32) / 255.0
+        frame = self.bop.load_frame(ref.scene_id, ref.im_id, allow_empty_depth=True)
+        K, rgb = frame.K, frame.rgb.astype(np.float32) / 255.0
         h0, w0 = rgb.shape[:2]
-        depth = _read_depth(
-            self.bop.depth_path(ref.scene_id, ref.im_id), scale, self.bop.scene_dir(ref.scene_id) / "scene_camera.json"
-        )
-        if depth is None:
-            depth = np.zeros((h0, w0), np.float32)
-        elif depth.shape != (h0, w0):
-            raise InputError(self.bop.depth_path(ref.scene_id, ref.im_id), f"depth is {depth.shape[::-1]}, rgb {(w0, h0)}")
+        depth = frame.depth if frame.depth is not None else np.zeros((h0, w0), np.float32)
         if self.size is not None and self.size != (w0, h0):
             box = (0.0, 0.0, float(w0), float(h0))
             rgb = np.clip(crop_image(rgb, box, self.size), 0.0, 1.0)

@@ -16,11 +16,12 @@ from typing import Sequence
 
 import numpy as np
 
-from ..io.bop import BopDataset, PoseEstimate
+from ..io.bop import BopDataset
+from ..io.bop_files import PoseEstimate
 from ..io.files import atomic_write_text
 from .metrics import add_or_adds_error, is_correct_5deg5cm, is_correct_add, rotation_error_deg, translation_error
 
-__all__ = ["InstanceResult", "evaluate", "summarize", "format_table", "write_evaluation"]
+__all__ = ["InstanceResult", "score_estimate", "evaluate", "summarize", "format_table", "write_evaluation"]
 
 
 @dataclass
@@ -39,6 +40,21 @@ class InstanceResult:
     trans_err: float = math.nan
     correct_add: bool = False
     correct_5deg5cm: bool = False
+
+
+def score_estimate(
+    res: InstanceResult, R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, add: float, k: float = 0.1
+) -> InstanceResult:
+    """Mark ``res`` found by the estimate ``(R_e, t_e)`` of its ground truth ``(R_g, t_g)`` (model-to-camera, metres)
+    whose ADD(-S) error is ``add``: rotation / translation errors and the ADD(-S) < ``k`` x diameter and 5 deg 5 cm
+    verdicts. Returns ``res``."""
+    res.found = True
+    res.add = add
+    res.rot_err_deg = rotation_error_deg(R_e, R_g)
+    res.trans_err = translation_error(t_e, t_g)
+    res.correct_add = is_correct_add(add, res.diameter, k)
+    res.correct_5deg5cm = is_correct_5deg5cm(res.rot_err_deg, res.trans_err)
+    return res
 
 
 def evaluate(
@@ -71,12 +87,7 @@ def evaluate(
             errs = [add_or_adds_error(e.pose.R, e.pose.t, g.R, g.t, pts, symmetric) for e in candidates]
             best = int(np.argmin(errs))
             est = candidates.pop(best)
-            res.found = True
-            res.add = errs[best]
-            res.rot_err_deg = rotation_error_deg(est.pose.R, g.R)
-            res.trans_err = translation_error(est.pose.t, g.t)
-            res.correct_add = is_correct_add(res.add, info.diameter, k)
-            res.correct_5deg5cm = is_correct_5deg5cm(res.rot_err_deg, res.trans_err)
+            score_estimate(res, est.pose.R, est.pose.t, g.R, g.t, errs[best], k)
         results.append(res)
     return results
 

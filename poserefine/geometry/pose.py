@@ -10,8 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..errors import InputError
+from .rotations import rotvec_to_matrix
 
 __all__ = ["Pose", "perturb_pose", "random_rotation_of_angle"]
 
@@ -48,9 +50,7 @@ def random_rotation_of_angle(angle_deg: float, rng: np.random.Generator) -> np.n
     """A rotation by exactly ``angle_deg`` about a uniformly random axis, ``(3, 3)``."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    a = np.radians(angle_deg)
-    S = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * S + (1 - np.cos(a)) * (S @ S)
+    return rotvec_to_matrix(torch.from_numpy(axis * np.radians(angle_deg))).numpy()  # Rodrigues, float64
 
 
 def perturb_pose(

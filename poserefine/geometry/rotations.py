@@ -5,10 +5,11 @@ Conventions: poses are model-to-camera (``X_cam = R @ X_model + t``, metres); Op
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["rotvec_to_matrix", "matrix_to_rotvec", "quaternion_to_matrix", "matrix_to_quaternion", "look_at_rotation"]
+__all__ = ["rotation_between", "rotvec_to_matrix", "matrix_to_rotvec", "quaternion_to_matrix", "matrix_to_quaternion", "look_at_rotation"]
 
 
 def _check_last(x: Tensor, n: int, name: str) -> None:
@@ -130,3 +131,16 @@ def look_at_rotation(forward: Tensor, up_hint: Tensor | None = None) -> Tensor:
     right = right / right.norm(dim=-1, keepdim=True)
     down = torch.cross(f, right, dim=-1)
     return torch.stack([right, down, f], -1)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b``, ``(3, 3)`` float64 numpy (Rodrigues'
+    formula in its two-vector form: ``I + [v]_x + [v]_x^2 / (1 + a.b)`` with ``v = a x b``)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-12:  # opposite: any perpendicular axis
+        axis = np.cross(a, [1.0, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    S = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + S + S @ S / (1 + c)

@@ -7,6 +7,8 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it over ``path`` atomically.
@@ -31,3 +33,18 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically."""
     return atomic_write(path, lambda p: p.write_text(text))
+
+
+def atomic_write_image(path: str | Path, image: np.ndarray) -> Path:
+    """Write ``image`` (``(H, W)`` or ``(H, W, 3)`` BGR, uint8 or uint16; the format from the suffix) atomically.
+
+    Raises:
+        OSError: when OpenCV cannot encode or write it.
+    """
+    import cv2
+
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"cannot write image {path}")
+
+    return atomic_write(path, write)

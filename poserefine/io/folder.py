@@ -18,20 +18,17 @@ depth is returned in metres.
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .bop import BopDataset, FrameRef, GtInstance, ObjectInfo
 from ..errors import InputError
-from .mesh import load_mesh
+from .bop import BopDataset, FrameRef, GtInstance
+from .bop_files import IMAGE_EXTS, MODELS_INFO, ObjectInfo, parse_camera_entry
 
 __all__ = ["FolderDataset", "open_dataset", "is_bop_root"]
-
-_IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
 
 def is_bop_root(root: str | Path, split: str) -> bool:
@@ -60,20 +57,13 @@ class FolderDataset(BopDataset):
         model_units: str = "mm",
         symmetric_obj_ids: Iterable[int] = (),
     ):
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise InputError(self.root, "folder not found (not a directory)")
-        self.split = "."
-        self.split_dir = self.root
-        self.models_dir = self.root / "models"
-        self.extra_symmetric = frozenset(int(i) for i in symmetric_obj_ids)
-        self._scene_cache = {}
-        self._mesh_cache = {}
-        self._objects_cache = None
+        if not Path(root).is_dir():
+            raise InputError(Path(root), "folder not found (not a directory)")
+        # the folder is its own split folder (split "."), with models/ inside it
+        super().__init__(root, split=".", symmetric_obj_ids=symmetric_obj_ids, model_units=model_units)
         self._K = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
         self._depth_scale = depth_scale
         self._model_paths = {int(k): Path(v) for k, v in (model_paths or {}).items()}
-        self._model_units = model_units
         self._images = self._index_images()
 
     def _index_images(self) -> dict[int, Path]:
@@ -82,7 +72,7 @@ class FolderDataset(BopDataset):
             raise InputError(rgb_dir, "folder of RGB images not found (expected FOLDER/rgb/)")
         images: dict[int, Path] = {}
         for p in sorted(rgb_dir.iterdir()):
-            if p.suffix.lower() not in _IMAGE_EXTS:
+            if p.suffix.lower() not in IMAGE_EXTS:
                 continue
             digits = re.findall(r"\d+", p.stem)
             if not digits:
@@ -100,30 +90,20 @@ class FolderDataset(BopDataset):
         if self._model_paths:
             info = {}
             for obj_id, path in self._model_paths.items():
-                mesh = self._load(obj_id, path, None)
+                mesh = self._cached_mesh(obj_id, path, None)
                 info[obj_id] = ObjectInfo(obj_id, path, mesh.diameter)
             return info
-        if (self.models_dir / "models_info.json").exists():
+        if (self.models_dir / MODELS_INFO).exists():
             return super()._read_models_info()
         if not self.models_dir.is_dir():
             raise InputError(self.models_dir, "no models/ folder and no model paths given")
         info = {}
         for p in sorted(self.models_dir.glob("obj_*.ply")):
             obj_id = int(re.findall(r"\d+", p.stem)[-1])
-            info[obj_id] = ObjectInfo(obj_id, p, self._load(obj_id, p, None).diameter)
+            info[obj_id] = ObjectInfo(obj_id, p, self._cached_mesh(obj_id, p, None).diameter)
         if not info:
             raise InputError(self.models_dir, "no obj_<id>.ply meshes")
         return info
-
-    def _load(self, obj_id: int, path: Path, decimate: int | None):
-        key = (obj_id, decimate)
-        if key not in self._mesh_cache:
-            self._mesh_cache[key] = load_mesh(path, units=self._model_units, decimate=decimate)
-        return self._mesh_cache[key]
-
-    def mesh(self, obj_id: int, decimate: int | None = None):
-        """The object's model in metres (cached)."""
-        return self._load(obj_id, self.object_info(obj_id).model_path, decimate)
 
     # -- frames --------------------------------------------------------------------------------------------
     def scene_ids(self) -> list[int]:
@@ -151,13 +131,9 @@ class FolderDataset(BopDataset):
         if not path.exists():
             raise InputError(path, "no camera.json in the folder and no K given")
         doc = self._scene_json(0, "camera.json")
-        entry = doc.get(str(im_id), doc) if "cam_K" not in doc else doc
-        try:
-            K = np.asarray(entry["cam_K"], dtype=np.float64).reshape(3, 3)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(path, f"image {im_id}: expected cam_K (9 numbers) ({exc!r})") from exc
+        K, file_scale = parse_camera_entry(doc if "cam_K" in doc else doc.get(str(im_id), doc), path, im_id)
         if scale is None:
-            scale = float(entry.get("depth_scale", 1.0))
+            scale = file_scale if file_scale is not None else 1.0
         return K, scale
 
     def rgb_path(self, scene_id: int, im_id: int) -> Path:
@@ -168,7 +144,7 @@ class FolderDataset(BopDataset):
 
     def depth_path(self, scene_id: int, im_id: int) -> Path | None:
         stem = self.rgb_path(scene_id, im_id).stem
-        for ext in _IMAGE_EXTS:
+        for ext in IMAGE_EXTS:
             p = self.root / "depth" / f"{stem}{ext}"
             if p.exists():
                 return p
@@ -196,18 +172,3 @@ def open_dataset(
         return FolderDataset(root, K=K, depth_scale=depth_scale, model_paths=model_paths, symmetric_obj_ids=symmetric_obj_ids)
     have = sorted(p.name for p in root.iterdir() if p.is_dir())
     raise InputError(root, f"neither a BOP dataset with split {split!r} nor a folder with rgb/ (it has {have})")
-
-
-def read_mask_pred_info(scene_dir: Path) -> dict[int, list[dict]]:
-    """``mask_pred_info.json`` of a scene folder: ``{im_id: [{"file", "obj_id", ...}]}`` with absolute file paths."""
-    path = scene_dir / "mask_pred_info.json"
-    if not path.exists():
-        return {}
-    try:
-        doc = json.loads(path.read_text())
-        out = {}
-        for key, entries in doc.items():
-            out[int(key)] = [{**e, "obj_id": int(e["obj_id"]), "file": scene_dir / e["file"]} for e in entries]
-        return out
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(path, f"malformed mask_pred_info.json: {exc!r}") from exc

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, require_file
+from .bop_files import decode_depth
 
 __all__ = ["Camera", "Frame", "load_rgb", "load_depth", "load_mask", "load_camera", "parse_K", "load_frame"]
 
@@ -86,11 +87,14 @@ def load_rgb(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def load_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
+def load_depth(path: str | Path, depth_scale: float = 1.0, allow_empty: bool = False) -> np.ndarray:
     """Read a uint16 depth PNG as ``(H, W)`` float32 **metres**: ``value * depth_scale`` is millimetres, 0 = invalid.
 
+    Args:
+        allow_empty: if False, an image without a single valid pixel raises.
+
     Raises:
-        InputError: missing file, not a single-channel 16-bit image, or no valid pixel at all.
+        InputError: missing file, not a single-channel 16-bit image, or (unless allowed) no valid pixel at all.
     """
     img = _read_image(path, "depth image", cv2.IMREAD_UNCHANGED)
     if img.ndim != 2:
@@ -99,9 +103,9 @@ def load_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
         raise InputError(path, f"depth image must be uint16, got {img.dtype}")
     if depth_scale is None or not np.isfinite(depth_scale) or depth_scale <= 0:
         raise InputError(path, f"depth_scale must be a positive number, got {depth_scale}")
-    if not (img > 0).any():
+    if not allow_empty and not (img > 0).any():
         raise InputError(path, "depth image is all zeros (no valid measurement)")
-    return (img.astype(np.float32) * np.float32(depth_scale * 1e-3)).astype(np.float32)
+    return decode_depth(img, depth_scale)
 
 
 def load_mask(path: str | Path, shape: tuple[int, int] | None = None, allow_empty: bool = False) -> np.ndarray:
@@ -127,15 +131,15 @@ def parse_K(text: str) -> np.ndarray:
     try:
         vals = [float(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError as exc:
-        raise InputError("--K", f"not a list of numbers: {text!r}") from exc
+        raise InputError("K", f"not a list of numbers: {text!r}") from exc
     if len(vals) == 4:
         fx, fy, cx, cy = vals
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
     elif len(vals) == 9:
         K = np.array(vals, np.float64).reshape(3, 3)
     else:
-        raise InputError("--K", f"expected fx,fy,cx,cy or 9 numbers, got {len(vals)} numbers")
-    return _check_K(K, "--K")
+        raise InputError("K", f"expected fx,fy,cx,cy or 9 numbers, got {len(vals)} numbers")
+    return _check_K(K, "K")
 
 
 def load_camera(path: str | Path, im_id: int | None = None) -> Camera:
@@ -157,7 +161,7 @@ def load_camera(path: str | Path, im_id: int | None = None) -> Camera:
     if all(k.isdigit() for k in data):  # BOP scene_camera.json keyed by image id
         if im_id is None:
             if len(data) != 1:
-                raise InputError(path, f"lists {len(data)} images; give the image id (--im-id)")
+                raise InputError(path, f"lists {len(data)} images; give the image id")
             entry = next(iter(data.values()))
         else:
             if str(int(im_id)) not in data:

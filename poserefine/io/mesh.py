@@ -7,17 +7,18 @@ from an explicit argument, or guessed from the extent (with a warning) when the 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from ..errors import InputError, require_file
+from .files import atomic_write
 
 Units = Literal["mm", "m", "auto"]
 
-__all__ = ["Mesh", "load_mesh", "UnitsGuessWarning", "sample_texture"]
+__all__ = ["Mesh", "load_mesh", "save_mesh_ply", "UnitsGuessWarning", "sample_texture_colors"]
 
 
 class UnitsGuessWarning(UserWarning):
@@ -129,9 +130,6 @@ class Mesh:
             source=self.source,
         )
 
-    def with_units_scale(self, scale: float) -> "Mesh":
-        return replace(self, vertices=self.vertices * np.float32(scale), _diameter=None)
-
 
 def _point_set_diameter(points: np.ndarray) -> float:
     try:
@@ -147,7 +145,7 @@ def _point_set_diameter(points: np.ndarray) -> float:
     return float(np.sqrt(best))
 
 
-def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+def sample_texture_colors(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of an ``(H, W, C)`` uint8 texture at OBJ-convention ``(N, 2)`` uv (v up); ``(N, C)`` in [0, 1]."""
     h, w = texture.shape[:2]
     x = np.clip(uv[:, 0] % 1.0 * w - 0.5, 0, w - 1)
@@ -172,7 +170,7 @@ def _resolve_scale(vertices: np.ndarray, units: Units, path: Path) -> float:
     # Objects for 6D pose are centimetres to a metre or two: an extent above 5 can only be millimetres.
     guess = "mm" if extent > 5.0 else "m"
     warnings.warn(
-        f"{path}: units not given; extent {extent:.3g} suggests {guess} (pass units/--model-units to be sure)",
+        f"{path}: units not given; extent {extent:.3g} suggests {guess} (pass units to be sure)",
         UnitsGuessWarning,
         stacklevel=3,
     )
@@ -223,7 +221,7 @@ def load_mesh(path: str | Path, units: Units = "auto", decimate: int | None = No
         if image is not None:
             texture = np.asarray(image.convert("RGB"), dtype=np.uint8)
             uv = np.asarray(visual.uv, dtype=np.float32)
-            vertex_colors = sample_texture(texture, uv)
+            vertex_colors = sample_texture_colors(texture, uv)
     elif visual.kind == "vertex":
         vertex_colors = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
 
@@ -234,3 +232,15 @@ def load_mesh(path: str | Path, units: Units = "auto", decimate: int | None = No
     if decimate is not None:
         mesh = mesh.decimated(decimate)
     return mesh
+
+
+def save_mesh_ply(mesh: Mesh, path: str | Path) -> Path:
+    """Write ``mesh`` atomically as a binary PLY in millimetres (BOP's model unit), vertex colours as uint8 RGBA."""
+    import trimesh
+
+    colors = None
+    if mesh.vertex_colors is not None:
+        alpha = np.full((len(mesh.vertices), 1), 255)
+        colors = np.concatenate([np.clip(mesh.vertex_colors * 255 + 0.5, 0, 255), alpha], 1).astype(np.uint8)
+    tm = trimesh.Trimesh(mesh.vertices.astype(np.float64) * 1e3, mesh.faces, vertex_colors=colors, process=False)
+    return atomic_write(path, lambda tmp: tmp.write_bytes(tm.export(file_type="ply", encoding="binary")))

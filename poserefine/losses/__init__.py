@@ -1,14 +1,19 @@
-"""The Self6D loss terms, each as a function and an ``nn.Module``, and their weighted sum L_self."""
+"""The Self6D loss terms as functions, their weighted sum L_self (:class:`SelfLoss`), and the AlexNet it needs.
 
-from .color import ABLoss, ab_loss, rgb_to_ab
-from .geometric import GeomLoss, SensorCloud, chamfer_distance, geom_loss, nearest_neighbors, sensor_clouds
-from .mask import MaskLoss, mask_loss
-from .msssim import MSSSIMLoss, ms_ssim, ms_ssim_loss
-from .perceptual import AlexNetFeatures, PerceptualLoss, WeightsMissingWarning, load_alexnet, perceptual_loss
-from .self_loss import TERMS, LossInputs, LossWeights, SelfLoss, SensorCache
+Only what holds state is a module: :class:`SelfLoss` (weights, options, the perceptual network) and
+:class:`PerceptualLoss` (the network); each term is a plain function of tensors.
+"""
+
+from .color import ab_loss, rgb_to_ab
+from .geometric import SensorCloud, chamfer_distance, geom_loss, nearest_neighbors, sensor_clouds
+from .mask import mask_loss
+from .msssim import ms_ssim, ms_ssim_loss
+from .perceptual import AlexNetFeatures, PerceptualLoss, load_alexnet, perceptual_loss
+from .self_loss import LOSS_TERMS, LossInputs, LossWeights, SelfLoss, SensorCache
 
 __all__ = [
-    "ABLoss", "ab_loss", "rgb_to_ab", "GeomLoss", "SensorCloud", "sensor_clouds", "chamfer_distance", "geom_loss", "nearest_neighbors",
-    "MaskLoss", "mask_loss", "MSSSIMLoss", "ms_ssim", "ms_ssim_loss", "AlexNetFeatures", "PerceptualLoss",
-    "WeightsMissingWarning", "load_alexnet", "perceptual_loss", "TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache",
+    "ab_loss", "rgb_to_ab", "SensorCloud", "sensor_clouds", "chamfer_distance", "geom_loss", "nearest_neighbors",
+    "mask_loss", "ms_ssim", "ms_ssim_loss", "AlexNetFeatures", "PerceptualLoss",
+    "load_alexnet", "perceptual_loss", "LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss",
+    "SensorCache",
 ]

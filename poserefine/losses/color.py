@@ -8,9 +8,9 @@ sensor pixels then both map to 0 and cancel, instead of leaving a constant offse
 from __future__ import annotations
 
 import kornia
-from torch import Tensor, nn
+from torch import Tensor
 
-__all__ = ["rgb_to_ab", "ab_loss", "ABLoss"]
+__all__ = ["rgb_to_ab", "ab_loss"]
 
 AB_SCALE = 128.0
 
@@ -41,9 +41,3 @@ def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, senso
     diff = (ab_s * m - rgb_to_ab(rendered_rgb)).abs()
     return diff.sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp(min=1.0)
 
-
-class ABLoss(nn.Module):
-    """Module form of :func:`ab_loss`."""
-
-    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
-        return ab_loss(sensor_rgb, rendered_rgb, target_mask)

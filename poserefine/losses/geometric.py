@@ -13,11 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..geometry import backproject_depth
 
-__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "GeomLoss", "SensorCloud", "sensor_clouds", "within_extent"]
+__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "SensorCloud", "sensor_clouds", "within_extent"]
 
 
 def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
@@ -127,21 +127,20 @@ def geom_loss(
         max_points: cap on each cloud (seeded subsampling).
         max_distance: optional outlier threshold in metres.
         sensor: ``sensor_clouds(sensor_depth, target_mask, K, max_points, seed, max_extent)`` when the sensor side is fixed over
-            many calls (the sensor cloud is then subsampled once).
+            many calls (the sensor cloud is then subsampled once; without it they are made here: the same result).
         max_extent: drop sensor points farther than this (metres) from their median (:func:`within_extent`).
 
-    An image whose sensor or rendered cloud is empty gets 0 (the mask term still acts on it).
+    An image whose sensor or rendered cloud is empty gets 0 (the mask term still acts on it). No gradient flows into
+    the sensor depth.
     """
+    if sensor is None:
+        sensor = sensor_clouds(sensor_depth, target_mask, K, max_points, seed, max_extent)
     B = sensor_depth.shape[0]
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
     out = []
     for i in range(B):
         gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
-        if sensor is None:
-            observed = within_extent(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5), max_extent)
-            ps, tree = _subsample(observed, max_points, gen), None
-        else:
-            ps, tree = sensor[i].points, sensor[i].tree
+        ps, tree = sensor[i].points, sensor[i].tree
         pr = backproject_depth(rendered_depth[i], Ks[i], rendered_mask[i] > 0.5)
         if len(ps) == 0 or len(pr) == 0:
             out.append(rendered_depth.new_zeros(()) + 0.0 * rendered_depth[i].sum())
@@ -149,15 +148,3 @@ def geom_loss(
         out.append(chamfer_distance(ps, _subsample(pr, max_points, gen), max_distance, tree_a=tree))
     return torch.stack(out)
 
-
-class GeomLoss(nn.Module):
-    """Module form of :func:`geom_loss`."""
-
-    def __init__(self, max_points: int = 2000, max_distance: float | None = None, seed: int = 0,
-                 max_extent: float | None = None):
-        super().__init__()
-        self.max_points, self.max_distance, self.seed, self.max_extent = max_points, max_distance, seed, max_extent
-
-    def forward(self, sensor_depth: Tensor, target_mask: Tensor, rendered_depth: Tensor, rendered_mask: Tensor, K: Tensor) -> Tensor:
-        return geom_loss(sensor_depth, target_mask, rendered_depth, rendered_mask, K, self.max_points, self.max_distance,
-                         self.seed, max_extent=self.max_extent)

@@ -8,9 +8,9 @@ the background (Jiang et al. 2019).
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-__all__ = ["mask_loss", "MaskLoss"]
+__all__ = ["mask_loss"]
 
 
 def mask_loss(soft_mask: Tensor, target: Tensor, eps: float = 1e-6) -> Tensor:
@@ -36,13 +36,3 @@ def mask_loss(soft_mask: Tensor, target: Tensor, eps: float = 1e-6) -> Tensor:
     loss_neg = -(neg * torch.log1p(-p)).sum((1, 2)) / n_neg
     return loss_pos + loss_neg
 
-
-class MaskLoss(nn.Module):
-    """Module form of :func:`mask_loss`."""
-
-    def __init__(self, eps: float = 1e-6):
-        super().__init__()
-        self.eps = eps
-
-    def forward(self, soft_mask: Tensor, target: Tensor) -> Tensor:
-        return mask_loss(soft_mask, target, self.eps)

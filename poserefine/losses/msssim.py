@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
 __all__ = [
-    "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss", "MSSSIMLoss",
+    "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss",
     "ReferencePyramid", "reference_pyramid",
 ]
 
@@ -164,9 +164,3 @@ def ms_ssim_loss(
     masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
     return 1.0 - ms_ssim(masked, rendered_rgb, x_pyramid=sensor_pyramid)
 
-
-class MSSSIMLoss(nn.Module):
-    """Module form of :func:`ms_ssim_loss`."""
-
-    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor) -> Tensor:
-        return ms_ssim_loss(sensor_rgb, rendered_rgb, target_mask)

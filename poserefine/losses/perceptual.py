@@ -8,22 +8,18 @@ switched off with one warning: random features would give a meaningless loss.
 
 from __future__ import annotations
 
-import os
-import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "sensor_features", "PerceptualLoss", "ALEXNET_URL", "WeightsMissingWarning"]
+from ..io.weights import load_weights
+
+__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "sensor_features", "PerceptualLoss", "ALEXNET_URL"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class WeightsMissingWarning(UserWarning):
-    """Pretrained weights could not be loaded; the dependent part is disabled."""
 
 
 class AlexNetFeatures(nn.Module):
@@ -57,34 +53,26 @@ class AlexNetFeatures(nn.Module):
 
 
 def load_alexnet(weights: str | Path | None = None, allow_download: bool = True) -> AlexNetFeatures | None:
-    """The ImageNet AlexNet trunk, frozen, or None (with one :class:`WeightsMissingWarning`) when no weights load.
+    """The ImageNet AlexNet trunk, frozen, or None (with one :class:`~poserefine.io.weights.WeightsMissingWarning`)
+    when no weights load.
 
     Args:
         weights: a state-dict file (torchvision's ``alexnet-owt-*.pth`` or one with ``features.*`` keys). Defaults to
             ``$POSEREFINE_ALEXNET`` if set, else torch hub's cache / download of :data:`ALEXNET_URL`.
         allow_download: try the URL when no local file is given.
     """
-    weights = weights or os.environ.get("POSEREFINE_ALEXNET")
-    try:
-        if weights is not None:
-            state = torch.load(Path(weights), map_location="cpu", weights_only=True)
-        elif allow_download:
-            state = torch.hub.load_state_dict_from_url(ALEXNET_URL, map_location="cpu", progress=False)
-        else:
-            raise FileNotFoundError("no AlexNet weights file given")
-        model = AlexNetFeatures()
-        feats = {k: v for k, v in state.items() if k.startswith("features.")}
-        missing, _ = model.load_state_dict(feats, strict=False)
-        if missing:
-            raise KeyError(f"weights lack {missing}")
-    except Exception as exc:  # offline, missing or corrupt file: the term must be off, never random
-        warnings.warn(
-            f"perceptual loss disabled: no ImageNet AlexNet weights ({type(exc).__name__}: {exc}). "
-            f"Give a file with --alexnet-weights or $POSEREFINE_ALEXNET (torchvision's {ALEXNET_URL.rsplit('/', 1)[1]}).",
-            WeightsMissingWarning,
-            stacklevel=2,
-        )
-        return None
+    # without weights the term must be off, never computed on random features
+    return load_weights(_frozen_alexnet, ALEXNET_URL, weights, "POSEREFINE_ALEXNET", allow_download, what="AlexNet",
+                        consequence="perceptual loss disabled", parameter="alexnet_weights")
+
+
+def _frozen_alexnet(state: dict) -> AlexNetFeatures:
+    """An :class:`AlexNetFeatures` in eval mode without gradients, from a state dict with ``features.*`` keys."""
+    model = AlexNetFeatures()
+    feats = {k: v for k, v in state.items() if k.startswith("features.")}
+    missing, _ = model.load_state_dict(feats, strict=False)
+    if missing:
+        raise KeyError(f"weights lack {missing}")
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -20,9 +20,9 @@ from .mask import mask_loss
 from .msssim import ReferencePyramid, ms_ssim_loss, reference_pyramid
 from .perceptual import PerceptualLoss, sensor_features
 
-__all__ = ["LossWeights", "SelfLoss", "SensorCache", "TERMS"]
+__all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache"]
 
-TERMS = ("mask", "ab", "ms_ssim", "perceptual", "geom")
+LOSS_TERMS = ("mask", "ab", "ms_ssim", "perceptual", "geom")
 
 
 @dataclass
@@ -37,14 +37,14 @@ class LossWeights:
 
     def without(self, *terms: str) -> "LossWeights":
         """A copy with the named terms switched off."""
-        unknown = set(terms) - set(TERMS)
+        unknown = set(terms) - set(LOSS_TERMS)
         if unknown:
-            raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {TERMS}")
+            raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {LOSS_TERMS}")
         return LossWeights(**{f.name: 0.0 if f.name in terms else getattr(self, f.name) for f in fields(self)})
 
     def only(self, *terms: str) -> "LossWeights":
         """A copy with every term but the named ones switched off."""
-        return self.without(*[t for t in TERMS if t not in terms])
+        return self.without(*[t for t in LOSS_TERMS if t not in terms])
 
 
 @dataclass
@@ -84,7 +84,7 @@ class SelfLoss(nn.Module):
             is non-zero. When its weights are missing the term is reported as disabled.
         geom_max_points, geom_max_distance: see :func:`geom_loss`.
         geom_max_extent: ``max_extent`` of :func:`geom_loss` in metres (None: every M^P point counts); ``prepare``
-            can override it per call (per object).
+            (or ``forward`` without a cache) can override it per call (per object).
     """
 
     def __init__(
@@ -107,7 +107,7 @@ class SelfLoss(nn.Module):
     def active_terms(self, has_depth: bool) -> tuple[str, ...]:
         """The terms that contribute, given whether sensor depth is available."""
         out = []
-        for term in TERMS:
+        for term in LOSS_TERMS:
             if getattr(self.weights, term) <= 0:
                 continue
             if term == "geom" and not has_depth:
@@ -135,7 +135,12 @@ class SelfLoss(nn.Module):
         )
 
     def forward(
-        self, x: LossInputs, seed: int = 0, timings: dict[str, float] | None = None, cache: SensorCache | None = None
+        self,
+        x: LossInputs,
+        seed: int = 0,
+        timings: dict[str, float] | None = None,
+        cache: SensorCache | None = None,
+        geom_max_extent: float | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Weighted total and unweighted terms.
 
@@ -143,9 +148,15 @@ class SelfLoss(nn.Module):
             x: the images to compare.
             seed: seed of the point subsampling of the geometric term.
             timings: if given, accumulates forward seconds per term.
-            cache: :meth:`prepare` of the same sensor inputs (same result, less work per call).
+            cache: :meth:`prepare` of the same sensor inputs, seed and extent (less work per call). Without one it is
+                prepared here, so ``loss(x, s)`` equals ``loss(x, s, cache=loss.prepare(..., s))`` exactly; either
+                way no gradient flows into the sensor images.
+            geom_max_extent: as in :meth:`prepare`, only without a cache (a cache holds the clouds it cut).
         """
-        cache = cache or SensorCache()
+        if cache is None:
+            cache = self.prepare(x.sensor_rgb, x.target_mask, x.sensor_depth, x.K, seed, geom_max_extent)
+        elif geom_max_extent is not None:
+            raise ValueError("geom_max_extent is fixed by the cache: pass it to prepare instead")
         has_depth = x.sensor_depth is not None and x.rendered_depth is not None
         terms: dict[str, Tensor] = {}
         for term in self.active_terms(has_depth):
@@ -159,9 +170,11 @@ class SelfLoss(nn.Module):
             elif term == "perceptual":
                 terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features)
             elif term == "geom":
+                if cache.clouds is None:  # geom_loss would cut its own clouds, without the cache's extent
+                    raise ValueError("the cache was prepared without sensor depth: the geometric term needs its clouds")
                 terms[term] = geom_loss(
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
-                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds, self.geom_max_extent,
+                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
                 )
             if timings is not None:
                 timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start

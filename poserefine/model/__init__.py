@@ -5,8 +5,8 @@ Poses are model-to-camera (``X_cam = R X + t``), ``t`` in metres, OpenCV camera 
 """
 
 from .checkpoint import ObjectSet, load_model, read_checkpoint, save_checkpoint
-from .loss import LossWeights, Stage1Loss, point_matching_loss
+from .loss import Stage1Loss, Stage1Weights, point_matching_loss
 from .network import NetworkConfig, Self6DNet
 
-__all__ = ["NetworkConfig", "Self6DNet", "LossWeights", "Stage1Loss", "point_matching_loss", "ObjectSet",
+__all__ = ["NetworkConfig", "Self6DNet", "Stage1Weights", "Stage1Loss", "point_matching_loss", "ObjectSet",
            "save_checkpoint", "read_checkpoint", "load_model"]

@@ -7,16 +7,13 @@ Module and parameter names follow torchvision's ``resnet*`` exactly (``conv1``, 
 
 from __future__ import annotations
 
-import os
-import warnings
 from pathlib import Path
 
-import torch
 from torch import Tensor, nn
 
-from ..losses.perceptual import WeightsMissingWarning
+from ..io.weights import load_weights
 
-__all__ = ["ResNet", "build_resnet", "RESNET_URLS", "load_pretrained", "WeightsMissingWarning"]
+__all__ = ["ResNet", "build_resnet", "RESNET_URLS", "load_pretrained"]
 
 RESNET_URLS = {
     18: "https://download.pytorch.org/models/resnet18-f37072fd.pth",
@@ -140,38 +137,28 @@ class ResNet(nn.Module):
 
 
 def load_pretrained(net: ResNet, weights: str | Path | None = None, allow_download: bool = True) -> bool:
-    """Load ImageNet weights into ``net``; True on success, else False with one :class:`WeightsMissingWarning`.
+    """Load ImageNet weights into ``net``; True on success, else False with one
+    :class:`~poserefine.io.weights.WeightsMissingWarning`.
 
     Args:
         weights: a torchvision ResNet state-dict file. Defaults to ``$POSEREFINE_RESNET_WEIGHTS`` if set, else torch
             hub's cache / download of :data:`RESNET_URLS` for the depth.
         allow_download: try the URL when no local file is given.
     """
-    weights = weights or os.environ.get("POSEREFINE_RESNET_WEIGHTS")
-    try:
-        if net.base_width != 64:
-            raise ValueError(f"base_width {net.base_width} != 64 has no pretrained weights")
-        if weights is not None:
-            state = torch.load(Path(weights), map_location="cpu", weights_only=True)
-        elif allow_download:
-            state = torch.hub.load_state_dict_from_url(RESNET_URLS[net.depth], map_location="cpu", progress=False)
-        else:
-            raise FileNotFoundError("no ResNet weights file given")
+
+    def use(state) -> bool:
         state = state.get("state_dict", state) if isinstance(state, dict) else state
         state = {k.removeprefix("module.").removeprefix("backbone."): v for k, v in state.items() if not k.startswith("fc.")}
         missing, unexpected = net.load_state_dict(state, strict=False)
         if missing:
             raise KeyError(f"weights lack {missing[:4]}{'...' if len(missing) > 4 else ''}")
-    except Exception as exc:  # offline, missing or corrupt file: train from scratch, but say so
-        warnings.warn(
-            f"ResNet-{net.depth} backbone randomly initialised: no ImageNet weights ({type(exc).__name__}: {exc}). "
-            f"Give a file with --backbone-weights or $POSEREFINE_RESNET_WEIGHTS "
-            f"(torchvision's {RESNET_URLS[net.depth].rsplit('/', 1)[1]}).",
-            WeightsMissingWarning,
-            stacklevel=2,
-        )
-        return False
-    return True
+        return True
+
+    # a shrunk test network has no pretrained weights: say so without downloading any
+    unavailable = None if net.base_width == 64 else f"base_width {net.base_width} != 64 has no pretrained weights"
+    return bool(load_weights(use, RESNET_URLS[net.depth], weights, "POSEREFINE_RESNET_WEIGHTS", allow_download,
+                             what=f"ResNet-{net.depth}", consequence=f"ResNet-{net.depth} backbone randomly initialised",
+                             parameter="backbone_weights", unavailable=unavailable))
 
 
 def build_resnet(depth: int = 50, base_width: int = 64, freeze_stages: int = 3, pretrained: bool | str | Path = True,

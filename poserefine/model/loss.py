@@ -14,15 +14,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..geometry.rotations import rotvec_to_matrix
 from .fcos import centerness_target, fcos_targets, giou_loss, sigmoid_focal_loss
 from .roi import roi_align
 
-__all__ = ["LossWeights", "Stage1Loss", "point_matching_loss", "symmetry_transforms", "jitter_boxes"]
+__all__ = ["Stage1Weights", "Stage1Loss", "point_matching_loss", "symmetry_transforms", "jitter_boxes"]
 
 
 @dataclass
-class LossWeights:
-    """Balance factors of the supplement's Table (synthetic stage): 1, 1, 1, 10; centerness 1 as in FCOS."""
+class Stage1Weights:
+    """Stage-1 balance factors of the supplement's Table (synthetic stage): 1, 1, 1, 10; centerness 1 as in FCOS."""
 
     cls: float = 1.0
     box: float = 1.0
@@ -43,10 +44,9 @@ def symmetry_transforms(symmetries_discrete=(), symmetries_continuous=(), contin
         axis = np.asarray(sym["axis"], np.float64)
         axis = axis / np.linalg.norm(axis)
         offset = np.asarray(sym.get("offset", (0, 0, 0)), np.float64).reshape(3)
-        for i in range(1, continuous_steps):
-            a = 2 * np.pi * i / continuous_steps
-            Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-            R = np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+        angles = 2 * np.pi * np.arange(1, continuous_steps) / continuous_steps
+        rotations = rotvec_to_matrix(torch.from_numpy(angles[:, None] * axis)).numpy()  # Rodrigues, float64
+        for R in rotations:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, -R @ offset + offset
             cont.append(T)
@@ -96,10 +96,10 @@ class Stage1Loss(nn.Module):
         sizes, center_radius: FCOS target assignment (see :func:`poserefine.model.fcos.fcos_targets`).
     """
 
-    def __init__(self, points: list[Tensor], symmetries: list[Tensor], weights: LossWeights | None = None,
+    def __init__(self, points: list[Tensor], symmetries: list[Tensor], weights: Stage1Weights | None = None,
                  sizes: tuple[float, ...] = (64.0, 128.0, 256.0, 512.0), center_radius: float = 1.5):
         super().__init__()
-        self.weights = weights or LossWeights()
+        self.weights = weights or Stage1Weights()
         self.sizes, self.center_radius = tuple(sizes), center_radius
         self.register_buffer("points", torch.stack([torch.as_tensor(p, dtype=torch.float32) for p in points]))
         S = max(len(s) for s in symmetries)

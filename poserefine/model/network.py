@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..losses.perceptual import IMAGENET_MEAN, IMAGENET_STD  # the backbone's ImageNet input statistics
 from .backbone import build_resnet
 from .branches import PoseBranches
 from .fcos import FCOS_SIZES, FCOSHead, decode_detections, locations
@@ -19,10 +20,8 @@ from .fpn import FPN, FusedFeatures
 from .posecoding import decode_pose
 from .roi import roi_align, square_rois
 
-__all__ = ["NetworkConfig", "Self6DNet", "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = ["NetworkConfig", "Self6DNet"]
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 _STRIDES = (8, 16, 32, 64, 128)
 
 

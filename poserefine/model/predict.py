@@ -5,7 +5,6 @@ Poses are model-to-camera (``X_cam = R X + t``), ``t`` in metres, OpenCV camera 
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..io.files import atomic_write, atomic_write_text
+from ..io.bop_files import write_mask_pred_info
 from ..io.frame import Frame
 from ..geometry.pose import Pose
 from .checkpoint import load_model
@@ -97,24 +96,11 @@ def predict_frame(network: Self6DNet, frame: Frame, obj_ids: Sequence[int] | Non
                           full_size=(frame.width, frame.height))[0]
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"cannot write {path}")
-
-
 def write_mask_predictions(scene_dir: Path, masks: dict[int, list[tuple[Detection, int]]]) -> Path:
     """Write ``scene_dir/mask_pred_info.json`` and ``scene_dir/mask_pred/<im>_<idx>.png`` (255 = object) for
     ``masks`` = {im_id: [(detection, pred_idx), ...]}; the info file lists paths relative to ``scene_dir``."""
-    info: dict[str, list[dict]] = {}
-    for im_id in sorted(masks):
-        entries = []
-        for det, idx in masks[im_id]:
-            rel = f"mask_pred/{im_id:06d}_{idx:06d}.png"
-            png = det.mask.astype(np.uint8) * 255
-            atomic_write(scene_dir / rel, lambda p, png=png: _write_png(p, png))
-            entries.append({"file": rel, "obj_id": det.obj_id, "pred_idx": idx, "score": det.score})
-        info[str(im_id)] = entries
-    return atomic_write_text(scene_dir / "mask_pred_info.json", json.dumps(info, indent=1) + "\n")
+    entries = {im_id: [(det.obj_id, idx, det.score, det.mask) for det, idx in dets] for im_id, dets in masks.items()}
+    return write_mask_pred_info(scene_dir, entries)
 
 
 def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, split: str = "test",
@@ -127,7 +113,8 @@ def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, sp
 
     Returns a summary dict (images, detections, seconds per image).
     """
-    from ..io.bop import BopDataset, PoseEstimate, write_results_csv
+    from ..io.bop import BopDataset
+    from ..io.bop_files import PoseEstimate, scene_folder_name, write_results_csv
 
     net = load_model(model, device) if isinstance(model, (str, Path)) else model
     ds = root if isinstance(root, BopDataset) else BopDataset(root, split=split)
@@ -147,5 +134,5 @@ def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, sp
             on_image(ref.scene_id, ref.im_id)
     write_results_csv(out_dir / "results.csv", estimates)
     for scene_id, masks in per_scene.items():
-        write_mask_predictions(out_dir / "mask_pred" / f"{scene_id:06d}", masks)
+        write_mask_predictions(out_dir / "mask_pred" / scene_folder_name(scene_id), masks)
     return {"images": n_images, "detections": len(estimates), "seconds_per_image": total_time / max(n_images, 1)}

@@ -2,9 +2,10 @@
 
 Data path: frame + mesh + initial pose -> target mask M^P (given, or the depth fallback) -> a fixed crop window
 around the object (1.5 x the larger side of the union of M^P's box and the initial silhouette's box, resampled to
-256 x 256 as in the official code; the renderer draws the same window by changing K) -> per iteration: render at
-(R, t) -> loss terms -> optimiser step. The best pose by loss is kept; NaN, an empty render or an object leaving the
-frame stops the run and returns the best valid pose with a status.
+256 x 256 as in the official code; the renderer draws the same window by changing K; :mod:`.window`) -> per
+iteration: render at (R, t) and compare (:func:`.window.compare`) -> record -> optimiser step. The best pose by loss
+is kept; NaN, an empty render or an object leaving the frame stops the run and returns the best valid pose with a
+status.
 
 Parametrisation: ``R = exp([w]_x) R_0`` with the increment ``w`` (axis-angle, radians, camera frame, starting at 0) and
 ``t`` in metres. The increment is a minimal, unconstrained chart centred on the initial pose, where its gradient is
@@ -21,19 +22,20 @@ from typing import Callable, Literal
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from ..errors import InputError
-from ..geometry import crop_camera, rotvec_to_matrix, square_crop_box
-from ..geometry.image import crop_image, mask_bbox
+from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
+from ..geometry import rotvec_to_matrix
+from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
-from ..losses import LossInputs, LossWeights, PerceptualLoss, SelfLoss
-from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
-from ..geometry.pose import Pose
-from ..render import render
+from ..losses import LossWeights, PerceptualLoss, SelfLoss
+from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
 from .masks import fallback_mask
 from .optim import make_optimizer
+from .window import Box, ComparisonWindow, compare
 
 __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
 
@@ -42,7 +44,25 @@ Status = Literal["completed", "diverged", "empty-render", "out-of-frame"]
 
 @dataclass
 class RefineConfig:
-    """Settings of the refinement loop (defaults: the paper's loss weights, 200 iterations, RAdam + Lookahead)."""
+    """Settings of the refinement loop (defaults: the paper's loss weights, 200 iterations, RAdam + Lookahead).
+
+    Attributes:
+        iters: optimiser steps (``iters + 1`` poses are evaluated).
+        optimizer: see :func:`.optim.make_optimizer`.
+        lr_rot, lr_trans: learning rates of the rotation increment (radians) and the translation (metres).
+        weights: the L_self weights.
+        crop_size: side of the render/compare window, pixels.
+        crop_scale: window side relative to the box of M^P and the initial silhouette (:func:`.window.window_box`).
+        geom_max_points: cap on each L_geom point cloud.
+        geom_max_distance: L_geom outlier threshold, metres (None: none).
+        geom_extent: L_geom keeps the observed points within this many **object diameters** of their median (None:
+            all, as in the paper); the loss gets it in metres as ``geom_max_extent``.
+        seed: seed of the point subsampling.
+        device: torch device.
+        sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
+        aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`).
+        max_grad_norm: gradient norm cap per parameter and hypothesis.
+    """
 
     iters: int = 200
     optimizer: str = "radam_lookahead"
@@ -53,16 +73,14 @@ class RefineConfig:
     crop_scale: float = 1.5
     geom_max_points: int = 2000
     geom_max_distance: float | None = None
-    # L_geom keeps the observed points within this many object diameters of their median (None: all, as in the
-    # paper); predicted masks that spill onto a background behind the object otherwise pull it backwards
+    # predicted masks that spill onto a background behind the object otherwise pull it backwards
     geom_extent: float | None = None
     seed: int = 0
     device: str = "cpu"
-    # silhouette blur in squared crop pixels (None: the renderer's DIB-R default)
     sigma: float | None = None
-    # soft-silhouette aggregation: DIB-R's product over contour edges, or the nearest edge only (see render)
+    # DIB-R's product over contour edges, or the nearest edge only
     aggregate: str = "product"
-    # gradient norm cap per parameter: RAdam's first steps are plain momentum SGD, scaled by the raw gradient
+    # RAdam's first steps are plain momentum SGD, scaled by the raw gradient
     max_grad_norm: float = 1.0
 
 
@@ -92,8 +110,8 @@ class RefineResult:
         notes: warnings for the user (terms switched off and why).
         seconds: wall time of the optimisation (shared equally among hypotheses refined together).
         crop_box: the crop window ``(x0, y0, w, h)`` in image coordinates.
-        timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer); for a batch, of
-            the whole batch (the same dict in every result).
+        timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer); for hypotheses
+            refined together, of the whole run (the same dict in every result).
     """
 
     pose: Pose
@@ -110,6 +128,87 @@ class RefineResult:
     crop_box: tuple[float, float, float, float]
     target_mask: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Hypothesis:
+    """One initial pose's state through the loop (the optimised parameters themselves are batched tensors)."""
+
+    label: str  # names the initial pose in errors
+    init_pose: Pose
+    target_mask: np.ndarray
+    mask_source: str
+    notes: list[str]
+    message: str
+    pose: Pose  # the pose of the current iteration
+    status: Status = "completed"
+    running: bool = True
+    best_loss: float = math.inf
+    best_iter: int = 0
+    best_pose: Pose | None = None
+    log: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.best_pose is None:
+            self.best_pose = self.init_pose  # returned when no evaluated pose beats infinity (all losses NaN)
+
+    def stop(self, why: Status, message: str) -> None:
+        self.status, self.message, self.running = why, message, False
+
+    def record(self, entry: dict) -> None:
+        """Log one evaluated pose and keep it when its loss is the best so far."""
+        self.log.append(entry)
+        if entry["total"] < self.best_loss:
+            self.best_loss, self.best_iter, self.best_pose = entry["total"], entry["iter"], self.pose
+
+    def result(self, box: Box, active_terms: tuple[str, ...], seconds: float, timings: dict[str, float]) -> RefineResult:
+        if not self.log:
+            raise InputError(self.label, self.message)
+        return RefineResult(
+            pose=self.best_pose, init_pose=self.init_pose, status=self.status, message=self.message,
+            best_iter=self.best_iter, best_loss=self.best_loss, iterations=self.log, mask_source=self.mask_source,
+            active_terms=active_terms, notes=self.notes, seconds=seconds, crop_box=box, target_mask=self.target_mask,
+            timings=timings,
+        )
+
+
+def _running(hyps: list[_Hypothesis], device: torch.device) -> Tensor:
+    return torch.tensor([h.running for h in hyps], dtype=torch.bool, device=device)
+
+
+def _pose_tensors(poses: list[Pose], device: torch.device) -> tuple[Tensor, Tensor]:
+    """``(B, 3, 3)`` R and ``(B, 3)`` t, float32."""
+    f32 = dict(dtype=torch.float32, device=device)
+    return torch.as_tensor(np.stack([p.R for p in poses]), **f32), torch.as_tensor(np.stack([p.t for p in poses]), **f32)
+
+
+def _tick(timings: dict[str, float], stage: str, since: float) -> float:
+    now = time.perf_counter()
+    timings[stage] = timings.get(stage, 0.0) + now - since
+    return now
+
+
+def _check_mask(mask: np.ndarray | None, frame: Frame) -> None:
+    if mask is None:
+        return
+    if mask.shape != (frame.height, frame.width):
+        raise InputError("mask", f"mask is {mask.shape[1]}x{mask.shape[0]}, the frame {frame.width}x{frame.height}")
+    if not mask.any():
+        raise InputError("mask", "mask is empty (no object pixel)")
+
+
+def _pose_errors(gt: GroundTruth, mesh: Mesh) -> Callable[[Pose], dict[str, float]]:
+    """The logged errors of a pose against ground truth (rotation degrees, translation and ADD(-S) millimetres)."""
+    points = mesh.vertices.astype(np.float64)
+
+    def errors(pose: Pose) -> dict[str, float]:
+        return {
+            "rot_err_deg": rotation_error_deg(pose.R, gt.pose.R),
+            "trans_err_mm": 1e3 * translation_error(pose.t, gt.pose.t),
+            "add_mm": 1e3 * add_or_adds_error(pose.R, pose.t, gt.pose.R, gt.pose.t, points, gt.symmetric),
+        }
+
+    return errors
 
 
 class Refiner:
@@ -144,10 +243,10 @@ class Refiner:
         gt: GroundTruth | None = None,
         on_iteration: Callable[[int], None] | None = None,
     ) -> RefineResult:
-        """Refine ``init_pose`` of ``mesh`` in ``frame``; see :meth:`refine_batch`."""
-        return self.refine_batch(frame, mesh, [init_pose], mask, gt, on_iteration)[0]
+        """Refine ``init_pose`` of ``mesh`` in ``frame``; see :meth:`refine_hypotheses`."""
+        return self.refine_hypotheses(frame, mesh, [init_pose], mask, gt, on_iteration)[0]
 
-    def refine_batch(
+    def refine_hypotheses(
         self,
         frame: Frame,
         mesh: Mesh,
@@ -175,165 +274,136 @@ class Refiner:
                 nothing.
         """
         cfg = self.config
-        dev = torch.device(cfg.device)
         if not init_poses:
             raise ValueError("no initial pose given")
-        for k, p in enumerate(init_poses):
-            p.check(f"initial pose {k}" if len(init_poses) > 1 else "initial pose")
-        B = len(init_poses)
-        H, W = frame.height, frame.width
-        rmesh = cached_render_mesh(mesh, dev)
-        render_kw = {"aggregate": cfg.aggregate} if cfg.sigma is None else {"sigma": cfg.sigma, "aggregate": cfg.aggregate}
-        f32 = dict(dtype=torch.float32, device=dev)
-        K_full = torch.as_tensor(frame.K, **f32)
+        labels = [f"initial pose {k}" if len(init_poses) > 1 else "initial pose" for k in range(len(init_poses))]
+        for pose, label in zip(init_poses, labels):
+            pose.check(label)
+        rmesh = cached_render_mesh(mesh, torch.device(cfg.device))
+        init_render = self._initial_render(rmesh, init_poses, frame, labels)
+        _check_mask(mask, frame)
+        init_masks = init_render.hard_mask.cpu().numpy()
+        hyps = self._hypotheses(frame, mesh, init_poses, labels, mask, init_masks, init_render.depth.cpu().numpy())
+        extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
+        window = ComparisonWindow.from_frame(
+            frame, [h.target_mask for h in hyps], init_masks, cfg.crop_size, cfg.crop_scale,
+            self.loss, cfg.seed, geom_max_extent=extent, device=cfg.device)
+        active_terms = self.loss.active_terms(window.sensor_depth is not None)
+        if cfg.weights.perceptual > 0 and "perceptual" not in active_terms:
+            for h in hyps:
+                h.notes.append("perceptual term off: no ImageNet AlexNet weights")
+        pose_errors = None if gt is None else _pose_errors(gt, mesh)
+        start = time.perf_counter()
+        timings = self._optimise(hyps, window, rmesh, frame, pose_errors, on_iteration)
+        seconds = (time.perf_counter() - start) / len(hyps)
+        return [h.result(box, active_terms, seconds, timings) for h, box in zip(hyps, window.boxes)]
 
-        R0 = torch.as_tensor(np.stack([p.R for p in init_poses]), **f32)
-        t_init = torch.as_tensor(np.stack([p.t for p in init_poses]), **f32)
+    def _initial_render(self, rmesh: RenderMesh, init_poses: list[Pose], frame: Frame, labels: list[str]) -> RenderOutput:
+        """Full-frame render at the initial poses (the box and the fallback mask start from it); none may be empty."""
+        R0, t0 = _pose_tensors(init_poses, rmesh.device)
+        K = torch.as_tensor(frame.K, dtype=torch.float32, device=rmesh.device)
         with torch.no_grad():
-            full = render(rmesh, R0, t_init, K_full, W, H)
-        init_masks = full.hard_mask.cpu().numpy()
-        init_depths = full.depth.cpu().numpy()
-        for k in range(B):
-            if not init_masks[k].any():
-                raise InputError(f"initial pose {k}" if B > 1 else "initial pose", "the object is not visible at the initial pose (empty render)")
-        if mask is not None:
-            if mask.shape != (H, W):
-                raise InputError("mask", f"mask is {mask.shape[1]}x{mask.shape[0]}, the frame {W}x{H}")
-            if not mask.any():
-                raise InputError("mask", "mask is empty (no object pixel)")
+            full = render(rmesh, R0, t0, K, frame.width, frame.height)
+        for label, covered in zip(labels, full.hard_mask.flatten(1).any(1).tolist()):
+            if not covered:
+                raise InputError(label, "the object is not visible at the initial pose (empty render)")
+        return full
 
-        notes: list[list[str]] = [[] for _ in range(B)]
-        targets, sources, boxes = [], [], []
-        for k in range(B):
+    def _hypotheses(self, frame: Frame, mesh: Mesh, init_poses: list[Pose], labels: list[str],
+                    mask: np.ndarray | None, init_masks: np.ndarray, init_depths: np.ndarray) -> list[_Hypothesis]:
+        """Per initial pose: the target mask M^P (given, or the fallback from the initial render) and the notes."""
+        hyps = []
+        for k, pose in enumerate(init_poses):
+            notes: list[str] = []
             if mask is not None:
                 target, source = mask.astype(bool), "given"
             else:
                 target, source = fallback_mask(init_masks[k], init_depths[k], frame.depth, mesh.diameter, frame.K)
-                notes[k].append(f"no mask given: using the {source} estimate of M^P")
-            if frame.depth is None and cfg.weights.geom > 0:
-                notes[k].append("no depth: the geometric term is off (RGB-only refinement)")
-            targets.append(target)
-            sources.append(source)
-            boxes.append(self._crop_box(target, init_masks[k]))
+                notes.append(f"no mask given: using the {source} estimate of M^P")
+            if frame.depth is None and self.config.weights.geom > 0:
+                notes.append("no depth: the geometric term is off (RGB-only refinement)")
+            hyps.append(_Hypothesis(labels[k], pose, target, source, notes, f"completed {self.config.iters} iterations", pose))
+        return hyps
 
-        S = cfg.crop_size
-        K_win = torch.stack([crop_camera(K_full, box, S) for box in boxes])
-        sensor_rgb = torch.stack([torch.as_tensor(crop_image(frame.rgb, box, S), **f32) for box in boxes]).permute(0, 3, 1, 2) / 255.0
-        target_t = torch.stack([torch.as_tensor(crop_image(m, box, S, nearest=True), **f32) for m, box in zip(targets, boxes)])
-        sensor_depth = None
-        if frame.depth is not None:
-            sensor_depth = torch.stack([torch.as_tensor(crop_image(frame.depth, box, S, nearest=True), **f32) for box in boxes])
-        active_terms = self.loss.active_terms(sensor_depth is not None)
-        if cfg.weights.perceptual > 0 and "perceptual" not in active_terms:
-            for n in notes:
-                n.append("perceptual term off: no ImageNet AlexNet weights")
-
-        extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter
-        cache = self.loss.prepare(sensor_rgb, target_t, sensor_depth, K_win, cfg.seed, geom_max_extent=extent)
+    def _optimise(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, frame: Frame,
+                  pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None) -> dict[str, float]:
+        """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""
+        cfg = self.config
+        R0, t_init = _pose_tensors([h.init_pose for h in hyps], rmesh.device)
         torch.manual_seed(cfg.seed)
-        w = torch.zeros(B, 3, **f32, requires_grad=True)
+        w = torch.zeros(len(hyps), 3, dtype=torch.float32, device=rmesh.device, requires_grad=True)
         t = t_init.clone().requires_grad_(True)
         opt = make_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}], cfg.optimizer)
-
-        points = mesh.vertices.astype(np.float64) if gt is not None else None
-        logs: list[list[dict]] = [[] for _ in range(B)]
-        best = [(math.inf, 0, p) for p in init_poses]
-        status: list[Status] = ["completed"] * B
-        messages = [f"completed {cfg.iters} iterations"] * B
-        running = torch.ones(B, dtype=torch.bool, device=dev)
         timings: dict[str, float] = {}
-
-        def tick(stage: str, since: float) -> float:
-            now = time.perf_counter()
-            timings[stage] = timings.get(stage, 0.0) + now - since
-            return now
-
-        def stop(k: int, why: Status, message: str) -> None:
-            status[k], messages[k] = why, message
-            running[k] = False
-
-        start = time.perf_counter()
         for it in range(cfg.iters + 1):
             R = rotvec_to_matrix(w) @ R0
-            poses = [Pose(Rk, tk) for Rk, tk in zip(R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy())]
-            for k in range(B):
-                reason = self._out_of_frame(poses[k], frame) if running[k] else None
-                if reason:
-                    stop(k, "out-of-frame", f"iteration {it}: {reason}")
-            if not running.any():
+            self._check_poses(hyps, R, t, frame, it)
+            if not any(h.running for h in hyps):
                 break
-            t0 = time.perf_counter()
-            out = render(rmesh, R, t, K_win, S, S, **render_kw)
-            tick("render", t0)
-            covered = out.hard_mask.flatten(1).any(1)
-            for k in range(B):
-                if running[k] and not covered[k]:
-                    stop(k, "empty-render", f"iteration {it}: the object left the crop window (empty render)")
-            if not running.any():
+            total, terms, out = compare(window, rmesh, R, t, self.loss, cfg.seed + it, aggregate=cfg.aggregate,
+                                        sigma=cfg.sigma, timings=timings)
+            for h, covered in zip(hyps, out.hard_mask.flatten(1).any(1).tolist()):
+                if h.running and not covered:
+                    h.stop("empty-render", f"iteration {it}: the object left the crop window (empty render)")
+            if not any(h.running for h in hyps):
                 break
-            inputs = LossInputs(sensor_rgb, target_t, out.rgb, out.soft_mask, out.hard_mask, K_win, sensor_depth, out.depth)
-            total, terms = self.loss(inputs, seed=cfg.seed + it, timings=timings, cache=cache)
-            values = total.detach().cpu().numpy()
-            term_values = {name: v.detach().cpu().numpy() for name, v in terms.items()}
-            for k in range(B):
-                if not running[k]:
-                    continue
-                if not math.isfinite(float(values[k])):
-                    stop(k, "diverged", f"iteration {it}: the loss is not finite")
-                    continue
-                record = {"iter": it, "total": float(values[k]), **{name: float(v[k]) for name, v in term_values.items()}}
-                if gt is not None:
-                    pk = poses[k]
-                    record["rot_err_deg"] = rotation_error_deg(pk.R, gt.pose.R)
-                    record["trans_err_mm"] = 1e3 * translation_error(pk.t, gt.pose.t)
-                    record["add_mm"] = 1e3 * add_or_adds_error(pk.R, pk.t, gt.pose.R, gt.pose.t, points, gt.symmetric)
-                logs[k].append(record)
-                if record["total"] < best[k][0]:
-                    best[k] = (record["total"], it, poses[k])
+            self._record(hyps, total, terms, it, pose_errors)
             if on_iteration is not None:
                 on_iteration(it)
-            if it == cfg.iters or not running.any():
+            if it == cfg.iters or not any(h.running for h in hyps):
                 break  # the last pose is evaluated, not stepped from
-            t0 = time.perf_counter()
-            opt.zero_grad()
-            keep = running.to(total.dtype)
-            torch.where(torch.isfinite(total), total, torch.zeros_like(total)).mul(keep).sum().backward()
-            t0 = tick("backward", t0)
-            with torch.no_grad():
-                for k in range(B):
-                    if running[k] and not (torch.isfinite(w.grad[k]).all() and torch.isfinite(t.grad[k]).all()):
-                        stop(k, "diverged", f"iteration {it}: non-finite gradient")
-                for param in (w, t):
-                    param.grad.nan_to_num_(0.0)
-                    norm = param.grad.norm(dim=1, keepdim=True)
-                    param.grad.mul_((cfg.max_grad_norm / norm.clamp(min=1e-12)).clamp(max=1.0))
-                frozen_w, frozen_t = w.detach().clone(), t.detach().clone()
-                opt.step()
-                # stopped hypotheses keep their parameters (momentum would otherwise move them on)
-                w.copy_(torch.where(running[:, None], w, frozen_w))
-                t.copy_(torch.where(running[:, None], t, frozen_t))
-            tick("optimizer", t0)
-        seconds = time.perf_counter() - start
+            self._update(hyps, opt, w, t, total, it, timings)
+        return timings
 
-        results = []
-        for k in range(B):
-            if not logs[k]:
-                raise InputError(f"initial pose {k}" if B > 1 else "initial pose", messages[k])
-            results.append(RefineResult(
-                pose=best[k][2], init_pose=init_poses[k], status=status[k], message=messages[k], best_iter=best[k][1],
-                best_loss=best[k][0], iterations=logs[k], mask_source=sources[k], active_terms=active_terms,
-                notes=notes[k], seconds=seconds / B, crop_box=boxes[k], target_mask=targets[k], timings=timings,
-            ))
-        return results
+    def _check_poses(self, hyps: list[_Hypothesis], R: Tensor, t: Tensor, frame: Frame, it: int) -> None:
+        """Read the current poses; stop the hypotheses whose object left the frame."""
+        Rs, ts = R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy()
+        for h, Rk, tk in zip(hyps, Rs, ts):
+            h.pose = Pose(Rk, tk)
+            reason = self._out_of_frame(h.pose, frame) if h.running else None
+            if reason:
+                h.stop("out-of-frame", f"iteration {it}: {reason}")
 
-    def _crop_box(self, target: np.ndarray, init_mask: np.ndarray) -> tuple[float, float, float, float]:
-        """The fixed crop window: ``crop_scale`` x the larger side of the union of the mask and initial boxes."""
-        boxes = [b for b in (mask_bbox(target), mask_bbox(init_mask)) if b is not None]
-        x0 = min(b[0] for b in boxes)
-        y0 = min(b[1] for b in boxes)
-        x1 = max(b[0] + b[2] for b in boxes)
-        y1 = max(b[1] + b[3] for b in boxes)
-        return square_crop_box((x0, y0, x1 - x0, y1 - y0), self.config.crop_scale)
+    @staticmethod
+    def _record(hyps: list[_Hypothesis], total: Tensor, terms: dict[str, Tensor], it: int,
+                pose_errors: Callable[[Pose], dict] | None) -> None:
+        """Log the loss (and pose errors) of the running hypotheses; a non-finite loss stops one."""
+        values = total.detach().cpu().numpy()
+        term_values = {name: v.detach().cpu().numpy() for name, v in terms.items()}
+        for k, h in enumerate(hyps):
+            if not h.running:
+                continue
+            if not math.isfinite(float(values[k])):
+                h.stop("diverged", f"iteration {it}: the loss is not finite")
+                continue
+            entry = {"iter": it, "total": float(values[k]), **{name: float(v[k]) for name, v in term_values.items()}}
+            if pose_errors is not None:
+                entry.update(pose_errors(h.pose))
+            h.record(entry)
+
+    def _update(self, hyps: list[_Hypothesis], opt: torch.optim.Optimizer, w: Tensor, t: Tensor, total: Tensor,
+                it: int, timings: dict[str, float]) -> None:
+        """Backward the running hypotheses' losses, cap each gradient, step; stopped ones keep their parameters."""
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        keep = _running(hyps, total.device).to(total.dtype)
+        torch.where(torch.isfinite(total), total, torch.zeros_like(total)).mul(keep).sum().backward()
+        t0 = _tick(timings, "backward", t0)
+        with torch.no_grad():
+            for k, h in enumerate(hyps):
+                if h.running and not (torch.isfinite(w.grad[k]).all() and torch.isfinite(t.grad[k]).all()):
+                    h.stop("diverged", f"iteration {it}: non-finite gradient")
+            for param in (w, t):
+                param.grad.nan_to_num_(0.0)
+                norm = param.grad.norm(dim=1, keepdim=True)
+                param.grad.mul_((self.config.max_grad_norm / norm.clamp(min=1e-12)).clamp(max=1.0))
+            frozen_w, frozen_t = w.detach().clone(), t.detach().clone()
+            opt.step()
+            # stopped hypotheses keep their parameters (momentum would otherwise move them on)
+            running = _running(hyps, w.device)[:, None]
+            w.copy_(torch.where(running, w, frozen_w))
+            t.copy_(torch.where(running, t, frozen_t))
+        _tick(timings, "optimizer", t0)
 
     @staticmethod
     def _out_of_frame(pose: Pose, frame: Frame) -> str | None:

@@ -49,7 +49,7 @@ from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, face_neighbors
 from .raster import Raycaster, rasterize, resolve_backend
 from .renderer import Renderer, RenderOutput, Shader, render, render_mesh, window_camera
-from .silhouette import DIBR_SIGMA_PX2, Aggregate, contour_edges, front_facing, soft_silhouette
+from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, front_facing, soft_silhouette
 from .texture import sample_texture
 
 __all__ = [
@@ -61,6 +61,7 @@ __all__ = [
     "Raycaster",
     "Aggregate",
     "DIBR_SIGMA_PX2",
+    "DEFAULT_BAND",
     "DEFAULT_MAX_TEXTURE_SIZE",
     "render",
     "render_mesh",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import Callable
 
@@ -14,7 +15,7 @@ from ..io.mesh import Mesh
 from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, cached_render_mesh
 from .raster import DEFAULT_NEAR, Backend, front_faces_from_pose, rasterize, resolve_backend, take_rows
-from .silhouette import DIBR_SIGMA_PX2, Aggregate, contour_edges, soft_silhouette
+from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, soft_silhouette
 from .texture import sample_texture
 
 __all__ = ["RenderOutput", "Shader", "render", "render_mesh", "Renderer", "window_camera"]
@@ -131,7 +132,7 @@ def render(
     height: int,
     *,
     sigma: float = DIBR_SIGMA_PX2,
-    band: float = 3.0,
+    band: float = DEFAULT_BAND,
     aggregate: Aggregate = "product",
     backend: Backend = "auto",
     cull_backfaces: bool = True,
@@ -189,6 +190,10 @@ def render(
     return RenderOutput(rgb=rgb, depth=depth, soft_mask=soft, hard_mask=face_index >= 0, face_index=face_index, K=K)
 
 
+# the keyword options of render(), which render_mesh and Renderer pass on
+_RENDER_OPTIONS = tuple(p.name for p in inspect.signature(render).parameters.values() if p.kind is p.KEYWORD_ONLY)
+
+
 def render_mesh(
     mesh: Mesh | RenderMesh,
     R,
@@ -223,32 +228,29 @@ def render_mesh(
 
 
 class Renderer(nn.Module):
-    """:func:`render_mesh` as a module holding the mesh tensors as buffers (``.to(device)`` moves them)."""
+    """:func:`render_mesh` as a module holding the mesh tensors as buffers (``.to(device)`` moves them).
+
+    Args:
+        mesh: the mesh, or a :class:`RenderMesh`.
+        max_texture_size: as in :func:`render_mesh`.
+        **options: keyword options of :func:`render` for every call (``sigma``, ``band``, ``aggregate``, ``backend``,
+            ``cull_backfaces``, ``near``, ``shader``); the others keep :func:`render`'s defaults.
+    """
 
     def __init__(
-        self,
-        mesh: Mesh | RenderMesh,
-        *,
-        sigma: float = DIBR_SIGMA_PX2,
-        band: float = 3.0,
-        aggregate: Aggregate = "product",
-        backend: Backend = "auto",
-        cull_backfaces: bool = True,
-        near: float = DEFAULT_NEAR,
-        shader: Shader | None = None,
-        max_texture_size: int | None = DEFAULT_MAX_TEXTURE_SIZE,
+        self, mesh: Mesh | RenderMesh, *, max_texture_size: int | None = DEFAULT_MAX_TEXTURE_SIZE, **options
     ):
         super().__init__()
+        unknown = sorted(set(options) - set(_RENDER_OPTIONS))
+        if unknown:
+            raise TypeError(f"unknown render options {unknown}; they are {_RENDER_OPTIONS}")
         rm = mesh if isinstance(mesh, RenderMesh) else RenderMesh.from_mesh(mesh, max_texture_size=max_texture_size)
         for name in ("vertices", "faces", "vertex_colors", "uv", "texture", "neighbors"):
             self.register_buffer(name, getattr(rm, name), persistent=False)
         self._mesh = rm
-        self.options = dict(
-            sigma=sigma, band=band, aggregate=aggregate, backend=backend, cull_backfaces=cull_backfaces, near=near,
-            shader=shader,
-        )
+        self.options = options
 
-    def render_mesh(self) -> RenderMesh:
+    def as_render_mesh(self) -> RenderMesh:
         """The :class:`RenderMesh` view of the buffers (rebuilt after ``.to()``, keeping its ray-casting scene)."""
         if self._mesh.vertices is not self.vertices or self._mesh.texture is not self.texture:
             self._mesh = RenderMesh(
@@ -258,4 +260,4 @@ class Renderer(nn.Module):
 
     def forward(self, R, t, K, width: int, height: int, crop=None, size=None) -> RenderOutput:
         """See :func:`render_mesh`; ``K`` is the full-image intrinsics."""
-        return render_mesh(self.render_mesh(), R, t, K, width, height, crop, size, **self.options)
+        return render_mesh(self.as_render_mesh(), R, t, K, width, height, crop, size, **self.options)

@@ -36,13 +36,15 @@ from torch import Tensor
 
 from .raster import DEFAULT_NEAR, bbox_pixels, take_rows
 
-__all__ = ["DIBR_SIGMA_PX2", "Aggregate", "front_facing", "contour_edges", "soft_silhouette"]
+__all__ = ["DIBR_SIGMA_PX2", "DEFAULT_BAND", "Aggregate", "front_facing", "contour_edges", "soft_silhouette"]
 
 Aggregate = Literal["product", "nearest"]
 
 # Official DIB-R: exp(-sigmainv * d_ndc^2) with sigmainv = 7000 and NDC spanning 640 px as [-1, 1] (320 px per unit),
 # so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
 DIBR_SIGMA_PX2 = 320.0**2 / 7000.0
+# reach of the soft silhouette in units of sqrt(sigma) px: p_k fades to 0 there (module doc)
+DEFAULT_BAND = 3.0
 
 
 def front_facing(verts_cam: Tensor, faces: Tensor, near: float = DEFAULT_NEAR) -> Tensor:
@@ -266,7 +268,7 @@ def soft_silhouette(
     contour: Tensor,
     face_index: Tensor,
     sigma: float = DIBR_SIGMA_PX2,
-    band: float = 3.0,
+    band: float = DEFAULT_BAND,
     aggregate: Aggregate = "product",
 ) -> Tensor:
     """DIB-R soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` on background pixels (module doc).

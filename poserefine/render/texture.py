@@ -10,7 +10,7 @@ __all__ = ["sample_texture"]
 
 
 def sample_texture(texture: Tensor, uv: Tensor) -> Tensor:
-    """Bilinear lookup of ``texture`` at OBJ-convention UVs, as :func:`poserefine.io.mesh.sample_texture` does.
+    """Bilinear lookup of ``texture`` at OBJ-convention UVs, the convention of :mod:`poserefine.io.mesh`'s textures.
 
     Texel ``(i, j)`` has its centre at ``u = (j + 0.5) / Wt``, ``v = 1 - (i + 0.5) / Ht`` (v up). UVs outside
     ``[0, 1]`` wrap (repeat); inside, the border is clamped, so that ``u = 1`` at a seam does not wrap to ``u = 0``.

@@ -6,16 +6,15 @@ with its mask source and, when the dataset has ground truth, the matching GT ins
 :func:`refine_item` in a worker process and its record is written at once to ``OUT/instances/<key>.json``
 (atomically), so a rerun skips finished items and a killed run loses only the items in flight -> ``results.csv``
 (refined poses, BOP format, time = seconds spent on the image), ``init.csv``, ``instances.csv`` (one line per item),
-``summary.json``/``summary.md`` and, with ground truth, the evaluation before and after refinement.
+``summary.json``/``summary.md`` and, with ground truth, the evaluation before and after refinement. Records are
+:class:`poserefine.runs.records.InstanceRecord`; a rerun resumes only with the same settings (:meth:`BatchSettings.fingerprint`).
 
 Poses are model-to-camera in the OpenCV camera, metres inside, millimetres in the CSV files.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import time
@@ -26,20 +25,24 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..io.bop import BopDataset, GtInstance, PoseEstimate, read_results_csv, write_results_csv
+from ..io.bop import BopDataset, GtInstance
+from ..io.bop_files import PoseEstimate, read_mask_pred_info, read_results_csv, write_results_csv
 from ..errors import InputError
 from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
-from ..io.folder import open_dataset, read_mask_pred_info
+from ..io.folder import open_dataset
 from ..io.files import atomic_write_text
 from ..io.frame import Frame, load_mask
+from ..io.pose_file import pose_from_json, pose_to_json
 from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
 from .parallel import WorkerCrashed, run_tasks
+from .records import InstanceId, InstanceRecord, count_statuses, read_records, records_to_estimates, write_instance_log
 from ..geometry.pose import Pose
+from ..losses import LossWeights
 from ..refine import GroundTruth, RefineConfig, Refiner
 
 __all__ = [
-    "DatasetSpec", "BatchItem", "BatchSettings", "plan_batch", "shard_items", "parse_shard", "refine_item",
-    "run_batch", "BatchSummary", "merge_results", "MASK_MODES",
+    "DatasetSpec", "BatchItem", "BatchSettings", "plan_batch", "shard_items", "parse_shard", "default_masks",
+    "refine_item", "failure_record", "run_batch", "BatchSummary", "merge_results", "MASK_MODES",
 ]
 
 MASK_MODES = ("mask_visib", "mask_pred", "fallback")
@@ -68,7 +71,7 @@ class DatasetSpec:
 
 
 @dataclass(frozen=True)
-class BatchItem:
+class BatchItem(InstanceId):
     """One object instance to refine: an initial estimate, where its mask comes from, and its ground truth if any.
 
     ``mask`` is ``("given", path)``, ``("candidates", (path, ...))`` (predicted masks of that object in the image;
@@ -76,12 +79,6 @@ class BatchItem:
     ``("error", reason)`` (the item fails with that reason). Poses are model-to-camera, metres.
     """
 
-    key: str
-    scene_id: int
-    im_id: int
-    obj_id: int
-    est_idx: int
-    score: float
     init_R: tuple[float, ...]
     init_t: tuple[float, ...]
     mask: tuple
@@ -110,14 +107,45 @@ class BatchSettings:
     log_iterations: bool = False
 
     def fingerprint(self) -> dict:
-        """The settings that change results (a rerun must match them to resume)."""
-        cfg = dataclasses.asdict(self.config)
-        cfg.pop("device", None)
-        if cfg.get("geom_extent") is None:  # off, as before the option existed: runs started then still resume
-            cfg.pop("geom_extent", None)
-        doc = {"dataset": dataclasses.asdict(self.dataset), "config": cfg, "decimate": self.decimate,
-               "log_iterations": self.log_iterations}
-        return json.loads(json.dumps(doc, default=str))  # the form it has when read back from batch.json
+        """The settings that change results, as nested dicts of the settings dataclasses' fields (a rerun must
+        match them to resume); a field added after fingerprint version 1 is left out while it has its default."""
+        return json.loads(json.dumps(_fingerprint(self), default=str))  # the form it has when read back from batch.json
+
+
+# Fields that do not change results: a rerun may change them and still resume.
+_NOT_FINGERPRINTED = {BatchSettings: ("alexnet_weights",), RefineConfig: ("device",)}
+# The fields of each settings dataclass in the first fingerprint (version 1). A field added since then is left out
+# while it has its default value (the behaviour from before it existed), so runs started before it still resume; a
+# field not at its default is part of the fingerprint like any other.
+_FINGERPRINT_V1_FIELDS = {
+    BatchSettings: ("dataset", "config", "decimate", "log_iterations"),
+    DatasetSpec: ("root", "split", "symmetric_obj_ids", "K", "depth_scale", "model_paths"),
+    RefineConfig: ("iters", "optimizer", "lr_rot", "lr_trans", "weights", "crop_size", "crop_scale", "geom_max_points",
+                   "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
+    LossWeights: ("mask", "ab", "ms_ssim", "perceptual", "geom"),
+}
+
+
+def _field_default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def _fingerprint(settings) -> dict:
+    """The fingerprinted fields of a settings dataclass, nested dataclasses as dicts (see ``_FINGERPRINT_V1_FIELDS``)."""
+    kind = type(settings)
+    doc = {}
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if f.name in _NOT_FINGERPRINTED.get(kind, ()):
+            continue
+        if f.name not in _FINGERPRINT_V1_FIELDS.get(kind, ()) and value == _field_default(f):
+            continue
+        doc[f.name] = _fingerprint(value) if dataclasses.is_dataclass(value) else value
+    return doc
 
 
 def item_key(scene_id: int, im_id: int, obj_id: int, est_idx: int) -> str:
@@ -139,10 +167,34 @@ def _mask_pred_root(ds: BopDataset, masks: str) -> Callable[[int], Path]:
         return ds.scene_dir
     root = Path(masks)
     if not root.is_dir():
-        raise InputError(root, f"--masks must be one of {', '.join(MASK_MODES)} or a folder of predicted masks")
+        raise InputError("masks", f"expected one of {', '.join(MASK_MODES)} or a folder of predicted masks, got {masks!r}")
     if (root / "mask_pred_info.json").exists():
         return lambda scene_id: root
     return lambda scene_id: root / f"{scene_id:06d}"
+
+
+def _own_mask(ds: BopDataset, masks: str, scene_id: int, obj_id: int, gt: GtInstance | None) -> tuple:
+    """The mask entry of an item for the ``fallback`` and ``mask_visib`` modes (see :class:`BatchItem`)."""
+    if masks == "fallback":
+        return ("fallback", "")
+    if gt is None:
+        return ("error", f"visible masks (mask_visib): no ground-truth instance of object {obj_id} in this image")
+    if gt.mask_visib_path is None:
+        return ("error", f"visible masks (mask_visib): {ds.scene_dir(scene_id) / 'mask_visib'} has no mask for "
+                         f"instance {gt.gt_idx}")
+    return ("given", str(gt.mask_visib_path))
+
+
+def default_masks(ds: BopDataset) -> str:
+    """The mask mode for ``masks="auto"``: ``mask_visib`` when the split has ground-truth visible masks,
+    ``mask_pred`` when it has predicted ones, else ``fallback`` (the first scene that has either decides)."""
+    for scene_id in ds.scene_ids():
+        d = ds.scene_dir(scene_id)
+        if (d / "mask_visib").is_dir():
+            return "mask_visib"
+        if (d / "mask_pred_info.json").exists():
+            return "mask_pred"
+    return "fallback"
 
 
 def plan_batch(
@@ -173,6 +225,12 @@ def plan_batch(
             groups.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
     items: list[BatchItem] = []
     pred_cache: dict[int, dict[int, list[dict]]] = {}
+
+    def predicted(scene_id: int) -> dict[int, list[dict]]:
+        if scene_id not in pred_cache:
+            pred_cache[scene_id] = read_mask_pred_info(mask_root(scene_id))
+        return pred_cache[scene_id]
+
     for scene_id, im_id in sorted({k[:2] for k in groups}):
         gts = ds.instances(scene_id, im_id)
         for (s, i, obj_id), ests in sorted(groups.items()):
@@ -181,19 +239,10 @@ def plan_batch(
             ests = sorted(ests, key=lambda e: -e.score)[:max_per_object]
             for k, e in enumerate(ests):
                 gt = _match_gt(gts, obj_id, e.pose.t)
-                if masks == "fallback":
-                    mask = ("fallback", "")
-                elif masks == "mask_visib":
-                    if gt is None:
-                        mask = ("error", f"--masks mask_visib: no ground-truth instance of object {obj_id} in this image")
-                    elif gt.mask_visib_path is None:
-                        mask = ("error", f"--masks mask_visib: {ds.scene_dir(scene_id) / 'mask_visib'} has no mask for instance {gt.gt_idx}")
-                    else:
-                        mask = ("given", str(gt.mask_visib_path))
+                if masks in ("fallback", "mask_visib"):
+                    mask = _own_mask(ds, masks, scene_id, obj_id, gt)
                 else:
-                    if scene_id not in pred_cache:
-                        pred_cache[scene_id] = read_mask_pred_info(mask_root(scene_id))
-                    files = tuple(str(p["file"]) for p in pred_cache[scene_id].get(im_id, []) if p["obj_id"] == obj_id)
+                    files = tuple(str(p["file"]) for p in predicted(scene_id).get(im_id, []) if p["obj_id"] == obj_id)
                     mask = ("candidates", files) if files else (
                         "error", f"no predicted mask of object {obj_id} for image {im_id} in {mask_root(scene_id)}")
                 symmetric = ds.is_symmetric(obj_id) if gt is not None else False
@@ -214,9 +263,9 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     try:
         i, n = (int(v) for v in text.split("/"))
     except ValueError:
-        raise InputError("--shard", f"expected i/n (e.g. 2/8), got {text!r}") from None
+        raise InputError("shard", f"expected i/n (e.g. 2/8), got {text!r}") from None
     if n < 1 or not 1 <= i <= n:
-        raise InputError("--shard", f"expected 1 <= i <= n, got {text!r}")
+        raise InputError("shard", f"expected 1 <= i <= n, got {text!r}")
     return i, n
 
 
@@ -275,14 +324,6 @@ def _state() -> _WorkerState:
     return _STATE
 
 
-def _pose_json(pose: Pose) -> dict:
-    return {"R": [float(v) for v in pose.R.reshape(-1)], "t_mm": [float(v) * 1e3 for v in pose.t]}
-
-
-def _pose_from_json(doc: dict) -> Pose:
-    return Pose(np.asarray(doc["R"], float).reshape(3, 3), np.asarray(doc["t_mm"], float) * 1e-3)
-
-
 def _choose_mask(files: Sequence[str], mesh, pose: Pose, frame: Frame) -> tuple[np.ndarray, str]:
     """The candidate mask overlapping the initial pose's silhouette most (IoU)."""
     from ..render import render_mesh
@@ -305,8 +346,8 @@ def _errors(pose: Pose, gt: Pose, points: np.ndarray, symmetric: bool) -> dict:
     }
 
 
-def refine_item(job: tuple[BatchSettings, BatchItem]) -> dict:
-    """Refine one item; return its record (JSON-ready). Input problems raise :class:`InputError`."""
+def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
+    """Refine one item; return its record. Input problems raise :class:`InputError`."""
     settings, item = job
     start = time.perf_counter()
     st = _state()
@@ -325,33 +366,26 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> dict:
     gt_pose = item.gt_pose
     gt = GroundTruth(gt_pose, item.symmetric) if (gt_pose is not None and settings.log_iterations) else None
     result = st.refiner(settings.config, settings.alexnet_weights).refine(frame, mesh, init, mask=mask, gt=gt)
-    record = {
-        "key": item.key, "scene_id": item.scene_id, "im_id": item.im_id, "obj_id": item.obj_id,
-        "est_idx": item.est_idx, "score": item.score, "status": result.status, "message": result.message,
-        "best_iter": result.best_iter, "best_loss": result.best_loss, "init_loss": result.iterations[0]["total"],
-        "iterations_run": len(result.iterations) - 1, "mask_source": result.mask_source, "mask_file": mask_note,
-        "active_terms": list(result.active_terms), "notes": result.notes,
-        "init": _pose_json(result.init_pose), "refined": _pose_json(result.pose),
-    }
+    errors = None
     if gt_pose is not None:
         points = mesh.vertices.astype(np.float64)
-        record["gt_idx"] = item.gt_idx
-        record["errors"] = {"init": _errors(init, gt_pose, points, item.symmetric),
-                            "refined": _errors(result.pose, gt_pose, points, item.symmetric)}
-    if settings.log_iterations:
-        record["iterations"] = result.iterations
-    record["seconds"] = time.perf_counter() - start
-    return record
+        errors = {"init": _errors(init, gt_pose, points, item.symmetric),
+                  "refined": _errors(result.pose, gt_pose, points, item.symmetric)}
+    return InstanceRecord(
+        **item.instance_id(), status=result.status, message=result.message, init=result.init_pose, refined=result.pose,
+        best_iter=result.best_iter, best_loss=result.best_loss, init_loss=result.iterations[0]["total"],
+        iterations_run=len(result.iterations) - 1, mask_source=result.mask_source, mask_file=mask_note,
+        active_terms=list(result.active_terms), notes=result.notes,
+        gt_idx=None if gt_pose is None else item.gt_idx, errors=errors,
+        iterations=result.iterations if settings.log_iterations else None, seconds=time.perf_counter() - start,
+    )
 
 
-def failure_record(item: BatchItem, exc: BaseException) -> dict:
-    """The record of an item that could not be refined."""
+def failure_record(item: BatchItem, exc: BaseException) -> InstanceRecord:
+    """The record of an item that could not be refined (the reason is the exception's message)."""
     reason = str(exc) if isinstance(exc, (InputError, WorkerCrashed)) else f"{type(exc).__name__}: {exc}"
-    return {
-        "key": item.key, "scene_id": item.scene_id, "im_id": item.im_id, "obj_id": item.obj_id,
-        "est_idx": item.est_idx, "score": item.score, "status": "failed", "message": reason,
-        "init": _pose_json(item.init_pose), "refined": None, "seconds": 0.0,
-    }
+    return InstanceRecord(**item.instance_id(), status="failed", message=reason, init=item.init_pose, refined=None,
+                          seconds=0.0)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -391,17 +425,18 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 
 def _check_run_settings(out_dir: Path, doc: dict, overwrite: bool) -> None:
+    """Refuse ``out_dir`` when it holds a run with another fingerprint (unless ``overwrite``); write ``batch.json``."""
     path = out_dir / "batch.json"
     if path.exists() and not overwrite:
         old = json.loads(path.read_text())
         if old.get("fingerprint") != doc["fingerprint"]:
             diff = _differences(old.get("fingerprint", {}), doc["fingerprint"])
-            raise InputError(out_dir, f"holds a run with other settings ({', '.join(diff)} differ); use another --out, "
-                                      "or --overwrite to start over")
+            raise InputError("out_dir", f"{out_dir} holds a run with other settings ({', '.join(diff)} differ); use "
+                                        "another output folder, or overwrite it to start over")
     atomic_write_text(path, json.dumps(doc, indent=2, default=str) + "\n")
 
 
-def _load_records(records_dir: Path, items: Sequence[BatchItem]) -> dict[str, dict]:
+def _load_records(records_dir: Path, items: Sequence[BatchItem]) -> dict[str, InstanceRecord]:
     """Finished records of these items; one whose initial pose differs from the item's (another init file) is redone."""
     done = {}
     for it in items:
@@ -409,90 +444,64 @@ def _load_records(records_dir: Path, items: Sequence[BatchItem]) -> dict[str, di
         if not p.exists():
             continue
         try:
-            rec = json.loads(p.read_text())
-        except json.JSONDecodeError:
+            rec = InstanceRecord.read(p)
+        except InputError:
             continue  # written atomically, so only a foreign file can be broken: redo the item
-        init = rec.get("init") or {}
-        same = np.allclose(init.get("R", []), it.init_R, atol=1e-9) and np.allclose(
-            np.asarray(init.get("t_mm", [np.nan] * 3)) * 1e-3, it.init_t, atol=1e-9)
+        same = np.allclose(rec.init.R.reshape(-1), it.init_R, atol=1e-9) and np.allclose(rec.init.t, it.init_t, atol=1e-9)
         if same:
             done[it.key] = rec
     return done
 
 
-def _image_times(records: Sequence[dict]) -> dict[tuple[int, int], float]:
-    times: dict[tuple[int, int], float] = {}
-    for r in records:
-        key = (r["scene_id"], r["im_id"])
-        times[key] = times.get(key, 0.0) + float(r.get("seconds", 0.0))
-    return times
+def _resume(out: Path, items: Sequence[BatchItem], settings: BatchSettings, overwrite: bool,
+            run_info: dict | None) -> dict[str, InstanceRecord]:
+    """Check (or record) the run's settings in ``out`` and return the items' finished records (none with
+    ``overwrite``, which deletes them)."""
+    if len({it.key for it in items}) != len(items):
+        raise ValueError("duplicate item keys")
+    _check_run_settings(out, {"fingerprint": settings.fingerprint(), "run": run_info or {}}, overwrite)
+    records_dir = out / "instances"
+    if overwrite and records_dir.is_dir():
+        for p in records_dir.glob("*.json"):
+            p.unlink()
+    return _load_records(records_dir, items)
 
 
-def records_to_estimates(records: Sequence[dict], which: str = "refined") -> list[PoseEstimate]:
-    """BOP rows of the records' ``refined`` (time = seconds spent on the image) or ``init`` poses (time -1)."""
-    times = _image_times(records)
-    out = []
-    for r in sorted(records, key=lambda r: r["key"]):
-        doc = r.get(which)
-        if doc is None:
-            continue
-        time_s = times[(r["scene_id"], r["im_id"])] if which == "refined" else -1.0
-        out.append(PoseEstimate(r["scene_id"], r["im_id"], r["obj_id"], _pose_from_json(doc), float(r["score"]), time_s))
-    return out
+def _init_estimates(items: Sequence[BatchItem]) -> list[PoseEstimate]:
+    """BOP rows of the items' initial poses (time -1), in key order, as a pose file gives them back (t through
+    millimetres, like the records)."""
+    return [PoseEstimate(it.scene_id, it.im_id, it.obj_id, pose_from_json(pose_to_json(it.init_pose)), float(it.score), -1.0)
+            for it in sorted(items, key=lambda it: it.key)]
 
 
-LOG_FIELDS = ("key", "scene_id", "im_id", "obj_id", "est_idx", "score", "status", "message", "seconds", "best_iter",
-              "init_loss", "best_loss", "mask_source", "mask_file", "init_rot_err_deg", "rot_err_deg",
-              "init_trans_err_mm", "trans_err_mm", "init_add_mm", "add_mm")
-
-
-def write_instance_log(path: Path, records: Sequence[dict]) -> Path:
-    """One CSV line per item: status, reason, time, losses and (with GT) errors before and after."""
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS, extrasaction="ignore")
-    w.writeheader()
-    for r in sorted(records, key=lambda r: r["key"]):
-        row = dict(r)
-        for stage, prefix in (("init", "init_"), ("refined", "")):
-            for k, v in r.get("errors", {}).get(stage, {}).items():
-                row[prefix + k] = v
-        w.writerow(row)
-    return atomic_write_text(path, buf.getvalue())
-
-
-def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], records: Sequence[dict],
-                  wall_seconds: float, title: str, evaluate_gt: bool = True) -> tuple[dict[str, Path], list[str]]:
-    """results.csv, init.csv, instances.csv, summary.json/.md and, with ground truth, the evaluation tables."""
-    paths = {"results": out_dir / "results.csv", "init": out_dir / "init.csv", "log": out_dir / "instances.csv",
-             "summary_json": out_dir / "summary.json", "summary_md": out_dir / "summary.md"}
-    write_results_csv(paths["results"], records_to_estimates(records, "refined"))
-    init_records = [{"key": it.key, "scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id,
-                     "score": it.score, "init": _pose_json(it.init_pose)} for it in items]
-    write_results_csv(paths["init"], records_to_estimates(init_records, "init"))
-    write_instance_log(paths["log"], records)
+def _evaluation_tables(ds: BopDataset, items: Sequence[BatchItem], paths: dict[str, Path], title: str) -> list[str]:
+    """Evaluate ``init.csv`` and ``results.csv`` on the items' images and objects; write and return the tables."""
     tables: list[str] = []
     frames = {(it.scene_id, it.im_id) for it in items}
-    if evaluate_gt and any(it.gt_R is not None for it in items):
-        obj_ids = sorted({it.obj_id for it in items})
-        for name, stage in (("init", "initial poses"), ("results", "refined poses")):
-            ests = read_results_csv(paths[name], check_times=False)
-            res = [r for r in evaluate(ds, ests, obj_ids=obj_ids, scene_ids=sorted({s for s, _ in frames}))
-                   if (r.scene_id, r.im_id) in frames]
-            t = f"{title}: {stage}, ADD(-S) at 0.1 x diameter"
-            write_evaluation(res, paths[name], title=t)
-            tables.append(format_table(summarize(res), title=t))
-    statuses: dict[str, int] = {}
-    for r in records:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-    refine_s = [r["seconds"] for r in records if r["status"] != "failed"]
+    obj_ids = sorted({it.obj_id for it in items})
+    for name, stage in (("init", "initial poses"), ("results", "refined poses")):
+        ests = read_results_csv(paths[name], check_times=False)
+        res = [r for r in evaluate(ds, ests, obj_ids=obj_ids, scene_ids=sorted({s for s, _ in frames}))
+               if (r.scene_id, r.im_id) in frames]
+        t = f"{title}: {stage}, ADD(-S) at 0.1 x diameter"
+        write_evaluation(res, paths[name], title=t)
+        tables.append(format_table(summarize(res), title=t))
+    return tables
+
+
+def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: Sequence[InstanceRecord],
+                   wall_seconds: float, title: str, tables: list[str]) -> None:
+    """``summary.json`` (counts, times, failures, runs that stopped early) and ``summary.md`` (the same with tables)."""
+    statuses = count_statuses(records)
+    refine_s = [r.seconds for r in records if not r.failed]
     summary = {
         "title": title, "planned": len(items), "finished": len(records), "statuses": statuses,
         "seconds_per_instance_mean": float(np.mean(refine_s)) if refine_s else math.nan,
         "refine_seconds_total": float(np.sum(refine_s)) if refine_s else 0.0,
         "wall_seconds_this_run": wall_seconds,
-        "failures": [{"key": r["key"], "reason": r["message"]} for r in records if r["status"] == "failed"],
-        "not_completed": [{"key": r["key"], "status": r["status"], "reason": r["message"]}
-                          for r in records if r["status"] not in ("failed", "completed")],
+        "failures": [{"key": r.key, "reason": r.message} for r in records if r.failed],
+        "not_completed": [{"key": r.key, "status": r.status, "reason": r.message}
+                          for r in records if r.status not in ("failed", "completed")],
     }
     atomic_write_text(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
     md = [f"# {title}", "", f"- planned instances: {len(items)}, finished: {len(records)}",
@@ -503,7 +512,50 @@ def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], rec
     for t in tables:
         md += ["```", t.rstrip(), "```", ""]
     atomic_write_text(paths["summary_md"], "\n".join(md))
+
+
+def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], records: Sequence[InstanceRecord],
+                  wall_seconds: float, title: str, evaluate_gt: bool = True) -> tuple[dict[str, Path], list[str]]:
+    """results.csv, init.csv, instances.csv, summary.json/.md and, with ground truth, the evaluation tables."""
+    paths = {"results": out_dir / "results.csv", "init": out_dir / "init.csv", "log": out_dir / "instances.csv",
+             "summary_json": out_dir / "summary.json", "summary_md": out_dir / "summary.md"}
+    write_results_csv(paths["results"], records_to_estimates(records))
+    write_results_csv(paths["init"], _init_estimates(items))
+    write_instance_log(paths["log"], records)
+    tables: list[str] = []
+    if evaluate_gt and any(it.gt_R is not None for it in items):
+        tables = _evaluation_tables(ds, items, paths, title)
+    _write_summary(paths, items, records, wall_seconds, title, tables)
     return paths, tables
+
+
+class _RecordSink:
+    """Takes each item's outcome as it finishes (``on_result`` of :func:`run_tasks`): writes its record at once,
+    advances the progress bar, and rewrites results.csv / instances.csv at most every ``flush_seconds``.
+
+    A crashed worker leaves no record (a rerun retries the item); it is listed in ``crashed``.
+    """
+
+    def __init__(self, out: Path, records: dict[str, InstanceRecord], bar, flush_seconds: float):
+        self.out, self.records, self.bar, self.flush_seconds = out, records, bar, flush_seconds
+        self.crashed: list[tuple[str, str]] = []
+        self.last_flush = time.perf_counter()
+
+    def __call__(self, job: tuple[BatchSettings, BatchItem], result) -> None:
+        item = job[1]
+        if isinstance(result, WorkerCrashed):
+            self.crashed.append((item.key, str(result)))
+        else:
+            record = failure_record(item, result) if isinstance(result, BaseException) else result
+            # kept as read back from its file, so this run's outputs equal those of a resumed one
+            self.records[item.key] = record.write(self.out / "instances" / f"{item.key}.json")
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(failed=sum(r.failed for r in self.records.values()), refresh=False)
+        if time.perf_counter() - self.last_flush > self.flush_seconds:
+            write_results_csv(self.out / "results.csv", records_to_estimates(list(self.records.values())))
+            write_instance_log(self.out / "instances.csv", list(self.records.values()))
+            self.last_flush = time.perf_counter()
 
 
 def run_batch(
@@ -533,62 +585,36 @@ def run_batch(
         flush_seconds: rewrite results.csv / instances.csv at most this often while running (and at the end).
         evaluate: with ground truth, evaluate the initial and refined poses (BOP protocol, one estimate per GT).
         title: heading of the summary and tables (default ``<dataset>/<split>``).
+
+    Raises:
+        InputError: (``out_dir``) the folder holds a run with other settings and ``overwrite`` is off.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    records_dir = out / "instances"
-    keys = {it.key for it in items}
-    if len(keys) != len(items):
-        raise ValueError("duplicate item keys")
-    _check_run_settings(out, {"fingerprint": settings.fingerprint(), "run": run_info or {}}, overwrite)
-    if overwrite and records_dir.is_dir():
-        for p in records_dir.glob("*.json"):
-            p.unlink()
-    records = _load_records(records_dir, items)
+    records = _resume(out, items, settings, overwrite, run_info)
     skipped = len(records)
     todo = [it for it in items if it.key not in records]
     title = title or f"{Path(settings.dataset.root).resolve().name}/{settings.dataset.split}"
-    crashed: list[tuple[str, str]] = []
-    start = last_flush = time.perf_counter()
-
+    start = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(items), initial=skipped, desc=title, unit="inst", dynamic_ncols=True)
-
-    def on_result(job: tuple[BatchSettings, BatchItem], result) -> None:
-        nonlocal last_flush
-        item = job[1]
-        if isinstance(result, WorkerCrashed):
-            crashed.append((item.key, str(result)))  # no record: a rerun retries it
-        else:
-            record = failure_record(item, result) if isinstance(result, BaseException) else result
-            atomic_write_text(records_dir / f"{item.key}.json", json.dumps(record) + "\n")
-            records[item.key] = record
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(failed=sum(r["status"] == "failed" for r in records.values()), refresh=False)
-        if time.perf_counter() - last_flush > flush_seconds:
-            write_results_csv(out / "results.csv", records_to_estimates(list(records.values())))
-            write_instance_log(out / "instances.csv", list(records.values()))
-            last_flush = time.perf_counter()
-
+    sink = _RecordSink(out, records, bar, flush_seconds)
     try:
-        run_tasks([(settings, it) for it in todo], refine_item, on_result, workers=workers, threads=threads)
+        run_tasks([(settings, it) for it in todo], refine_item, sink, workers=workers, threads=threads)
     finally:
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - start
     recs = [records[k] for k in sorted(records)]
     paths, tables = write_outputs(out, ds, items, recs, wall, title, evaluate)
-    statuses: dict[str, int] = {}
-    for r in recs:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    statuses = count_statuses(recs)
     return BatchSummary(
         out_dir=out, planned=len(items), skipped=skipped, refined=len(recs) - skipped, failed=statuses.get("failed", 0),
-        crashed=len(crashed), statuses=statuses, wall_seconds=wall, paths=paths, tables=tables,
-        failures=[(r["key"], r["message"]) for r in recs if r["status"] == "failed"] + crashed,
+        crashed=len(sink.crashed), statuses=statuses, wall_seconds=wall, paths=paths, tables=tables,
+        failures=[(r.key, r.message) for r in recs if r.failed] + sink.crashed,
     )
 
 
@@ -604,7 +630,7 @@ def merge_results(inputs: Sequence[str | Path], out_csv: str | Path) -> tuple[in
         InputError: a missing input, or an image present in two inputs (overlapping shards).
     """
     rows: list[PoseEstimate] = []
-    records: list[dict] = []
+    records: list[InstanceRecord] = []
     owner: dict[tuple[int, int], Path] = {}
     for inp in inputs:
         p = Path(inp)
@@ -615,14 +641,13 @@ def merge_results(inputs: Sequence[str | Path], out_csv: str | Path) -> tuple[in
                 raise InputError(csv_path, f"scene {key[0]} image {key[1]} is also in {owner[key]} (overlapping shards?)")
             owner[key] = csv_path
         rows += ests
-        if p.is_dir() and (p / "instances").is_dir():
-            records += [json.loads(f.read_text()) for f in sorted((p / "instances").glob("*.json"))]
+        if p.is_dir():
+            records += read_records(p / "instances")
     if not inputs:
-        raise InputError("merge", "no inputs given")
+        raise InputError("inputs", "no inputs given")
     out_csv = Path(out_csv)
     rows.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id))
     write_results_csv(out_csv, rows)
     if records:
         write_instance_log(out_csv.with_name(out_csv.stem + "_instances.csv"), records)
     return len(rows), len(owner)
-

@@ -9,21 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.bop import PoseEstimate, write_results_csv
-from ..io.files import atomic_write, atomic_write_text
+from ..io.bop_files import PoseEstimate, write_results_csv
+from ..io.files import atomic_write_text
 from ..io.frame import Frame
 from ..io.mesh import Mesh
-from ..losses import TERMS
+from ..io.pose_file import pose_to_json
 from ..geometry.pose import Pose
 from ..refine import RefineResult
+from ..viz.curves import plot_refine_curves
 from ..viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
-__all__ = ["pose_to_json", "write_iterations_csv", "plot_curves", "write_refine_outputs", "summary_lines"]
-
-
-def pose_to_json(pose: Pose) -> dict:
-    """``{"R": 3x3 rows, "t_m": [3], "t_mm": [3]}`` (model-to-camera)."""
-    return {"R": pose.R.tolist(), "t_m": pose.t.tolist(), "t_mm": (pose.t * 1e3).tolist()}
+__all__ = ["write_iterations_csv", "write_refine_outputs", "summary_lines"]
 
 
 def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
@@ -37,53 +33,6 @@ def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
     for rec in iterations:
         w.writerow(rec)
     return atomic_write_text(path, buf.getvalue())
-
-
-def plot_curves(path: str | Path, iterations: list[dict], title: str = "", best_iter: int | None = None) -> Path:
-    """Loss terms (log scale) and, with ground truth, rotation / translation / ADD errors against iteration."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    its = np.array([r["iter"] for r in iterations])
-    has_gt = "rot_err_deg" in iterations[0]
-    fig, axes = plt.subplots(1, 3 if has_gt else 1, figsize=(15 if has_gt else 6, 4), squeeze=False)
-    ax = axes[0, 0]
-    ax.plot(its, [r["total"] for r in iterations], "k", lw=2, label="L_self")
-    for term in TERMS:
-        if term in iterations[0]:
-            ax.plot(its, [max(r[term], 1e-8) for r in iterations], lw=1, label=term)
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("loss (terms unweighted)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    if has_gt:
-        axes[0, 1].plot(its, [r["rot_err_deg"] for r in iterations], "tab:red", label="rotation [deg]")
-        axes[0, 1].plot(its, [r["trans_err_mm"] for r in iterations], "tab:blue", label="translation [mm]")
-        axes[0, 1].set_xlabel("iteration")
-        axes[0, 1].set_ylabel("error")
-        axes[0, 1].legend(fontsize=8)
-        axes[0, 1].grid(alpha=0.3)
-        axes[0, 2].plot(its, [r["add_mm"] for r in iterations], "tab:green", label="ADD(-S) [mm]")
-        axes[0, 2].set_xlabel("iteration")
-        axes[0, 2].set_ylabel("ADD(-S) [mm]")
-        axes[0, 2].legend(fontsize=8)
-        axes[0, 2].grid(alpha=0.3)
-    if best_iter is not None:
-        for a in axes[0]:
-            a.axvline(best_iter, color="grey", ls="--", lw=1)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-
-    def write(p: Path) -> None:
-        fig.savefig(p, dpi=100)
-
-    atomic_write(path, write)
-    plt.close(fig)
-    return Path(path)
 
 
 def summary_lines(result: RefineResult) -> list[str]:
@@ -136,7 +85,7 @@ def write_refine_outputs(
                          for k in ("rot_err_deg", "trans_err_mm", "add_mm")}
     atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
     write_iterations_csv(paths["iterations.csv"], result.iterations)
-    plot_curves(paths["curves.png"], result.iterations, title=f"obj {obj_id}: {result.status}", best_iter=result.best_iter)
+    plot_refine_curves(paths["curves.png"], result.iterations, title=f"obj {obj_id}: {result.status}", best_iter=result.best_iter)
     layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
         PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
     save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))

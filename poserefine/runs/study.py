@@ -25,28 +25,40 @@ from typing import Sequence
 import numpy as np
 
 from .batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch
-from ..io.bop import BopDataset, PoseEstimate, read_results_csv, write_results_csv
+from .records import InstanceRecord, read_records
+from ..io.bop import BopDataset
+from ..io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from ..errors import InputError
-from ..io.files import atomic_write, atomic_write_text
-from ..losses import TERMS
+from ..io.files import atomic_write_text
+from ..losses import LOSS_TERMS
 from ..geometry.pose import perturb_pose
 from ..refine import RefineConfig
+from ..viz.curves import pyplot, save_figure
 
 __all__ = ["StudyConfig", "loss_configs", "perturbed_estimates", "run_study", "iteration_stats", "ablation_table",
            "plot_study"]
 
-QUANTITIES = ("total",) + TERMS + ("rot_err_deg", "trans_err_mm", "add_mm")
+QUANTITIES = ("total",) + LOSS_TERMS + ("rot_err_deg", "trans_err_mm", "add_mm")
 
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """What the study runs: instances, perturbation, iterations, and which loss configurations."""
+    """What the study runs: instances, perturbation, iterations, and which loss configurations.
+
+    Attributes:
+        n: instances, shared among the datasets.
+        perturb_rot_deg, perturb_trans_mm, perturb_z_weight, seed: the initial poses (see :func:`perturbed_estimates`).
+        ablate: also run each configuration without one of the terms.
+        masks: the target masks (a mask mode of :func:`poserefine.runs.batch.plan_batch`).
+    """
 
     n: int = 100
+    # initial poses: ground truth perturbed by exactly this much, seeded per instance
     perturb_rot_deg: float = 15.0
     perturb_trans_mm: float = 20.0
     perturb_z_weight: float = 2.0
     seed: int = 0
+    # what is refined
     ablate: bool = False
     masks: str = "mask_visib"
 
@@ -55,7 +67,7 @@ def loss_configs(base: RefineConfig, ablate: bool) -> dict[str, RefineConfig]:
     """``{"full": base}`` plus, with ``ablate``, ``"no_<term>"`` for every term that ``base`` uses."""
     configs = {"full": base}
     if ablate:
-        for term in TERMS:
+        for term in LOSS_TERMS:
             if getattr(base.weights, term) > 0:
                 configs[f"no_{term}"] = dataclasses.replace(base, weights=base.weights.without(term))
     return configs
@@ -84,7 +96,7 @@ def _split_counts(n: int, num_datasets: int) -> list[int]:
     return [n // num_datasets + (1 if k < n % num_datasets else 0) for k in range(num_datasets)]
 
 
-def iteration_stats(records: Sequence[dict], diameters: dict[str, float], iters: int) -> dict[str, np.ndarray]:
+def iteration_stats(records: Sequence[InstanceRecord], diameters: dict[str, float], iters: int) -> dict[str, np.ndarray]:
     """Per-iteration statistics over instances.
 
     Args:
@@ -96,14 +108,14 @@ def iteration_stats(records: Sequence[dict], diameters: dict[str, float], iters:
         ``{"<quantity>_<stat>": (iters + 1,)}`` for stat in mean, std, median, p25, p75 and quantity in total, each
         term, rot_err_deg, trans_err_mm, add_mm; ``"add_recall"`` (percent) and ``"count"``.
     """
-    recs = [r for r in records if r.get("iterations")]
+    recs = [r for r in records if r.iterations]
     out: dict[str, np.ndarray] = {"iter": np.arange(iters + 1)}
     if not recs:
         return out
     for q in QUANTITIES:
         rows = []
         for r in recs:
-            vals = [it.get(q, math.nan) for it in r["iterations"]][: iters + 1]
+            vals = [it.get(q, math.nan) for it in r.iterations][: iters + 1]
             if all(math.isnan(v) for v in vals):
                 continue
             vals = vals + [vals[-1]] * (iters + 1 - len(vals))  # stopped early: the pose stays where it stopped
@@ -117,7 +129,7 @@ def iteration_stats(records: Sequence[dict], diameters: dict[str, float], iters:
         out[f"{q}_p25"] = np.percentile(a, 25, 0)
         out[f"{q}_p75"] = np.percentile(a, 75, 0)
         if q == "add_mm":
-            d = np.asarray([diameters[r["key"]] for r in recs])[:, None] * 1e3
+            d = np.asarray([diameters[r.key] for r in recs])[:, None] * 1e3
             out["add_recall"] = 100.0 * (a < 0.1 * d).mean(0)
     out["count"] = np.full(iters + 1, len(recs))
     return out
@@ -140,7 +152,14 @@ def _label(name: str) -> str:
     return CONFIG_LABELS.get(name, f"w/o L_{name[3:]}" if name.startswith("no_") else name)
 
 
-def ablation_table(records: dict[str, list[dict]], objects: dict[str, str], diameters: dict[str, float]) -> tuple[str, list[list]]:
+def _object_order(label: str) -> tuple[str, int]:
+    """``"<dataset> <obj_id>"`` labels sort by dataset, then numerically by object id."""
+    dataset, obj_id = label.rsplit(" ", 1)
+    return dataset, int(obj_id)
+
+
+def ablation_table(records: dict[str, list[InstanceRecord]], objects: dict[str, str],
+                   diameters: dict[str, float]) -> tuple[str, list[list]]:
     """Table 1 layout: rows = initial poses, each configuration; columns = objects, then the mean over objects.
 
     Args:
@@ -151,14 +170,14 @@ def ablation_table(records: dict[str, list[dict]], objects: dict[str, str], diam
     Returns:
         The markdown table and its rows (label, per-object recalls, mean).
     """
-    labels = sorted(set(objects.values()), key=lambda s: (s.rsplit(" ", 1)[0], int(s.rsplit(" ", 1)[1])))
+    labels = sorted(set(objects.values()), key=_object_order)
 
-    def recalls(recs: list[dict], stage: str) -> list[float]:
+    def recalls(recs: list[InstanceRecord], stage: str) -> list[float]:
         per_obj = []
         for lab in labels:
-            hits = [r["errors"][stage]["add_mm"] < 100.0 * diameters[r["key"]] for r in recs
-                    if objects.get(r["key"]) == lab and r.get("errors")]
-            fails = [r for r in recs if objects.get(r["key"]) == lab and not r.get("errors")]
+            hits = [r.errors[stage]["add_mm"] < 100.0 * diameters[r.key] for r in recs
+                    if objects.get(r.key) == lab and r.errors]
+            fails = [r for r in recs if objects.get(r.key) == lab and not r.errors]
             per_obj.append(100.0 * sum(hits) / max(len(hits) + len(fails), 1) if hits or fails else math.nan)
         return per_obj
 
@@ -178,11 +197,7 @@ def ablation_table(records: dict[str, list[dict]], objects: dict[str, str], diam
 def plot_study(path: Path, stats: dict[str, dict[str, np.ndarray]], title: str = "") -> Path:
     """Fig. 3 style: L_self, each term (relative to its start), rotation / translation error and ADD(-S) recall
     against the iteration; with several configurations, the recall and errors of each."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     full = stats["full"]
     it = full["iter"]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
@@ -193,7 +208,7 @@ def plot_study(path: Path, stats: dict[str, dict[str, np.ndarray]], title: str =
     ax.set_title("L_self")
     ax.legend()
     ax = axes[0, 1]
-    for term in TERMS:
+    for term in LOSS_TERMS:
         if f"{term}_mean" in full and abs(full[f"{term}_mean"][0]) > 0:
             ax.plot(it, full[f"{term}_mean"] / full[f"{term}_mean"][0], label=f"L_{term}")
     ax.set_title("loss terms (mean, relative to iteration 0)")
@@ -221,13 +236,112 @@ def plot_study(path: Path, stats: dict[str, dict[str, np.ndarray]], title: str =
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
 
-    def write(p: Path) -> None:
-        fig.savefig(p, dpi=110)
 
-    atomic_write(path, write)
-    plt.close(fig)
-    return path
+@dataclass
+class _DatasetPlan:
+    """One dataset of the study: its name in outputs (``<root folder name>``, made unique), spec, dataset, items."""
+
+    name: str
+    spec: DatasetSpec
+    ds: BopDataset
+    items: list[BatchItem]
+
+
+def _plan_study(datasets: Sequence[DatasetSpec], study: StudyConfig, out: Path, init_csv: str | Path | None,
+                obj_ids: Sequence[int] | None) -> list[_DatasetPlan]:
+    """The instances of every dataset (writing their initial poses to ``init_<name>.csv``)."""
+    opened = [(spec, spec.open()) for spec in datasets]
+    if init_csv is not None and len(opened) != 1:
+        raise InputError("init_csv", "an initial results CSV applies to one dataset; use perturbed ground truth with several")
+    if init_csv is None:
+        for _, ds in opened:
+            if not any(g.mask_visib_path is not None for g in ds.all_instances(obj_ids=obj_ids)):
+                raise InputError(ds.split_dir, "no ground-truth instances with visible masks")
+        counts = _split_counts(study.n, len(opened))
+    plans: list[_DatasetPlan] = []
+    offset = 0
+    for k, (spec, ds) in enumerate(opened):
+        name = Path(spec.root).resolve().name
+        name = name if name not in [p.name for p in plans] else f"{name}_{k}"
+        if init_csv is None:
+            ests = perturbed_estimates(ds, counts[k], study.perturb_rot_deg, study.perturb_trans_mm, study.seed, offset,
+                                       obj_ids, study.perturb_z_weight, require_mask=study.masks == "mask_visib")
+            offset += counts[k]
+        else:
+            ests = read_results_csv(init_csv, check_times=False)
+        write_results_csv(out / f"init_{name}.csv", ests)
+        items = [it for it in plan_batch(ds, ests, study.masks, obj_ids=obj_ids) if it.gt_R is not None][: study.n]
+        if not items:
+            raise InputError(spec.root, "no instance with ground truth to study")
+        plans.append(_DatasetPlan(name, spec, ds, items))
+    return plans
+
+
+def _without_missing_perceptual(base: RefineConfig, alexnet_weights: str | None) -> tuple[RefineConfig, list[str]]:
+    """``base`` with the perceptual term off when its AlexNet weights are missing, and a note saying so."""
+    if base.weights.perceptual > 0:
+        from ..losses import PerceptualLoss
+
+        if not PerceptualLoss(alexnet_weights).available:
+            return (dataclasses.replace(base, weights=base.weights.without("perceptual")),
+                    ["perceptual term off in every configuration: no ImageNet AlexNet weights"])
+    return base, []
+
+
+def _run_configs(configs: dict[str, RefineConfig], plans: Sequence[_DatasetPlan], out: Path, decimate: int | None,
+                 alexnet_weights: str | None, **run_args) -> dict[str, list[InstanceRecord]]:
+    """One resumable batch run per configuration and dataset (``runs/<config>/<dataset>/``); configuration -> the
+    records of its runs, keys prefixed with ``<dataset>/``."""
+    records: dict[str, list[InstanceRecord]] = {}
+    for cfg_name, cfg in configs.items():
+        records[cfg_name] = []
+        for plan in plans:
+            settings = BatchSettings(plan.spec, cfg, decimate, alexnet_weights, log_iterations=True)
+            summary = run_batch(plan.ds, plan.items, settings, out / "runs" / cfg_name / plan.name, evaluate=False,
+                                title=f"study {cfg_name}: {plan.name}", **run_args)
+            records[cfg_name] += [dataclasses.replace(r, key=f"{plan.name}/{r.key}")
+                                  for r in read_records(summary.out_dir / "instances")]
+    return records
+
+
+def _write_figures(out: Path, stats: dict[str, dict[str, np.ndarray]], records: dict[str, list[InstanceRecord]],
+                   names: list[str], diameters: dict[str, float], iters: int, title: str) -> dict[str, Path]:
+    """``study_<config>.csv`` and ``study.png``; with several datasets also ``study_full_<dataset>.csv`` and
+    ``study_<dataset>.png`` (RGB-only and RGB-D datasets can behave differently)."""
+    paths = {f"stats_{c}": write_stats_csv(out / f"study_{c}.csv", s) for c, s in stats.items()}
+    paths["figure"] = plot_study(out / "study.png", stats, title)
+    if len(names) > 1:
+        for name in names:
+            sub = {c: iteration_stats([r for r in recs if r.key.startswith(name + "/")], diameters, iters)
+                   for c, recs in records.items()}
+            paths[f"stats_full_{name}"] = write_stats_csv(out / f"study_full_{name}.csv", sub["full"])
+            paths[f"figure_{name}"] = plot_study(out / f"study_{name}.png", sub, title.replace(", ".join(names), name))
+    return paths
+
+
+def _write_ablation(out: Path, records: dict[str, list[InstanceRecord]], objects: dict[str, str],
+                    diameters: dict[str, float], title: str) -> tuple[str, dict[str, Path]]:
+    """``ablation.md`` and ``ablation.csv``; returns the markdown table and the paths."""
+    table, rows = ablation_table(records, objects, diameters)
+    header = f"ADD(-S) recall [%] at 0.1 d of the refined poses ({title})\n\n"
+    paths = {"table_md": atomic_write_text(out / "ablation.md", header + table)}
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["config"] + sorted(set(objects.values()), key=_object_order) + ["mean"])
+    for row in rows:
+        w.writerow([row[0]] + [f"{v:.2f}" for v in row[1:]])
+    paths["table_csv"] = atomic_write_text(out / "ablation.csv", buf.getvalue())
+    return table, paths
+
+
+def _final_numbers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, float]]:
+    """Per configuration: the means (and recall) at the last iteration, and with ``_init`` at the first."""
+    last = ("total_mean", "rot_err_deg_mean", "trans_err_mm_mean", "add_mm_mean", "add_recall")
+    first = ("rot_err_deg_mean", "trans_err_mm_mean", "add_recall")
+    return {c: {k: float(s[k][-1]) for k in last if k in s} | {f"{k}_init": float(s[k][0]) for k in first if k in s}
+            for c, s in stats.items()}
 
 
 def run_study(
@@ -251,93 +365,32 @@ def run_study(
     ``ablation.csv`` (the table), ``study.json`` (settings and final numbers).
 
     Returns:
-        ``{"stats": {config: stats}, "table": markdown, "paths": {...}}``.
+        ``{"stats": {config: stats}, "table": markdown, "paths": {...}, "title", "final", "statuses"}``.
+
+    Raises:
+        InputError: ``init_csv`` with several datasets, or a dataset without usable ground-truth instances.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    opened = [(spec, spec.open()) for spec in datasets]
-    if init_csv is not None and len(opened) != 1:
-        raise InputError("--init", "an initial results CSV applies to one dataset; use --perturb with several")
-    if init_csv is None:
-        sizes = [sum(1 for g in ds.all_instances(obj_ids=obj_ids) if g.mask_visib_path is not None) for _, ds in opened]
-        for (spec, ds), size in zip(opened, sizes):
-            if size == 0:
-                raise InputError(ds.split_dir, "no ground-truth instances with visible masks")
-        counts = _split_counts(study.n, len(opened))
-    plans: list[tuple[DatasetSpec, BopDataset, list[BatchItem]]] = []
-    names = []
-    offset = 0
-    for k, (spec, ds) in enumerate(opened):
-        name = Path(spec.root).resolve().name
-        name = name if name not in names else f"{name}_{k}"
-        names.append(name)
-        if init_csv is None:
-            ests = perturbed_estimates(ds, counts[k], study.perturb_rot_deg, study.perturb_trans_mm, study.seed, offset,
-                                       obj_ids, study.perturb_z_weight, require_mask=study.masks == "mask_visib")
-            offset += counts[k]
-        else:
-            ests = read_results_csv(init_csv, check_times=False)
-        init_path = out / f"init_{name}.csv"
-        write_results_csv(init_path, ests)
-        items = plan_batch(ds, ests, study.masks, obj_ids=obj_ids)
-        items = [it for it in items if it.gt_R is not None][: study.n]
-        if not items:
-            raise InputError(spec.root, "no instance with ground truth to study")
-        plans.append((spec, ds, items))
-
-    notes = []
-    if base.weights.perceptual > 0:
-        from ..losses import PerceptualLoss
-
-        if not PerceptualLoss(alexnet_weights).available:
-            base = dataclasses.replace(base, weights=base.weights.without("perceptual"))
-            notes.append("perceptual term off in every configuration: no ImageNet AlexNet weights")
-    configs = loss_configs(base, study.ablate)
-    records: dict[str, list[dict]] = {}
-    for cfg_name, cfg in configs.items():
-        records[cfg_name] = []
-        for (spec, ds, items), name in zip(plans, names):
-            settings = BatchSettings(spec, cfg, decimate, alexnet_weights, log_iterations=True)
-            summary = run_batch(ds, items, settings, out / "runs" / cfg_name / name, workers=workers, threads=threads,
-                                progress=progress, evaluate=False, title=f"study {cfg_name}: {name}")
-            for p in sorted((summary.out_dir / "instances").glob("*.json")):
-                rec = json.loads(p.read_text())
-                rec["key"] = f"{name}/{rec['key']}"
-                records[cfg_name].append(rec)
-
-    diameters, objects = {}, {}
-    for (spec, ds, items), name in zip(plans, names):
-        for it in items:
-            diameters[f"{name}/{it.key}"] = ds.object_info(it.obj_id).diameter
-            objects[f"{name}/{it.key}"] = f"{name} {it.obj_id}"
+    plans = _plan_study(datasets, study, out, init_csv, obj_ids)
+    names = [p.name for p in plans]
+    base, notes = _without_missing_perceptual(base, alexnet_weights)
+    records = _run_configs(loss_configs(base, study.ablate), plans, out, decimate, alexnet_weights,
+                           workers=workers, threads=threads, progress=progress)
+    diameters = {f"{p.name}/{it.key}": p.ds.object_info(it.obj_id).diameter for p in plans for it in p.items}
+    objects = {f"{p.name}/{it.key}": f"{p.name} {it.obj_id}" for p in plans for it in p.items}
     stats = {c: iteration_stats(r, diameters, base.iters) for c, r in records.items()}
-    paths = {}
-    for c, s in stats.items():
-        paths[f"stats_{c}"] = write_stats_csv(out / f"study_{c}.csv", s)
     n_total = len(records["full"])
-    title = ("; ".join(notes) + "\n" if notes else "") + (f"{n_total} instances of {', '.join(names)}, {base.iters} iterations, init: "
-             + (f"{study.perturb_rot_deg:g} deg / {study.perturb_trans_mm:g} mm perturbed GT" if init_csv is None else Path(init_csv).name))
-    paths["figure"] = plot_study(out / "study.png", stats, title)
-    if len(names) > 1:  # datasets can behave differently (RGB-only vs RGB-D): one figure and CSV each
-        for name in names:
-            sub = {c: iteration_stats([r for r in recs if r["key"].startswith(name + "/")], diameters, base.iters)
-                   for c, recs in records.items()}
-            paths[f"stats_full_{name}"] = write_stats_csv(out / f"study_full_{name}.csv", sub["full"])
-            paths[f"figure_{name}"] = plot_study(out / f"study_{name}.png", sub, title.replace(", ".join(names), name))
-    table, rows = ablation_table(records, objects, diameters)
-    header = f"ADD(-S) recall [%] at 0.1 d of the refined poses ({title})\n\n"
-    paths["table_md"] = atomic_write_text(out / "ablation.md", header + table)
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    labels = sorted(set(objects.values()), key=lambda s: (s.rsplit(" ", 1)[0], int(s.rsplit(" ", 1)[1])))
-    w.writerow(["config"] + labels + ["mean"])
-    for row in rows:
-        w.writerow([row[0]] + [f"{v:.2f}" for v in row[1:]])
-    paths["table_csv"] = atomic_write_text(out / "ablation.csv", buf.getvalue())
-    final = {c: {k: float(s[k][-1]) for k in ("total_mean", "rot_err_deg_mean", "trans_err_mm_mean", "add_mm_mean", "add_recall") if k in s}
-             | {f"{k}_init": float(s[k][0]) for k in ("rot_err_deg_mean", "trans_err_mm_mean", "add_recall") if k in s}
-             for c, s in stats.items()}
-    statuses = {c: {st: sum(r["status"] == st for r in recs) for st in sorted({r["status"] for r in recs})} for c, recs in records.items()}
+    init_text = (f"{study.perturb_rot_deg:g} deg / {study.perturb_trans_mm:g} mm perturbed GT" if init_csv is None
+                 else Path(init_csv).name)
+    title = (("; ".join(notes) + "\n" if notes else "")
+             + f"{n_total} instances of {', '.join(names)}, {base.iters} iterations, init: {init_text}")
+    paths = _write_figures(out, stats, records, names, diameters, base.iters, title)
+    table, table_paths = _write_ablation(out, records, objects, diameters, title)
+    paths |= table_paths
+    final = _final_numbers(stats)
+    statuses = {c: {st: sum(r.status == st for r in recs) for st in sorted({r.status for r in recs})}
+                for c, recs in records.items()}
     doc = {"title": title, "datasets": names, "instances": n_total, "iters": base.iters,
            "study": dataclasses.asdict(study), "notes": notes, "final_iteration": final, "statuses": statuses}
     paths["json"] = atomic_write_text(out / "study.json", json.dumps(doc, indent=2) + "\n")

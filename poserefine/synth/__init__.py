@@ -1,10 +1,23 @@
-"""Synthetic training data: rendering BOP-format training images (:mod:`.generate`), photometric augmentation
-(:mod:`.augment`) and the training datasets over BOP folders (:mod:`.dataset`).
+"""Synthetic training images in BOP train format (:mod:`.generate`): what to render, the models, the run.
 
 Poses are model-to-camera in the OpenCV camera (x right, y down, z forward); metres inside, millimetres in files.
+The training datasets that read the output are in :mod:`poserefine.data`.
 """
 
-from ..data.augment import PhotometricAugment
-from ..data.datasets import PoseDataset, UnlabeledFrames, collate_pose_batch
+from .generate import (
+    DEPTH_NOISE_PRESETS,
+    LIGHTING_PRESETS,
+    DepthNoiseConfig,
+    LightingConfig,
+    SynthConfig,
+    SynthModel,
+    generate,
+    models_from_paths,
+    parse_preset,
+    write_models,
+)
 
-__all__ = ["PoseDataset", "UnlabeledFrames", "collate_pose_batch", "PhotometricAugment"]
+__all__ = [
+    "SynthConfig", "LightingConfig", "DepthNoiseConfig", "LIGHTING_PRESETS", "DEPTH_NOISE_PRESETS", "SynthModel",
+    "models_from_paths", "write_models", "generate", "parse_preset",
+]

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import sys
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -29,13 +31,20 @@ import cv2
 import numpy as np
 import torch
 
+from ..data.augment import PhotometricAugment
 from ..errors import InputError
-from ..io.files import atomic_write, atomic_write_text
-from ..io.mesh import Mesh
 from ..geometry.pose import Pose
+from ..geometry.rotations import rotation_between
+from ..io.bop_files import (
+    MODELS_INFO, SCENE_CAMERA, SCENE_GT, SCENE_GT_INFO, camera_entry, decode_depth, encode_depth, encode_mask, gt_entry,
+    gt_info, image_file_name, mask_file_name, model_file_name, models_info_entry, read_json, read_scene_entries,
+    scene_folder_name, write_models_info, write_scene_entries,
+)
+from ..io.files import atomic_write, atomic_write_image, atomic_write_text
+from ..io.mesh import Mesh, load_mesh, save_mesh_ply
 from ..render import render_mesh
 from ..render.interpolate import Fragments, interpolate
-from ..data.augment import PhotometricAugment
+from ..runs.parallel import run_tasks
 
 __all__ = [
     "LightingConfig",
@@ -50,7 +59,6 @@ __all__ = [
     "sample_pose",
     "procedural_background",
     "render_scene",
-    "gt_info",
     "write_models",
     "generate",
     "models_from_paths",
@@ -227,18 +235,6 @@ class SceneRender:
 # -------------------------------------------------------------------------------------------------------------
 
 
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector ``a`` to unit vector ``b``."""
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if c < -1 + 1e-12:  # opposite: any perpendicular axis
-        axis = np.cross(a, [1.0, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1.0, 0])
-        axis /= np.linalg.norm(axis)
-        return 2 * np.outer(axis, axis) - np.eye(3)
-    S = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + S + S @ S / (1 + c)
-
-
 def sample_pose(
     rng: np.random.Generator, mesh: Mesh, K: np.ndarray, width: int, height: int, config: SynthConfig
 ) -> Pose:
@@ -266,7 +262,7 @@ def sample_pose(
     my = min(config.in_view * radius_px, height / 2 - 1)
     u, v = rng.uniform(mx, width - mx), rng.uniform(my, height - my)
     ray = np.linalg.solve(K, [u, v, 1.0])
-    R = _rotation_between(np.array([0.0, 0.0, 1.0]), ray / np.linalg.norm(ray)) @ Rz @ R0
+    R = rotation_between(np.array([0.0, 0.0, 1.0]), ray / np.linalg.norm(ray)) @ Rz @ R0
     centre = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)).astype(np.float64)
     return Pose(R, ray * z - R @ centre)
 
@@ -522,77 +518,25 @@ def render_scene(
 
 
 # -------------------------------------------------------------------------------------------------------------
-# BOP files
+# writing a run
 # -------------------------------------------------------------------------------------------------------------
-
-
-def _bbox(mask: np.ndarray) -> list[int]:
-    """bop_toolkit's ``calc_2d_bbox``: ``[x, y, x_max - x_min, y_max - y_min]``, ``[-1] * 4`` when empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
-
-
-def gt_info(mask: np.ndarray, mask_visib: np.ndarray, depth: np.ndarray) -> dict:
-    """One scene_gt_info entry, as bop_toolkit's ``calc_gt_info`` (``depth`` the written, possibly noisy, depth)."""
-    valid = depth > 0
-    n_all, n_vis = int(mask.sum()), int(mask_visib.sum())
-    return {
-        "bbox_obj": _bbox(mask),
-        "bbox_visib": _bbox(mask_visib),
-        "px_count_all": n_all,
-        "px_count_valid": int((mask & valid).sum()),
-        "px_count_visib": n_vis,
-        "px_count_visib_valid": int((mask_visib & valid).sum()),
-        "visib_fract": n_vis / n_all if n_all > 0 else 0.0,
-    }
-
-
-def _write_png(path: Path, image: np.ndarray) -> None:
-    def write(tmp: Path) -> None:
-        if not cv2.imwrite(str(tmp), image):
-            raise InputError(path, "cannot write image")
-
-    atomic_write(path, write)
-
-
-def _models_info_entry(model: SynthModel) -> dict:
-    v = model.mesh.vertices.astype(np.float64) * 1e3
-    lo, hi = v.min(0), v.max(0)
-    entry = {"diameter": model.mesh.diameter * 1e3}
-    for k, axis in enumerate("xyz"):
-        entry[f"min_{axis}"] = float(lo[k])
-        entry[f"size_{axis}"] = float(hi[k] - lo[k])
-    for key in ("symmetries_discrete", "symmetries_continuous"):
-        if model.info and key in model.info:
-            entry[key] = model.info[key]
-    if model.info and "diameter" in model.info:  # keep the official value (it may be computed on another mesh)
-        entry["diameter"] = float(model.info["diameter"])
-    return entry
 
 
 def write_models(models: Sequence[SynthModel], models_dir: str | Path) -> Path:
     """Write ``obj_{id:06d}.ply`` (mm; a source PLY is copied as is) and ``models_info.json`` (diameter, min/size,
     symmetries kept from the source models_info)."""
-    import trimesh
-
     models_dir = Path(models_dir)
     models_dir.mkdir(parents=True, exist_ok=True)
     info = {}
     for m in models:
-        dst = models_dir / f"obj_{m.obj_id:06d}.ply"
+        dst = models_dir / model_file_name(m.obj_id)
         if m.source_is_bop and m.source is not None:
             if m.source.resolve() != dst.resolve():
                 atomic_write(dst, lambda tmp, src=m.source: shutil.copyfile(src, tmp))
         else:
-            colors = None
-            if m.mesh.vertex_colors is not None:
-                colors = np.concatenate([np.clip(m.mesh.vertex_colors * 255 + 0.5, 0, 255), np.full((len(m.mesh.vertices), 1), 255)], 1).astype(np.uint8)
-            tm = trimesh.Trimesh(m.mesh.vertices.astype(np.float64) * 1e3, m.mesh.faces, vertex_colors=colors, process=False)
-            atomic_write(dst, lambda tmp, tm=tm: tmp.write_bytes(tm.export(file_type="ply", encoding="binary")))
-        info[str(m.obj_id)] = _models_info_entry(m)
-    atomic_write_text(models_dir / "models_info.json", json.dumps(info, indent=2) + "\n")
+            save_mesh_ply(m.mesh, dst)
+        info[str(m.obj_id)] = models_info_entry(m.mesh.vertices, m.mesh.diameter, m.info)
+    write_models_info(models_dir, info)
     return models_dir
 
 
@@ -619,33 +563,30 @@ def _image_task(index: int, models: Sequence[SynthModel], cfg: SynthConfig, back
 
 
 def _write_image(index: int, models, cfg: SynthConfig, backgrounds, device, split_dir: Path) -> tuple[int, int, dict]:
-    """Render and write image ``index``; returns ``(scene_id, im_id, {"gt", "info", "camera"})`` JSON entries."""
+    """Render and write image ``index``; returns ``(scene_id, im_id, {"gt", "gt_info", "camera"})`` JSON entries."""
     scene_id, im_id = divmod(index, cfg.images_per_scene)
     s = _image_task(index, models, cfg, backgrounds, device)
-    sdir = split_dir / f"{scene_id:06d}"
+    sdir = split_dir / scene_folder_name(scene_id)
     rgb8 = np.clip(s.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    _write_png(sdir / "rgb" / f"{im_id:06d}.png", cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
-    d = np.clip(np.round(s.depth * 1e3 / cfg.depth_scale), 0, 65535).astype(np.uint16)
-    _write_png(sdir / "depth" / f"{im_id:06d}.png", d)
-    written_depth = d.astype(np.float32) * np.float32(cfg.depth_scale * 1e-3)
+    atomic_write_image(sdir / "rgb" / image_file_name(im_id), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
+    raw_depth = encode_depth(s.depth, cfg.depth_scale)
+    atomic_write_image(sdir / "depth" / image_file_name(im_id), raw_depth)
+    written_depth = decode_depth(raw_depth, cfg.depth_scale)
     gts, infos = [], []
     for k, (obj_id, pose) in enumerate(zip(s.obj_ids, s.poses)):
-        name = f"{im_id:06d}_{k:06d}.png"
-        _write_png(sdir / "mask" / name, s.masks[k].astype(np.uint8) * 255)
-        _write_png(sdir / "mask_visib" / name, s.masks_visib[k].astype(np.uint8) * 255)
-        gts.append({"cam_R_m2c": [float(x) for x in pose.R.reshape(-1)], "cam_t_m2c": [float(x) * 1e3 for x in pose.t],
-                    "obj_id": int(obj_id)})
+        name = mask_file_name(im_id, k)
+        atomic_write_image(sdir / "mask" / name, encode_mask(s.masks[k]))
+        atomic_write_image(sdir / "mask_visib" / name, encode_mask(s.masks_visib[k]))
+        gts.append(gt_entry(obj_id, pose))
         infos.append(gt_info(s.masks[k], s.masks_visib[k], written_depth))
-    camera = {"cam_K": [float(x) for x in cfg.K_matrix.reshape(-1)], "depth_scale": cfg.depth_scale}
-    return scene_id, im_id, {"gt": gts, "info": infos, "camera": camera}
+    return scene_id, im_id, {"gt": gts, "gt_info": infos, "camera": camera_entry(cfg.K_matrix, cfg.depth_scale)}
 
 
-# worker-process state (spawned workers get the models once, in the initializer)
+# worker-process state: each worker gets the models once, in the initializer, not with every image
 _WORKER: dict = {}
 
 
 def _worker_init(models, cfg, backgrounds, device, split_dir) -> None:
-    torch.set_num_threads(1)
     _WORKER.update(models=models, cfg=cfg, backgrounds=backgrounds, device=device, split_dir=split_dir)
 
 
@@ -654,17 +595,79 @@ def _worker_run(index: int):
     return _write_image(index, w["models"], w["cfg"], w["backgrounds"], w["device"], w["split_dir"])
 
 
-def _read_scene_json(path: Path) -> dict:
-    if not path.exists():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"malformed JSON from an earlier run ({exc}); delete the scene folder to redo it") from exc
+class _SceneRecords:
+    """The scene_gt / scene_gt_info / scene_camera entries of a run: read back for resume, rewritten as images finish.
+
+    An image counts as done once scene_camera.json records it (the JSONs are written after the images).
+    """
+
+    FILES = {"gt": SCENE_GT, "gt_info": SCENE_GT_INFO, "camera": SCENE_CAMERA}
+
+    def __init__(self, split_dir: Path, images_per_scene: int):
+        self.split_dir, self.images_per_scene = split_dir, images_per_scene
+        self.scenes: dict[int, dict[str, dict]] = {}
+        self.dirty: set[int] = set()
+
+    def _scene(self, scene_id: int) -> dict[str, dict]:
+        if scene_id not in self.scenes:
+            sdir = self.split_dir / scene_folder_name(scene_id)
+            try:
+                self.scenes[scene_id] = {k: read_scene_entries(sdir / name) for k, name in self.FILES.items()}
+            except (InputError, ValueError) as exc:
+                raise InputError(sdir, f"unreadable scene files from an earlier run ({exc}); delete the scene folder "
+                                       "to redo it") from exc
+        return self.scenes[scene_id]
+
+    def todo(self, n_images: int) -> list[int]:
+        """The image indices below ``n_images`` not recorded yet."""
+        per_scene = self.images_per_scene
+        return [i for i in range(n_images) if i % per_scene not in self._scene(i // per_scene)["camera"]]
+
+    def record(self, scene_id: int, im_id: int, entries: dict) -> None:
+        for k in self.FILES:
+            self._scene(scene_id)[k][im_id] = entries[k]
+        self.dirty.add(scene_id)
+
+    def flush(self) -> None:
+        for scene_id in sorted(self.dirty):
+            sdir = self.split_dir / scene_folder_name(scene_id)
+            for k, name in self.FILES.items():
+                write_scene_entries(sdir / name, self.scenes[scene_id][k])
+        self.dirty.clear()
 
 
-def _dump(entries: dict) -> str:
-    return json.dumps({str(k): entries[k] for k in sorted(entries, key=int)}, indent=1) + "\n"
+def _check_inputs(models: Sequence[SynthModel], n_images: int, config: SynthConfig) -> None:
+    if not models:
+        raise InputError("models", "no model given")
+    ids = [m.obj_id for m in models]
+    if len(set(ids)) != len(ids):
+        raise InputError("obj_ids", f"object ids must be unique, got {ids}")
+    if n_images < 0:
+        raise InputError("n_images", "must be >= 0")
+    lo, hi = config.objects_per_image
+    if not 1 <= lo <= hi:
+        raise InputError("objects_per_image", f"expected 1 <= lo <= hi, got {lo},{hi}")
+    if config.distance[0] <= 0 or config.distance[1] < config.distance[0]:
+        raise InputError("distance", f"expected 0 < near <= far metres, got {config.distance}")
+    if config.background_depth not in ("plane", "none"):
+        raise InputError("background_depth", f"expected 'plane' or 'none', got {config.background_depth!r}")
+
+
+def _start_run(models: Sequence[SynthModel], out_root: Path, config: SynthConfig, bg_files: Sequence[Path]) -> Path:
+    """Check that an earlier run in ``out_root`` had the same arguments, write ``models/`` and the run's identity;
+    returns the split folder."""
+    split_dir = out_root / config.split
+    identity = {"config": config.identity(), "obj_ids": [m.obj_id for m in models],
+                "models": [str(m.source or m.mesh.name) for m in models], "backgrounds": [str(p) for p in bg_files]}
+    ident_path = split_dir / "synth_config.json"
+    if ident_path.exists():
+        previous = json.loads(ident_path.read_text())
+        if previous != json.loads(json.dumps(identity)):
+            raise InputError(ident_path, "an earlier run used other arguments; rerun with the same ones or use another "
+                                         "out_root")
+    write_models(models, out_root / "models")
+    atomic_write_text(ident_path, json.dumps(identity, indent=1) + "\n")
+    return split_dir
 
 
 def generate(
@@ -682,7 +685,8 @@ def generate(
 
     Poses are model-to-camera (OpenCV camera); files are in BOP units (mm, depth x depth_scale). Rerunning with the
     same arguments skips images already recorded in scene_camera.json (and more images extend a run); other arguments
-    raise :class:`InputError` (use another ``out_root``).
+    raise :class:`InputError` (use another ``out_root``). ``workers > 1`` renders in that many processes of one
+    thread each; the bytes written are the same.
 
     Returns:
         ``{"written": int, "skipped": int, "split_dir": Path, "seconds": float}``.
@@ -691,81 +695,35 @@ def generate(
 
     from tqdm import tqdm
 
-    if not models:
-        raise InputError("--models", "no model given")
-    ids = [m.obj_id for m in models]
-    if len(set(ids)) != len(ids):
-        raise InputError("--obj-ids", f"object ids must be unique, got {ids}")
-    if n_images < 0:
-        raise InputError("--n-images", "must be >= 0")
-    lo, hi = config.objects_per_image
-    if not 1 <= lo <= hi:
-        raise InputError("--objects-per-image", f"expected 1 <= lo <= hi, got {lo},{hi}")
-    if config.distance[0] <= 0 or config.distance[1] < config.distance[0]:
-        raise InputError("--distance", f"expected 0 < near <= far metres, got {config.distance}")
-    if config.background_depth not in ("plane", "none"):
-        raise InputError("background_depth", f"expected 'plane' or 'none', got {config.background_depth!r}")
-    out_root = Path(out_root)
-    split_dir = out_root / config.split
+    _check_inputs(models, n_images, config)
     bg_files = list_backgrounds(backgrounds) if backgrounds is not None else []
-    identity = {"config": config.identity(), "obj_ids": ids, "models": [str(m.source or m.mesh.name) for m in models],
-                "backgrounds": [str(p) for p in bg_files]}
-    ident_path = split_dir / "synth_config.json"
-    if ident_path.exists():
-        previous = json.loads(ident_path.read_text())
-        if previous != json.loads(json.dumps(identity)):
-            raise InputError(ident_path, "an earlier run used other arguments; rerun with the same ones or use another --out")
-    write_models(models, out_root / "models")
-    atomic_write_text(ident_path, json.dumps(identity, indent=1) + "\n")
+    split_dir = _start_run(models, Path(out_root), config, bg_files)
+    records = _SceneRecords(split_dir, config.images_per_scene)
+    todo = records.todo(n_images)
+    done = 0
 
-    # resume: an image counts as done once scene_camera.json records it (the JSONs are written after the images)
-    scenes: dict[int, dict[str, dict]] = {}
-    todo = []
-    for index in range(n_images):
-        scene_id, im_id = divmod(index, config.images_per_scene)
-        if scene_id not in scenes:
-            sdir = split_dir / f"{scene_id:06d}"
-            scenes[scene_id] = {k: {int(i): v for i, v in _read_scene_json(sdir / f"scene_{k}.json").items()}
-                                for k in ("gt", "gt_info", "camera")}
-        if im_id not in scenes[scene_id]["camera"]:
-            todo.append(index)
-    dirty: set[int] = set()
+    def on_result(index: int, result) -> None:
+        nonlocal done
+        if isinstance(result, BaseException):
+            raise result  # a failed image stops the run (what is done so far is kept)
+        records.record(*result)
+        bar.update(1)
+        done += 1
+        if done % flush_every == 0:
+            records.flush()
 
-    def flush() -> None:
-        for scene_id in sorted(dirty):
-            sdir = split_dir / f"{scene_id:06d}"
-            for k in ("gt", "gt_info", "camera"):
-                atomic_write_text(sdir / f"scene_{k}.json", _dump(scenes[scene_id][k]))
-        dirty.clear()
-
-    def record(result) -> None:
-        scene_id, im_id, e = result
-        scenes[scene_id]["gt"][im_id], scenes[scene_id]["gt_info"][im_id] = e["gt"], e["info"]
-        scenes[scene_id]["camera"][im_id] = e["camera"]
-        dirty.add(scene_id)
-
+    workers = workers if len(todo) > 1 else 1
+    # in this process: the caller's thread count; in workers: one thread each
+    threads = 1 if workers > 1 else torch.get_num_threads()
     start = time.perf_counter()
     bar = tqdm(total=len(todo), desc="rendering", unit="img", disable=not progress, file=sys.stderr)
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for done, index in enumerate(todo, 1):
-                record(_write_image(index, models, config, bg_files, device, split_dir))
-                bar.update(1)
-                if done % flush_every == 0:
-                    flush()
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")  # no fork of a process holding torch/OpenMP state
-            with ctx.Pool(workers, _worker_init, (list(models), config, bg_files, device, split_dir)) as pool:
-                for done, result in enumerate(pool.imap(_worker_run, todo, chunksize=1), 1):
-                    record(result)
-                    bar.update(1)
-                    if done % flush_every == 0:
-                        flush()
+        run_tasks(todo, _worker_run, on_result, workers=max(workers, 1), threads=threads,
+                  initializer=partial(_worker_init, list(models), config, bg_files, device, split_dir))
     finally:
-        flush()  # keep what was rendered, even after Ctrl-C
+        records.flush()  # keep what was rendered, even after Ctrl-C
         bar.close()
+        _WORKER.clear()
     return {"written": len(todo), "skipped": n_images - len(todo), "split_dir": split_dir,
             "seconds": time.perf_counter() - start}
 
@@ -782,36 +740,28 @@ def models_from_paths(
     Mesh files get ids from ``obj_ids``, else from an ``obj_NNNNNN`` file name, else 1, 2...; their models_info entry
     (symmetries, diameter) comes from ``models_info`` when it lists the id. ``only`` filters by id.
     """
-    import re
-
-    from ..io.mesh import load_mesh
-
     extra_info = {}
     if models_info is not None:
-        p = Path(models_info)
-        if not p.is_file():
-            raise InputError(p, "models_info.json not found")
-        extra_info = json.loads(p.read_text())
+        extra_info = read_json(models_info, MODELS_INFO)
     out: list[SynthModel] = []
     files = []
     for p in map(Path, paths):
         if p.is_dir():
-            info_path = p / "models_info.json"
-            if not info_path.is_file():
+            if not (p / MODELS_INFO).is_file():
                 raise InputError(p, "a model folder needs models_info.json (BOP models dir)")
-            info = json.loads(info_path.read_text())
+            info = read_json(p / MODELS_INFO, MODELS_INFO)
             for key in sorted(info, key=int):
                 oid = int(key)
                 if only is not None and oid not in only:
                     continue
-                src = p / f"obj_{oid:06d}.ply"
+                src = p / model_file_name(oid)
                 out.append(SynthModel(oid, load_mesh(src, units="mm"), info[key], src, source_is_bop=True))
         elif p.is_file():
             files.append(p)
         else:
             raise InputError(p, "model file or folder not found")
     if obj_ids is not None and len(obj_ids) != len(files):
-        raise InputError("--obj-ids", f"{len(obj_ids)} ids for {len(files)} mesh files")
+        raise InputError("obj_ids", f"{len(obj_ids)} ids for {len(files)} mesh files")
     for k, p in enumerate(files):
         if obj_ids is not None:
             oid = int(obj_ids[k])
@@ -823,5 +773,5 @@ def models_from_paths(
         is_bop = p.suffix.lower() == ".ply" and units == "mm"
         out.append(SynthModel(oid, load_mesh(p, units=units), extra_info.get(str(oid)), p, source_is_bop=is_bop))
     if not out:
-        raise InputError("--models", "no model selected")
+        raise InputError("models", "no model selected")
     return out

@@ -17,7 +17,6 @@ median rotation / translation error and mask IoU, written with the mean loss ter
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -26,33 +25,30 @@ from typing import Callable
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import Dataset
 
-from ..geometry import crop_camera, square_crop_box
-from ..geometry.image import crop_image, mask_bbox
-from ..io.files import atomic_write
 from ..io.mesh import Mesh
-from ..losses import LossInputs, LossWeights, PerceptualLoss, SelfLoss
-from ..model.checkpoint import network_from_checkpoint, read_checkpoint, save_checkpoint
+from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss
+from ..model.checkpoint import network_from_checkpoint, read_checkpoint
 from ..model.network import Self6DNet
 from ..model.predict import predict_images
-from ..refine.optim import make_optimizer
-from ..render import render
+from ..refine.window import ComparisonWindow, compare
 from ..render.mesh_data import cached_render_mesh
-from ..eval.network_eval import evaluate
-from .loop import _to_device, epoch_loader, lr_at, parameter_groups, setup_distributed, write_rows_csv
+from ..eval.network_eval import evaluate_network
+from .runtime import RunConfig, TrainingRun, curves_figure, label_loss_axis, plot_evaluation_panels, save_curves
 
 __all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
 
-SELF_TERMS = ("total", "mask", "ab", "ms_ssim", "perceptual", "geom")
+SELF_TERMS = ("total",) + LOSS_TERMS  # L_self and its terms, as the iterations.csv columns
 TRAINABLE = ("all", "branches")
+_STEP_COLUMNS = ("step", "epoch", "lr", "detections")  # the iterations.csv columns that are not loss terms
 
 
 @dataclass
-class FinetuneConfig:
-    """Stage-2 settings (the paper's: batch 3, RAdam + Lookahead, lr 1e-4, cosine decay after 72 %).
+class FinetuneConfig(RunConfig):
+    """Stage-2 settings (the paper's: batch 3, RAdam + Lookahead, lr 1e-4, cosine decay after 72 %); the shared ones
+    are :class:`poserefine.train.runtime.RunConfig`'s.
 
     Attributes:
         score_threshold: teacher detections below this score are not used.
@@ -65,19 +61,11 @@ class FinetuneConfig:
         trainable: ``"all"`` (the paper) or ``"branches"``: only the ROI pose branches learn, the backbone, FPN and
             detector stay as in stage 1, so the rotation branch moves only by its own gradient and not with features
             shared with the translation (which L_geom drives far harder).
-        stop_after: stop after this epoch (the lr schedule still spans ``epochs``).
     """
 
     out_dir: str = "finetune_out"
     epochs: int = 10
     batch_size: int = 3
-    lr: float = 1e-4
-    decay_start: float = 0.72
-    optimizer: str = "radam_lookahead"
-    device: str = "cpu"
-    seed: int = 0
-    resume: bool = False
-    stop_after: int | None = None
     score_threshold: float = 0.3
     crop_size: int = 256
     crop_scale: float = 1.5
@@ -88,12 +76,6 @@ class FinetuneConfig:
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
     trainable: str = "all"
-    workers: int = 0
-    # total gradient norm cap (as in stage 1: RAdam's first steps are un-normalised, and 100 L_geom is steep)
-    max_grad_norm: float | None = 5.0
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 Teacher = Callable[[Tensor, Tensor], list]
@@ -116,6 +98,9 @@ def self_supervised_loss(
 ) -> tuple[Tensor, dict[str, float], int]:
     """L_self of the student's poses on one batch of unlabeled frames.
 
+    Each detection is compared in its window around the teacher's M^P (:class:`poserefine.refine.window.ComparisonWindow`,
+    cropped on the batch's device), one render per object (:func:`poserefine.refine.window.compare`).
+
     Args:
         student: the network being trained (possibly DDP-wrapped).
         teacher: the frozen stage-1 network giving boxes and M^P, or any callable ``(images, K) -> per-image lists of
@@ -123,60 +108,32 @@ def self_supervised_loss(
         batch: ``image`` ``(B, 3, H, W)`` [0, 1], ``K`` ``(B, 3, 3)``, ``depth`` ``(B, H, W)`` metres (zeros: none).
         meshes: object id -> mesh (metres).
         loss: the L_self module.
+        cfg: crop size and scale, ``geom_extent`` (object diameters), ``aggregate``, the teacher's score threshold.
+        seed: seed of the L_geom point subsampling.
 
     Returns:
         The mean loss over the used detections (a differentiable scalar, 0 connected to the graph when there is
         none), the mean of each term, and the number of detections used.
     """
     net = getattr(student, "module", student)
-    device = batch["image"].device
-    images, K, depth = batch["image"], batch["K"], batch["depth"]
-    B, _, H, W = images.shape
+    images, K = batch["image"], batch["K"]
     if isinstance(teacher, nn.Module):
         dets = predict_images(teacher, images, K, score_threshold=cfg.score_threshold, max_per_object=1)
     else:
         dets = teacher(images, K)
     rois, labels, keep = [], [], []
-    for b in range(B):
+    for b in range(images.shape[0]):
         use = [d for d in dets[b] if d.obj_id in meshes and d.mask.any()]
         keep += [(b, d) for d in use]
-        rois.append(torch.as_tensor(np.stack([d.box for d in use]) if use else np.zeros((0, 4)), dtype=torch.float32, device=device))
-        labels.append(net.label_of(torch.tensor([d.obj_id for d in use], dtype=torch.long, device=device)))
+        rois.append(torch.as_tensor(np.stack([d.box for d in use]) if use else np.zeros((0, 4)), dtype=torch.float32, device=images.device))
+        labels.append(net.label_of(torch.tensor([d.obj_id for d in use], dtype=torch.long, device=images.device)))
     out = student(images, K, rois=rois, labels=labels)
     zero = out["t"].sum() * 0.0 + sum(p.sum() * 0.0 for p in net.branches.parameters())  # keeps DDP's graph whole
-    if not keep:
-        return zero, {}, 0
-    S = cfg.crop_size
     totals, term_sums, used = [], {}, 0
     for obj_id in sorted({d.obj_id for _, d in keep}):
         idx = [i for i, (_, d) in enumerate(keep) if d.obj_id == obj_id]
-        R, t = out["R"][idx], out["t"][idx]
-        ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1) & (t[:, 2] > 0.05)
-        sensor, target, sdepth, Kw = [], [], [], []
-        for i in idx:
-            b, d = keep[i]
-            box = square_crop_box(mask_bbox(d.mask), cfg.crop_scale)
-            rgb = (images[b].permute(1, 2, 0).detach().cpu().numpy() * 255).round().astype(np.uint8)
-            sensor.append(torch.from_numpy(crop_image(rgb, box, S)).float() / 255.0)
-            target.append(torch.from_numpy(crop_image(d.mask, box, S, nearest=True)).float())
-            sdepth.append(torch.from_numpy(crop_image(depth[b].detach().cpu().numpy(), box, S, nearest=True)).float())
-            Kw.append(crop_camera(K[b].float().cpu(), box, S))
-        sensor_rgb = torch.stack(sensor).permute(0, 3, 1, 2).to(device)
-        target_t = torch.stack(target).to(device)
-        sensor_depth = torch.stack(sdepth).to(device)
-        K_win = torch.stack(Kw).to(device)
-        has_depth = bool((sensor_depth > 0).any())
-        rmesh = cached_render_mesh(meshes[obj_id], device)
-        R_safe = torch.where(ok[:, None, None], R, torch.eye(3, device=device).expand_as(R))
-        t_safe = torch.where(ok[:, None], t, torch.tensor([0.0, 0.0, 1.0], device=device).expand_as(t))
-        rend = render(rmesh, R_safe, t_safe, K_win, S, S, aggregate=cfg.aggregate)
-        ok = ok & rend.hard_mask.flatten(1).any(1)
-        inputs = LossInputs(sensor_rgb, target_t, rend.rgb, rend.soft_mask, rend.hard_mask, K_win,
-                            sensor_depth if has_depth else None, rend.depth if has_depth else None)
-        extent = None if cfg.geom_extent is None else cfg.geom_extent * meshes[obj_id].diameter
-        cache = loss.prepare(sensor_rgb, target_t, sensor_depth if has_depth else None, K_win, seed, geom_max_extent=extent)
-        total, terms = loss(inputs, seed=seed, cache=cache)
-        ok = ok & torch.isfinite(total)
+        total, terms, ok = _object_self_loss(out["R"][idx], out["t"][idx], [keep[i] for i in idx], batch,
+                                             meshes[obj_id], loss, cfg, seed)
         if ok.any():
             totals.append(total[ok])
             for k, v in terms.items():
@@ -186,6 +143,27 @@ def self_supervised_loss(
         return zero, {}, 0
     mean = torch.cat(totals).mean() + zero
     return mean, {k: v / used for k, v in term_sums.items()}, used
+
+
+def _object_self_loss(
+    R: Tensor, t: Tensor, dets: list, batch: dict, mesh: Mesh, loss: SelfLoss, cfg: FinetuneConfig, seed: int
+) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+    """L_self ``(N,)`` and its terms for ``N`` detections ``(image index, detection)`` of one object at the student's
+    poses ``R`` ``(N, 3, 3)``, ``t`` ``(N, 3)``, and which of them count (a finite pose in front of the camera, a
+    non-empty render, a finite loss)."""
+    device = R.device
+    ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1) & (t[:, 2] > 0.05)
+    frames = torch.tensor([b for b, _ in dets], dtype=torch.long, device=device)
+    masks = torch.stack([torch.as_tensor(d.mask, dtype=torch.bool) for _, d in dets]).to(device)
+    extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
+    window = ComparisonWindow.from_tensors(batch["image"][frames], batch["depth"][frames], batch["K"][frames], masks,
+                                           cfg.crop_size, cfg.crop_scale, loss, seed, geom_max_extent=extent)
+    # a pose that cannot be rendered is replaced by one that can; its loss does not count
+    R_safe = torch.where(ok[:, None, None], R, torch.eye(3, device=device).expand_as(R))
+    t_safe = torch.where(ok[:, None], t, torch.tensor([0.0, 0.0, 1.0], device=device).expand_as(t))
+    total, terms, rend = compare(window, cached_render_mesh(mesh, device), R_safe, t_safe, loss, seed,
+                                 aggregate=cfg.aggregate)
+    return total, terms, ok & rend.hard_mask.flatten(1).any(1) & torch.isfinite(total)
 
 
 def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
@@ -201,13 +179,9 @@ def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
 
 def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> Path:
     """Loss terms against the step, and the evaluation metrics against the epoch (epoch 0 = the stage-1 model)."""
-    import matplotlib
+    fig, axes = curves_figure()
     import matplotlib.ticker
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     steps = np.array([r["step"] for r in iterations], dtype=float)
     window = max(1, len(steps) // 25)  # batches of 3 frames are noisy: the trend is the running mean
     for k in SELF_TERMS:
@@ -216,33 +190,11 @@ def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict])
             line, = axes[0].plot(steps, vals, lw=0.5, alpha=0.3)
             axes[0].plot(steps, _running_mean(vals, window), color=line.get_color(), lw=2 if k == "total" else 1.2,
                          label=f"L_{k}" if k != "total" else "L_self")
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("step")
-    axes[0].set_title(f"self-supervised loss (training batches; lines: mean of {window})")
-    axes[0].legend(fontsize=7)
-    ep = [r["epoch"] for r in epochs]
-    for k, label in (("eval_add_recall", "ADD(-S) recall"), ("eval_mask_iou", "mask IoU"), ("eval_det_recall", "detection recall")):
-        if any(k in r for r in epochs):
-            axes[1].plot(ep, [r.get(k, math.nan) for r in epochs], marker="o", label=label)
-    axes[1].set_ylim(0, 1)
-    axes[1].set_xlabel("epoch")
+    label_loss_axis(axes[0], f"self-supervised loss (training batches; lines: mean of {window})", 7)
+    plot_evaluation_panels(axes[1], axes[2], epochs, "eval", "evaluation split", "ADD(-S) recall", "detection recall")
     for ax in axes[1:]:
         ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    axes[1].set_title("evaluation split")
-    for k, label in (("eval_rot_err_deg", "median rotation error [deg]"), ("eval_trans_err_cm", "median translation error [cm]")):
-        if any(k in r for r in epochs):
-            axes[2].plot(ep, [r.get(k, math.nan) for r in epochs], marker="o", label=label)
-    axes[2].set_xlabel("epoch")
-    axes[2].set_title("evaluation split: errors")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    for ax in axes[1:]:
-        if ax.get_lines():  # no evaluation split: no legend to draw
-            ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, dpi=90))
-    plt.close(fig)
-    return path
+    return save_curves(fig, axes, path)
 
 
 class _Board:
@@ -269,6 +221,37 @@ class _Board:
             self.writer.close()
 
 
+def _student_and_teacher(cfg: FinetuneConfig, stage1_doc: dict, resume_doc: dict | None, meshes: dict[int, Mesh],
+                         device: torch.device) -> tuple[Self6DNet, Self6DNet]:
+    """The student (the resumed network, else the stage-1 one) in train mode with frozen BatchNorm and only the
+    ``cfg.trainable`` parameters learning, and the frozen stage-1 teacher (eval mode)."""
+    teacher = network_from_checkpoint(stage1_doc, device).eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    net = network_from_checkpoint(resume_doc or stage1_doc, device)
+    missing = [o for o in net.objects.obj_ids if o not in meshes]
+    if missing:
+        raise ValueError(f"no mesh for objects {missing}")
+    if cfg.trainable not in TRAINABLE:
+        raise ValueError(f"trainable must be one of {TRAINABLE}, got {cfg.trainable!r}")
+    if cfg.trainable == "branches":
+        for name, p in net.named_parameters():
+            p.requires_grad_(name.startswith("branches."))
+    net.train()
+    _freeze_batchnorm(net)
+    return net, teacher
+
+
+def _finetune_step(run: TrainingRun, model: nn.Module, teacher: Self6DNet, batch: dict, meshes: dict[int, Mesh],
+                   loss: SelfLoss, cfg: FinetuneConfig, epoch: int, lr: float) -> dict:
+    """One optimiser step of L_self on ``batch``; its ``iterations.csv`` row (NaN total when no detection was used)."""
+    batch = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+    total, terms, used = self_supervised_loss(model, teacher, batch, meshes, loss, cfg, seed=cfg.seed + run.step)
+    run.optimizer_step(total)
+    return {"step": run.step, "epoch": epoch + 1, "lr": lr, "detections": used,
+            "total": float(total.detach()) if used else math.nan, **terms}
+
+
 def finetune(
     cfg: FinetuneConfig,
     stage1: str | Path,
@@ -283,110 +266,46 @@ def finetune(
     and ``curves.png`` into ``cfg.out_dir``. ``eval_set`` items are :class:`poserefine.data.datasets.PoseDataset`
     items (with ground truth, used only for the curves).
     """
-    world, rank, device = setup_distributed(cfg.device)
-    distributed = world > 1
-    out_dir = Path(cfg.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    say = log if (log is not None and rank == 0) else (lambda s: None)
-    ckpt_path = out_dir / "last.pt"
-    torch.manual_seed(cfg.seed)
-
-    stage1_doc = read_checkpoint(stage1)
-    teacher = network_from_checkpoint(stage1_doc, device).eval()
-    for p in teacher.parameters():
-        p.requires_grad_(False)
-    resume_doc = read_checkpoint(ckpt_path) if cfg.resume and ckpt_path.exists() else None
-    net = network_from_checkpoint(resume_doc or stage1_doc, device)
+    run = TrainingRun(cfg, log)
+    run.out_dir.mkdir(parents=True, exist_ok=True)
+    net, teacher = _student_and_teacher(cfg, read_checkpoint(stage1), run.resume_doc, meshes, run.device)
     objects = net.objects
-    missing = [o for o in objects.obj_ids if o not in meshes]
-    if missing:
-        raise ValueError(f"no mesh for objects {missing}")
-    if cfg.trainable not in TRAINABLE:
-        raise ValueError(f"trainable must be one of {TRAINABLE}, got {cfg.trainable!r}")
-    if cfg.trainable == "branches":
-        for name, p in net.named_parameters():
-            p.requires_grad_(name.startswith("branches."))
-    net.train()
-    _freeze_batchnorm(net)
-    model = net
-    if distributed:
-        # the detector head gets no gradient from L_self
-        model = torch.nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    model = run.wrap(net, find_unused_parameters=True)  # the detector head gets no gradient from L_self
     perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
-    loss = SelfLoss(cfg.weights, perceptual, cfg.geom_max_points).to(device)
-    params = [p for p in net.parameters() if p.requires_grad]
-    opt = make_optimizer(parameter_groups(net, cfg.lr), cfg.optimizer)
-
-    sampler, loader = epoch_loader(train_set, cfg.batch_size, world, rank, cfg.seed, cfg.workers)
-    steps_per_epoch = len(loader)
-    if steps_per_epoch == 0:
-        raise ValueError(f"{len(train_set)} frames are fewer than one batch of {cfg.batch_size}")
-    total_steps = steps_per_epoch * cfg.epochs
-    history: dict = {"epochs": [], "iterations": []}
-    start_epoch, step = 0, 0
-    if resume_doc is not None and "train" in resume_doc:
-        st = resume_doc["train"]
-        opt.load_state_dict(_to_device(st["optimizer"], device))
-        start_epoch, step, history = st["epoch"], st["step"], st["history"]
-        say(f"resumed from {ckpt_path} after epoch {start_epoch} (step {step})")
-    board = _Board(out_dir / "tensorboard", rank == 0)
+    loss = SelfLoss(cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
+    run.prepare(net, train_set, "frames")
+    board = _Board(run.out_dir / "tensorboard", run.is_main)
 
     def evaluate_now(epoch: int, row: dict) -> dict:
         if eval_set is not None:
-            metrics = evaluate(net, eval_set, objects, device, cfg.max_eval_images)
-            _freeze_batchnorm(net)  # evaluate() restores train mode
-            row.update({f"eval_{k}": v for k, v in metrics.items()})
-            say(f"epoch {epoch}: " + " ".join(f"{k} {v:.4f}" for k, v in metrics.items()))
+            metrics = evaluate_network(net, eval_set, objects, run.device, cfg.max_eval_images)
+            _freeze_batchnorm(net)  # evaluate_network() restores train mode
+            row.update(run.report_metrics(metrics, "eval", f"epoch {epoch}"))
             board.scalars("eval", metrics, epoch)
         return row
 
-    if rank == 0 and not history["epochs"]:
-        history["epochs"].append(evaluate_now(0, {"epoch": 0, "step": 0}))
-    for epoch in range(start_epoch, min(cfg.epochs, cfg.stop_after or cfg.epochs)):
-        sampler.set_epoch(epoch)
+    if run.is_main and not run.history["epochs"]:
+        run.history["epochs"].append(evaluate_now(0, {"epoch": 0, "step": 0}))
+    for epoch in run.epochs():
         sums: dict[str, float] = {}
-        counted = 0
-        t0 = time.perf_counter()
-        for it, batch in enumerate(loader):
-            lr = lr_at(step, total_steps, cfg.lr, cfg.decay_start)
-            for g in opt.param_groups:
-                g["lr"] = lr * g.get("lr_scale", 1.0)
-            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            total, terms, used = self_supervised_loss(model, teacher, batch, meshes, loss, cfg, seed=cfg.seed + step)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if cfg.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-            opt.step()
-            step += 1
-            rec = {"step": step, "epoch": epoch + 1, "lr": lr, "detections": used,
-                   "total": float(total.detach()) if used else math.nan, **terms}
-            history["iterations"].append(rec)
-            if used:
+        counted, t0 = 0, time.perf_counter()
+        for it, batch in enumerate(run.loader):
+            lr = run.schedule_lr()
+            rec = _finetune_step(run, model, teacher, batch, meshes, loss, cfg, epoch, lr)
+            run.history["iterations"].append(rec)
+            if rec["detections"]:
                 counted += 1
-                for k in ("total",) + tuple(terms):
-                    sums[k] = sums.get(k, 0.0) + rec[k]
-            board.scalars("train", {k: v for k, v in rec.items() if k not in ("step", "epoch")}, step)
-            if it % 10 == 0 or it == steps_per_epoch - 1:
-                say(f"epoch {epoch + 1}/{cfg.epochs} step {it + 1}/{steps_per_epoch} lr {lr:.2e} detections {used} "
-                    + " ".join(f"{k} {v:.4f}" for k, v in rec.items() if k in SELF_TERMS and isinstance(v, float)))
-        row = {"epoch": epoch + 1, "step": step, "lr": lr, "seconds": round(time.perf_counter() - t0, 2),
-               **{f"train_{k}": v / max(counted, 1) for k, v in sums.items()}}
-        if rank == 0:
-            history["epochs"].append(evaluate_now(epoch + 1, row))
-            state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(), "history": history,
-                     "finetune_config": cfg.to_dict(), "stage1": str(stage1)}
-            save_checkpoint(ckpt_path, net, objects, state)
-            write_rows_csv(out_dir / "iterations.csv", history["iterations"])
-            write_rows_csv(out_dir / "epochs.csv", history["epochs"])
-            plot_finetune_curves(out_dir / "curves.png", history["iterations"], history["epochs"])
-        if distributed:
-            dist.barrier()
-    if rank == 0:
-        save_checkpoint(out_dir / "model.pt", net, objects)
-        say(f"wrote {out_dir / 'model.pt'}")
+                for k, v in rec.items():
+                    if k not in _STEP_COLUMNS:  # "total", then the terms
+                        sums[k] = sums.get(k, 0.0) + v
+            board.scalars("train", {k: v for k, v in rec.items() if k not in ("step", "epoch")}, run.step)
+            run.progress(epoch, it, lr, f"detections {rec['detections']} "
+                         + " ".join(f"{k} {v:.4f}" for k, v in rec.items() if k in SELF_TERMS and isinstance(v, float)))
+        row = run.epoch_row(epoch, t0, {k: v / max(counted, 1) for k, v in sums.items()})
+        if run.is_main:
+            run.history["epochs"].append(evaluate_now(epoch + 1, row))
+            run.save_epoch(epoch, net, objects, {"finetune_config": cfg.to_dict(), "stage1": str(stage1)},
+                           plot_finetune_curves)
+        run.barrier()
     board.close()
-    if distributed:
-        dist.barrier()
-    return history
+    return run.finish(net, objects)

@@ -4,7 +4,7 @@ import shutil
 
 from click.testing import CliRunner
 
-from poserefine.io.bop import PoseEstimate, read_results_csv, write_results_csv
+from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.cli.main import cli
 from poserefine.runs.study import perturbed_estimates
 from tests.conftest import FOAM_BRICK, YCBV
@@ -24,6 +24,12 @@ def test_batch_shards_merge_and_rerun(tmp_path, ycbv):
     again = runner.invoke(cli, ["batch", str(YCBV), "--split", "test", "--init", str(init), "--masks", "mask_visib",
                                 "--objects", "8,21", "--out", str(tmp_path / "a")] + FAST)
     assert again.exit_code == 0 and "2 already done, 0 refined" in again.output
+    # the library names its inputs, the CLI shows them as flags
+    other = runner.invoke(cli, ["batch", str(YCBV), "--split", "test", "--init", str(init), "--masks", "mask_visib",
+                                "--objects", "8,21", "--out", str(tmp_path / "a"), "--iters", "3", "--disable", "perceptual"])
+    assert other.exit_code == 2 and "error: --out: " in other.output and "config.iters: 2 -> 3" in other.output
+    bad = runner.invoke(cli, ["batch", str(YCBV), "--init", str(init), "--shard", "x", "--out", str(tmp_path / "b")] + FAST)
+    assert bad.exit_code == 2 and "error: --shard: expected i/n" in bad.output
     # shard 2 of 2 of a one-image dataset is empty: unusable input, exit code 2 with the reason
     empty = runner.invoke(cli, ["batch", str(YCBV), "--init", str(init), "--shard", "2/2", "--out", str(tmp_path / "b")] + FAST)
     assert empty.exit_code == 2 and "shard 2/2" in empty.output

@@ -7,7 +7,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from poserefine.io.bop import read_results_csv
+from poserefine.io.bop_files import read_results_csv
 from poserefine.cli.main import cli
 from poserefine.model import NetworkConfig, ObjectSet, Self6DNet, load_model
 from poserefine.model.checkpoint import save_checkpoint

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from poserefine.io.bop import PoseEstimate, read_results_csv, write_results_csv
+from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.cli.main import cli
 from poserefine.runs.demo import demo_initial_pose
 from tests.conftest import FOAM_BRICK, YCBV

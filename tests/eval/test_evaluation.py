@@ -5,7 +5,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from poserefine.io.bop import PoseEstimate, write_results_csv
+from poserefine.io.bop_files import PoseEstimate, write_results_csv
 from poserefine.cli.main import cli
 from poserefine.geometry.pose import Pose
 from poserefine.eval.evaluation import evaluate, format_table, summarize

@@ -89,3 +89,16 @@ def test_bad_shapes_raise():
         G.backproject_depth(torch.zeros(2, 3, 4), torch.eye(3))
     with pytest.raises(ValueError, match="positive size"):
         G.crop_camera(torch.eye(3), (0, 0, 0, 10), 64)
+
+
+def test_rotation_between_takes_a_to_b_and_equals_the_axis_angle_rotation():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a, b = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
+        R = G.rotation_between(a, b)
+        axis = np.cross(a, b)
+        angle = np.arctan2(np.linalg.norm(axis), a @ b)
+        expected = G.rotvec_to_matrix(torch.from_numpy(axis / np.linalg.norm(axis) * angle)).numpy()
+        np.testing.assert_allclose(R @ a, b, atol=1e-12)
+        np.testing.assert_allclose(R, expected, atol=1e-12)
+    np.testing.assert_allclose(G.rotation_between(np.array([0, 0, 1.0]), np.array([0, 0, -1.0])) @ [0, 0, 1], [0, 0, -1], atol=1e-12)

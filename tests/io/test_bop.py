@@ -1,4 +1,4 @@
-"""The BOP reader, the results CSV, and a check that the bundled sample's ground truth is right."""
+"""The BOP dataset reader, and a check that the bundled sample's ground truth is right."""
 
 import json
 import shutil
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from poserefine.io.bop import BopDataset, PoseEstimate, parse_symmetric_spec, read_results_csv, select_estimate, write_results_csv
+from poserefine.io.bop import BopDataset, parse_symmetric_spec
 from poserefine.errors import InputError
 from poserefine.geometry.pose import Pose
 from poserefine.geometry import backproject_depth, project_points, transform_points
@@ -80,64 +80,6 @@ def test_depth_inside_mask_lies_on_posed_model(ycbv, gt_idx):
     assert np.median(scene_far.compute_distance(o3d.core.Tensor(pts.numpy().astype(np.float32))).numpy()) > 0.005
 
 
-def test_results_csv_round_trip(tmp_path, ycbv):
-    rng = np.random.default_rng(0)
-    ests = []
-    for inst in ycbv.instances(1, 1):
-        ests.append(PoseEstimate(inst.scene_id, inst.im_id, inst.obj_id, inst.pose, score=float(rng.random()), time=1.25))
-    ests.append(PoseEstimate(2, 7, 5, Pose(np.eye(3), [0.001, -0.002, 0.9]), score=0.5, time=-1))
-    path = tmp_path / "res.csv"
-    write_results_csv(path, ests)
-    text = path.read_text().splitlines()
-    assert text[0] == "scene_id,im_id,obj_id,score,R,t,time"
-    fields = text[-1].split(",")
-    assert fields[:4] == ["2", "7", "5", "0.5"] and fields[5].split() == ["1.0", "-2.0", "900.0"]
-    assert len(fields[4].split()) == 9 and fields[6] == "-1.0"
-    back = read_results_csv(path)
-    assert len(back) == len(ests)
-    for a, b in zip(ests, back):
-        assert (a.scene_id, a.im_id, a.obj_id) == (b.scene_id, b.im_id, b.obj_id)
-        assert a.score == b.score and a.time == b.time
-        assert np.array_equal(a.pose.R, b.pose.R)
-        assert np.allclose(a.pose.t, b.pose.t, rtol=0, atol=1e-15)
-
-
-def test_results_csv_one_time_per_image(tmp_path):
-    p = Pose(np.eye(3), [0, 0, 1])
-    with pytest.raises(ValueError, match="different times"):
-        write_results_csv(tmp_path / "r.csv", [PoseEstimate(1, 1, 1, p, time=1.0), PoseEstimate(1, 1, 2, p, time=2.0)])
-    (tmp_path / "bad.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n"
-                                      "1,1,1,1,1 0 0 0 1 0 0 0 1,0 0 1,1.0\n1,1,2,1,1 0 0 0 1 0 0 0 1,0 0 1,2.0\n")
-    with pytest.raises(InputError, match="line 3: time 2.0 differs"):
-        read_results_csv(tmp_path / "bad.csv")
-
-
-@pytest.mark.parametrize(
-    "body, problem",
-    [
-        ("scene,im\n", "header"),
-        ("scene_id,im_id,obj_id,score,R,t,time\n1,1,1,1,1 0 0,0 0 1,1\n", "line 2: R needs 9 numbers"),
-        ("scene_id,im_id,obj_id,score,R,t,time\n1,1,x,1,1 0 0 0 1 0 0 0 1,0 0 1,1\n", "line 2"),
-        ("scene_id,im_id,obj_id,score,R,t,time\n1,1,1,1,1 0 0 0 1 0 0 0 1\n", "7 comma-separated"),
-    ],
-)
-def test_malformed_results_csv(tmp_path, body, problem):
-    (tmp_path / "r.csv").write_text(body)
-    with pytest.raises(InputError, match=problem):
-        read_results_csv(tmp_path / "r.csv")
-
-
-def test_select_estimate():
-    p = Pose(np.eye(3), [0, 0, 1])
-    ests = [PoseEstimate(1, 1, 5, p, 0.2), PoseEstimate(1, 1, 5, p, 0.9), PoseEstimate(1, 2, 6, p)]
-    assert select_estimate(ests, obj_id=5).score == 0.9
-    with pytest.raises(InputError, match="select one"):
-        select_estimate(ests)
-    with pytest.raises(InputError, match="no pose"):
-        select_estimate(ests, obj_id=7)
-    assert select_estimate(ests[2:]).obj_id == 6
-
-
 def test_malformed_scene_gt_names_the_file(tmp_path):
     root = tmp_path / "ds"
     shutil.copytree(YCBV, root, ignore=shutil.ignore_patterns("models_textured"))
@@ -167,5 +109,6 @@ def test_symmetric_spec():
     assert parse_symmetric_spec("lmo", None)[0] == (10, 11)
     assert parse_symmetric_spec("3,4", None)[0] == (3, 4)
     assert parse_symmetric_spec("none", YCBV)[0] == ()
-    with pytest.raises(InputError, match="--symmetric"):
+    with pytest.raises(InputError, match="expected ids like 13,21") as err:
         parse_symmetric_spec("abc", None)
+    assert err.value.source == "symmetric"  # the parameter's name, which the CLI shows as its flag

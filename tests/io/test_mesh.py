@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from poserefine.errors import InputError
-from poserefine.io.mesh import Mesh, UnitsGuessWarning, load_mesh, sample_texture
+from poserefine.io.mesh import Mesh, UnitsGuessWarning, load_mesh, sample_texture_colors
 from tests.conftest import YCBV
 
 
@@ -51,7 +51,7 @@ def test_sample_texture_obj_convention():
     tex[0, :, 0] = 255  # top row red
     tex[1, :, 2] = 255  # bottom row blue
     # v = 0.75 is the upper half of the image in OBJ convention (v up)
-    c = sample_texture(tex, np.array([[0.25, 0.75], [0.25, 0.25]], np.float32))
+    c = sample_texture_colors(tex, np.array([[0.25, 0.75], [0.25, 0.25]], np.float32))
     assert np.allclose(c[0], [1, 0, 0]) and np.allclose(c[1], [0, 0, 1])
 
 

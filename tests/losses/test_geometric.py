@@ -5,6 +5,17 @@ import torch
 from poserefine.losses import chamfer_distance, geom_loss, nearest_neighbors
 
 
+K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+
+
+def _random_depths(B: int, side: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sensor and rendered depth ``(B, side, side)`` of 0.5-0.55 m noise, and a mask covering every pixel."""
+    g = torch.Generator().manual_seed(seed)
+    sensor = 0.5 + 0.05 * torch.rand(B, side, side, generator=g)
+    rendered = 0.5 + 0.05 * torch.rand(B, side, side, generator=g)
+    return sensor, rendered, torch.ones(B, side, side, dtype=torch.bool)
+
+
 def brute_chamfer(a: np.ndarray, b: np.ndarray) -> float:
     d = np.linalg.norm(a[:, None] - b[None], axis=2)
     return d.min(1).mean() + d.min(0).mean()
@@ -46,7 +57,6 @@ def test_nearest_neighbors_cpu_matches_chunked_cdist():
 
 
 def test_geom_loss_on_depth_images():
-    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
     sensor = torch.zeros(1, 64, 64)
     sensor[0, 16:48, 16:48] = 0.6
     mask = sensor > 0
@@ -63,35 +73,27 @@ def test_geom_loss_on_depth_images():
 
 
 def test_geom_loss_subsampling_is_seeded():
-    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
-    rng = torch.Generator().manual_seed(0)
-    sensor = 0.5 + 0.05 * torch.rand(1, 64, 64, generator=rng)
-    rendered = 0.5 + 0.05 * torch.rand(1, 64, 64, generator=rng)
-    m = torch.ones(1, 64, 64, dtype=torch.bool)
+    sensor, rendered, m = _random_depths(1, 64, seed=0)
     a = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=3)
     b = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=3)
     c = geom_loss(sensor, m, rendered, m, K, max_points=500, seed=4)
     assert a.item() == b.item() and a.item() != c.item()
 
 
-def test_prepared_sensor_clouds_match_direct_loss_at_full_resolution():
+@pytest.mark.parametrize("max_points", [5000, 500])  # below and above the 48 x 48 pixels: whole and subsampled clouds
+def test_prepared_sensor_clouds_give_the_direct_loss(max_points):
     from poserefine.losses import sensor_clouds
 
-    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
-    g = torch.Generator().manual_seed(1)
-    sensor = 0.5 + 0.05 * torch.rand(2, 48, 48, generator=g)
-    rendered = 0.5 + 0.05 * torch.rand(2, 48, 48, generator=g)
-    m = torch.ones(2, 48, 48, dtype=torch.bool)
-    # below the point cap nothing is subsampled: both paths see the same clouds
-    direct = geom_loss(sensor, m, rendered, m, K, max_points=5000)
-    prepared = geom_loss(sensor, m, rendered, m, K, max_points=5000, sensor=sensor_clouds(sensor, m, K, 5000))
-    assert torch.allclose(direct, prepared, rtol=1e-6)
+    sensor, rendered, m = _random_depths(2, 48, seed=1)
+    for seed, extent in ((0, None), (3, 0.02)):
+        direct = geom_loss(sensor, m, rendered, m, K, max_points, seed=seed, max_extent=extent)
+        clouds = sensor_clouds(sensor, m, K, max_points, seed, extent)
+        assert torch.equal(direct, geom_loss(sensor, m, rendered, m, K, max_points, seed=seed, sensor=clouds))
 
 
 def test_max_extent_drops_a_mask_spill_onto_the_background():
     from poserefine.losses import sensor_clouds
 
-    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
     sensor = torch.full((1, 64, 64), 1.0)  # a wall 1 m away
     sensor[0, 16:48, 16:48] = 0.6  # the object: a 4 cm square at 0.6 m
     obj = torch.zeros(1, 64, 64, dtype=torch.bool)

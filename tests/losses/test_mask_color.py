@@ -4,7 +4,7 @@ import kornia
 import pytest
 import torch
 
-from poserefine.losses import ABLoss, MaskLoss, ab_loss, mask_loss, rgb_to_ab
+from poserefine.losses import ab_loss, mask_loss, rgb_to_ab
 
 
 def test_mask_loss_matches_formula_by_hand():
@@ -20,7 +20,6 @@ def test_mask_loss_matches_formula_by_hand():
     soft_big = torch.full((1, 8, 8), 0.2)
     soft_big[0, :2, :2] = 0.9
     assert mask_loss(soft_big, target_big).item() == pytest.approx(expected, rel=1e-6)
-    assert MaskLoss()(soft, target).item() == pytest.approx(expected, rel=1e-6)
 
 
 def test_mask_loss_is_finite_at_hard_values_and_rewards_overlap():
@@ -71,4 +70,3 @@ def test_ab_loss_formula_and_lightness_invariance():
     # by hand: per-pixel L1 of (a, b) summed, divided by |N+| = 16
     d = (rgb_to_ab(sensor) * mask[:, None] - rgb_to_ab(other_hue)).abs().sum() / 16
     assert l_hue == pytest.approx(d.item(), rel=1e-6)
-    assert ABLoss()(sensor, other_hue, mask).item() == pytest.approx(l_hue, rel=1e-6)

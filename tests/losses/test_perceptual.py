@@ -3,7 +3,8 @@ import warnings
 import pytest
 import torch
 
-from poserefine.losses import AlexNetFeatures, PerceptualLoss, WeightsMissingWarning, load_alexnet, perceptual_loss
+from poserefine.io.weights import WeightsMissingWarning
+from poserefine.losses import AlexNetFeatures, PerceptualLoss, load_alexnet, perceptual_loss
 
 
 def test_missing_weights_disable_the_term_with_a_warning(tmp_path):

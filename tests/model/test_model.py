@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 
 import numpy as np
 import pytest
 import torch
 
-from poserefine.model.backbone import ResNet, WeightsMissingWarning, build_resnet, load_pretrained
+from poserefine.io.weights import WeightsMissingWarning
+from poserefine.model.backbone import ResNet, build_resnet, load_pretrained
 from poserefine.model.checkpoint import ObjectSet, load_model, save_checkpoint
 from poserefine.model.fcos import batched_nms, box_iou, fcos_targets, giou_loss, locations, nms, sigmoid_focal_loss
 from poserefine.model.loss import Stage1Loss, point_matching_loss, symmetry_transforms
@@ -19,7 +19,7 @@ from poserefine.model.posecoding import (
     allocentric_to_egocentric, decode_translation, egocentric_to_allocentric, encode_translation, ray_rotation,
 )
 from poserefine.model.roi import paste_masks, roi_align, square_rois
-from poserefine.geometry import quaternion_to_matrix, rotvec_to_matrix
+from poserefine.geometry import rotvec_to_matrix
 
 TINY = dict(obj_ids=[1], diameters=[0.104], backbone=18, base_width=8, fpn_channels=16, fused_channels=8, num_levels=3,
             head_convs=1, roi_size=8, branch_channels=16, pretrained=False, fcos_sizes=(32.0, 64.0))
@@ -193,6 +193,15 @@ def test_point_matching_loss_values_and_symmetry():
     assert point_matching_loss(Rz, torch.zeros(1, 3), I, torch.zeros(1, 3), pts, sym).item() == pytest.approx(0.0, abs=1e-8)
     cont = symmetry_transforms((), [{"axis": np.array([0, 0, 1.0]), "offset": np.zeros(3)}], continuous_steps=4)
     assert cont.shape == (4, 4, 4) and np.allclose(cont[2, :3, :3], Rz[0].numpy(), atol=1e-12)
+
+
+def test_continuous_symmetry_turns_about_the_axis_through_its_offset():
+    off = np.array([0.01, -0.02, 0.03])
+    quarter = symmetry_transforms((), [{"axis": np.array([2.0, 0, 0]), "offset": off}], continuous_steps=4)[1]
+    move = lambda p: quarter[:3, :3] @ p + quarter[:3, 3]  # noqa: E731
+    # a quarter turn about +x (right-handed: y -> z) around the offset; points on the axis line stay
+    assert np.allclose(move(off + [0, 0.05, 0]), off + [0, 0, 0.05], atol=1e-12)
+    assert np.allclose(move(off + [0.07, 0, 0]), off + [0.07, 0, 0], atol=1e-12)
 
 
 # -- the network -----------------------------------------------------------------------------------------------------

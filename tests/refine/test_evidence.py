@@ -22,7 +22,7 @@ def test_refinement_from_20_perturbed_poses(ycbv):
     pts, d = mesh.vertices.astype(np.float64), mesh.diameter
     inits = [perturb_pose(gt, np.random.default_rng(1000 + s), (10, 20), (0.01, 0.03)) for s in range(20)]
     # the perceptual term needs ImageNet weights that cannot be downloaded here; every other term is on
-    results = Refiner(RefineConfig(iters=200, weights=LossWeights(perceptual=0.0))).refine_batch(frame, mesh, inits, mask)
+    results = Refiner(RefineConfig(iters=200, weights=LossWeights(perceptual=0.0))).refine_hypotheses(frame, mesh, inits, mask)
 
     def stats(poses):
         return (

@@ -8,16 +8,8 @@ from poserefine.io.frame import Frame
 from poserefine.losses import LossWeights
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, fallback_mask
-from tests.conftest import FOAM_BRICK
 
 FAST = LossWeights(perceptual=0.0)
-
-
-@pytest.fixture(scope="module")
-def case(ycbv):
-    frame = ycbv.load_frame(1, 1)
-    inst = next(i for i in ycbv.instances(1, 1) if i.obj_id == FOAM_BRICK)
-    return frame, ycbv.mesh(FOAM_BRICK), inst, ycbv.load_mask_visib(inst)
 
 
 def test_short_run_lowers_loss_and_pose_error(case):
@@ -47,7 +39,7 @@ def test_batch_equals_separate_runs(case):
     frame, mesh, inst, mask = case
     inits = [perturb_pose(inst.pose, np.random.default_rng(s)) for s in (7, 8)]
     cfg = RefineConfig(iters=6, weights=FAST)
-    batch = Refiner(cfg).refine_batch(frame, mesh, inits, mask)
+    batch = Refiner(cfg).refine_hypotheses(frame, mesh, inits, mask)
     for init, res in zip(inits, batch):
         single = Refiner(cfg).refine(frame, mesh, init, mask)
         assert np.allclose(single.pose.t, res.pose.t, atol=1e-6)

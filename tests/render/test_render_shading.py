@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from poserefine.io.mesh import Mesh
-from poserefine.io.mesh import sample_texture as sample_texture_np
+from poserefine.io.mesh import sample_texture_colors as sample_texture_np
 from poserefine.render import RenderMesh, Renderer, fragments, interpolate, render, render_mesh, sample_texture
 from poserefine.render.mesh_data import texture_tensor
 
@@ -104,6 +104,8 @@ def test_shader_hook_and_module(brick, brick_gt_pose, camera_K):
     assert plain.rgb.shape == (1, 3, 96, 96) and plain.depth.shape == (1, 96, 96)
     assert plain.hard_mask.dtype == torch.bool and plain.face_index.dtype == torch.int64
     assert plain.K.shape == (1, 3, 3)
+    with pytest.raises(TypeError, match="unknown render options"):
+        Renderer(brick, sigm=2.0)  # a misspelt option fails when the module is built, not at its first call
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -11,7 +11,8 @@ from tests.conftest import LMO, YCBV
 from poserefine.runs.batch import (
     BatchSettings, DatasetSpec, merge_results, parse_shard, plan_batch, run_batch, shard_items,
 )
-from poserefine.io.bop import BopDataset, PoseEstimate, read_results_csv, write_results_csv
+from poserefine.io.bop import BopDataset
+from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.errors import InputError
 from poserefine.losses import LossWeights
 from poserefine.geometry.pose import Pose
@@ -70,8 +71,9 @@ def test_shards_are_disjoint_whole_images_and_cover_the_plan():
     assert [len(s) for s in shards] == [6, 4, 4]
     assert parse_shard("2/3") == (2, 3) and parse_shard(None) == (1, 1)
     for text in ("0/3", "4/3", "x"):
-        with pytest.raises(InputError):
+        with pytest.raises(InputError) as err:
             parse_shard(text)
+        assert err.value.source == "shard"  # the input, not a command-line flag
 
 
 def test_run_resume_failures_and_outputs(sample, tmp_path):
@@ -145,3 +147,67 @@ def test_fingerprint_has_the_geometric_extent_only_when_it_is_on(sample):
     assert "geom_extent" not in off["config"]  # runs from before the option resume unchanged
     on = BatchSettings(spec, dataclasses.replace(FAST, geom_extent=1.0)).fingerprint()
     assert on["config"]["geom_extent"] == 1.0 and on != off
+
+
+# RefineConfig's fields when batch.json fingerprints began (version 1, before geom_extent; git 86af1aa)
+V1_CONFIG_FIELDS = ("iters", "optimizer", "lr_rot", "lr_trans", "weights", "crop_size", "crop_scale", "geom_max_points",
+                    "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm")
+
+
+def _rewrite_as_version_1(out, spec, config):
+    """Make a run folder look as a version-1 run left it: that fingerprint, and records without a version, with R as
+    9 numbers and t in mm only."""
+    import dataclasses
+
+    cfg = {k: v for k, v in dataclasses.asdict(config).items() if k in V1_CONFIG_FIELDS}
+    fingerprint = {"dataset": dataclasses.asdict(spec), "config": cfg, "decimate": None, "log_iterations": False}
+    doc = json.loads((out / "batch.json").read_text())
+    doc["fingerprint"] = json.loads(json.dumps(fingerprint, default=str))
+    (out / "batch.json").write_text(json.dumps(doc))
+    for p in (out / "instances").glob("*.json"):
+        rec = json.loads(p.read_text())
+        del rec["version"]
+        for k in ("init", "refined"):
+            if rec.get(k) is not None:
+                rec[k] = {"R": [v for row in rec[k]["R"] for v in row], "t_mm": rec[k]["t_mm"]}
+        rec.setdefault("refined", None)
+        p.write_text(json.dumps(rec))
+
+
+def test_a_run_started_by_version_1_resumes(sample, tmp_path):
+    import dataclasses
+
+    spec, ds, ests = sample
+    stray = PoseEstimate(1, 1, 5, ests[0].pose, 0.5)  # a failed record too
+    items = plan_batch(ds, [ests[2], stray], "mask_visib")
+    config = dataclasses.replace(FAST, iters=1)
+    out = tmp_path / "old"
+    run_batch(ds, items, BatchSettings(spec, config), out, progress=False, evaluate=False)
+    before = {name: (out / name).read_text() for name in ("results.csv", "init.csv", "instances.csv")}
+    _rewrite_as_version_1(out, spec, config)
+    again = run_batch(ds, items, BatchSettings(spec, config), out, progress=False, evaluate=False)
+    assert again.skipped == 2 and again.refined == 0
+    assert {name: (out / name).read_text() for name in before} == before
+    # an option added since (here the geometric extent) that is on is a different setting
+    with pytest.raises(InputError, match=r"config.geom_extent: None -> 1.0"):
+        run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, geom_extent=1.0)), out, progress=False)
+
+
+def test_records_read_back_as_written_and_refuse_newer_versions(sample, tmp_path):
+    from poserefine.runs.records import RECORD_VERSION, InstanceRecord
+
+    pose = sample[2][0].pose
+    rec = InstanceRecord("k", 1, 1, 8, 0, 0.5, "completed", "", init=pose, refined=pose, seconds=1.5, best_iter=2,
+                         errors={"init": {"add_mm": 3.0}, "refined": {"add_mm": 1.0}})
+    back = rec.write(tmp_path / "k.json")
+    assert InstanceRecord.read(tmp_path / "k.json").to_json() == back.to_json()
+    assert back.version == RECORD_VERSION and back.errors == rec.errors and back.best_iter == 2
+    np.testing.assert_allclose(back.refined.t, pose.t, atol=1e-12)
+    assert back.log_row()["init_add_mm"] == 3.0 and back.log_row()["add_mm"] == 1.0 and back.log_row()["init_loss"] is None
+    doc = json.loads((tmp_path / "k.json").read_text())
+    assert "iterations" not in doc and "gt_idx" not in doc  # None fields are left out
+    doc["version"] = RECORD_VERSION + 1
+    with pytest.raises(InputError, match="version"):
+        InstanceRecord.from_json(doc, "k.json")
+    with pytest.raises(InputError, match="not an instance record"):
+        InstanceRecord.from_json({"key": "k", "init": doc["init"]}, "k.json")

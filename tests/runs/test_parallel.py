@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from poserefine.errors import InputError
 from poserefine.runs.parallel import WorkerCrashed, run_tasks
 
 
@@ -13,7 +14,9 @@ def square_or_fail(x: int) -> tuple[int, int]:
     if x == 3:
         raise ValueError("three is bad")
     if x == 5:
-        os._exit(1)  # a worker dying (OOM killer, segfault)
+        os._exit(1)
+    if x == 6:
+        raise InputError(f"frame_{x}.png", "unreadable")  # a worker dying (OOM killer, segfault)
     import torch
 
     return x * x, torch.get_num_threads()
@@ -33,10 +36,11 @@ def test_workers_run_every_task_on_one_thread_and_survive_a_crash():
     assert sorted(seen) == [1, 2, 3, 4, 5, 6, 7]
     assert isinstance(seen[3], ValueError)
     assert isinstance(seen[5], WorkerCrashed)
+    assert isinstance(seen[6], InputError) and str(seen[6]) == "frame_6.png: unreadable"  # pickled back intact
     ok = {t: r for t, r in seen.items() if not isinstance(r, BaseException)}
     assert {t: r[0] for t, r in ok.items()} == {t: t * t for t in ok}
     assert all(r[1] == 1 for r in ok.values())  # each worker pinned to one torch thread
-    assert sorted(ok) == [1, 2, 4, 6, 7]  # only the item that killed its worker is lost
+    assert sorted(ok) == [1, 2, 4, 7]  # only the item that killed its worker is lost
 
 
 def test_rejects_zero_workers():

@@ -13,7 +13,9 @@ from poserefine.runs.batch import DatasetSpec
 from poserefine.io.bop import BopDataset
 from poserefine.losses import LossWeights
 from poserefine.eval.metrics import rotation_error_deg
+from poserefine.geometry.pose import Pose
 from poserefine.refine import RefineConfig
+from poserefine.runs.records import InstanceRecord
 from poserefine.runs.study import StudyConfig, ablation_table, iteration_stats, loss_configs, perturbed_estimates, run_study
 
 
@@ -34,9 +36,14 @@ def test_perturbations_are_exact_seeded_and_cycle():
     assert not np.array_equal(perturbed_estimates(ds, 1, 15.0, 20.0, seed=4)[0].pose.t, ests[0].pose.t)
 
 
+def _instance(key, status="completed", **fields):
+    return InstanceRecord(key, scene_id=1, im_id=1, obj_id=1, est_idx=0, score=1.0, status=status, message="",
+                          init=Pose(np.eye(3), np.array([0.0, 0.0, 0.5])), **fields)
+
+
 def _record(key, adds, rots):
-    return {"key": key, "iterations": [{"iter": i, "total": 10.0 - i, "mask": 1.0, "rot_err_deg": r, "trans_err_mm": 2 * r,
-                                        "add_mm": a} for i, (a, r) in enumerate(zip(adds, rots))]}
+    return _instance(key, iterations=[{"iter": i, "total": 10.0 - i, "mask": 1.0, "rot_err_deg": r, "trans_err_mm": 2 * r,
+                                       "add_mm": a} for i, (a, r) in enumerate(zip(adds, rots))])
 
 
 def test_iteration_stats_mean_spread_recall_and_early_stop():
@@ -52,12 +59,12 @@ def test_iteration_stats_mean_spread_recall_and_early_stop():
 
 def test_ablation_table_rows_per_object_and_mean():
     def rec(key, init, refined):
-        return {"key": key, "errors": {"init": {"add_mm": init}, "refined": {"add_mm": refined}}}
+        return _instance(key, errors={"init": {"add_mm": init}, "refined": {"add_mm": refined}})
 
     objects = {"a": "ds 1", "b": "ds 1", "c": "ds 2"}
     diam = {"a": 0.1, "b": 0.1, "c": 0.2}  # thresholds 10 mm and 20 mm
     records = {"full": [rec("a", 30, 5), rec("b", 30, 15), rec("c", 19, 15)],
-               "no_mask": [rec("a", 30, 50), rec("b", 30, 50), {"key": "c", "status": "failed"}]}
+               "no_mask": [rec("a", 30, 50), rec("b", 30, 50), _instance("c", status="failed")]}
     md, rows = ablation_table(records, objects, diam)
     assert rows[0] == ["initial poses", 0.0, 100.0, 50.0]
     assert rows[1] == ["w/o L_mask", 0.0, 0.0, 0.0]  # a failed instance counts as a miss

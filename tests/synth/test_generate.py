@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from poserefine.io.bop import BopDataset
+from poserefine.io.bop_files import gt_info
 from poserefine.errors import InputError
 from poserefine.geometry.pose import Pose
 from poserefine.data.datasets import PoseDataset
@@ -22,7 +22,6 @@ from poserefine.synth.generate import (
     SynthConfig,
     add_depth_noise,
     generate,
-    gt_info,
     models_from_paths,
     parse_preset,
     render_scene,
@@ -125,6 +124,15 @@ def test_same_seed_same_bytes_and_resume(tmp_path, brick_models, synth_root):
     assert (b / rgb).read_bytes() != (synth_root / rgb).read_bytes()
     with pytest.raises(InputError, match="other arguments"):
         generate(brick_models, a, 4, SynthConfig(**{**CFG.__dict__, "seed": 1}), progress=False)
+
+
+def test_worker_processes_write_the_same_bytes(tmp_path, brick_models, synth_root):
+    r = generate(brick_models, tmp_path / "w", 4, CFG, workers=2, progress=False, flush_every=1)
+    assert (r["written"], r["skipped"]) == (4, 0)
+    files = sorted(p.relative_to(synth_root) for p in synth_root.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "w") for p in (tmp_path / "w").rglob("*") if p.is_file())
+    for rel in files:
+        assert (tmp_path / "w" / rel).read_bytes() == (synth_root / rel).read_bytes(), rel
 
 
 def test_depth_noise_model():

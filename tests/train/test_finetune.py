@@ -185,3 +185,35 @@ def test_running_mean_of_the_loss_curve_skips_steps_without_detections():
     got = _running_mean(np.array([1.0, np.nan, 3.0, 5.0]), 2)
     assert np.allclose(got, [1.0, 1.0, 3.0, 4.0])
     assert np.isnan(_running_mean(np.array([np.nan, np.nan]), 2)).all()
+
+
+def test_self_supervised_loss_equals_the_refiners_window_on_the_same_frames():
+    """Fine-tuning crops on the device (torch), the refiner crops numpy frames (cv2): the same windows, M^P and depth,
+    and L_self within the RGB's uint8 rounding, which only the cv2 path has."""
+    from poserefine.io.frame import Frame
+    from poserefine.refine import ComparisonWindow, compare
+    from poserefine.render.mesh_data import cached_render_mesh
+
+    ds = ToyPoseDataset(3, size=(96, 64), seed=4)
+    batch = collate_pose_batch([ds[i] for i in range(3)])
+    R = torch.stack([ds[i]["R"][0] for i in range(3)]).float()
+    t = torch.stack([ds[i]["t"][0] for i in range(3)]).float() + torch.tensor([0.004, -0.003, 0.01])  # off the truth
+    loss = SelfLoss(WEIGHTS, None, 300)
+    cfg = FinetuneConfig(crop_size=176, geom_extent=1.0)
+    total, terms, used = self_supervised_loss(_FixedPose(R, t), gt_teacher(ds, range(3)), batch, {1: ds.mesh}, loss, cfg,
+                                              seed=7)
+    assert used == 3
+    rmesh = cached_render_mesh(ds.mesh, torch.device("cpu"))
+    ref_totals, ref_terms = [], []
+    for i in range(3):
+        it = ds[i]
+        rgb = (it["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        frame = Frame(rgb, it["K"].double().numpy(), it["depth"].numpy())
+        window = ComparisonWindow.from_frame(frame, [it["masks"][0].numpy()], None, cfg.crop_size, cfg.crop_scale, loss,
+                                             seed=7, geom_max_extent=cfg.geom_extent * ds.mesh.diameter)
+        tot, trm, _ = compare(window, rmesh, R[i : i + 1], t[i : i + 1], loss, seed=7)
+        ref_totals.append(float(tot[0]))
+        ref_terms.append({k: float(v[0]) for k, v in trm.items()})
+    assert float(total.detach()) == pytest.approx(np.mean(ref_totals), rel=1e-3)
+    for k, v in terms.items():
+        assert v == pytest.approx(np.mean([r[k] for r in ref_terms]), rel=1e-3, abs=1e-6), k

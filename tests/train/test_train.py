@@ -89,7 +89,7 @@ def test_two_process_cpu_ddp_run(tmp_path):
 
 def test_fully_connected_pose_layers_get_a_fan_in_scaled_learning_rate():
     from poserefine.model import Self6DNet
-    from poserefine.train.loop import parameter_groups
+    from poserefine.train.runtime import parameter_groups
 
     _, _, ncfg = setup(2)
     ncfg.roi_size, ncfg.branch_channels = 16, 16  # fan-in 16 * 16 * 16 = 4096
@@ -100,3 +100,36 @@ def test_fully_connected_pose_layers_get_a_fan_in_scaled_learning_rate():
     assert by_scale[0.25] == fc and abs(groups[0]["lr"] - 2.5e-4) < 1e-12
     assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in net.parameters())
     assert all(float(m.weight.abs().sum()) == 0 for m in (net.branches.rot_fc, net.branches.z_fc))  # start at the prior
+
+
+def test_network_evaluation_takes_the_best_detection_and_counts_misses(monkeypatch):
+    """Three images: the true pose (and a worse, lower-scored second detection), the pose shifted by 0.2 diameters
+    with half the mask, and nothing detected."""
+    import poserefine.eval.network_eval as network_eval
+    from poserefine.eval.network_eval import evaluate_network
+    from poserefine.geometry.pose import Pose
+    from poserefine.model.predict import Detection
+
+    ds, objs, _ = setup(3)
+    d = objs.diameters[0]
+    answers = []
+    for i in range(3):
+        it = ds[i]
+        R, t, mask = it["R"][0].double().numpy(), it["t"][0].double().numpy(), it["masks"][0].numpy()
+        if i == 0:
+            answers.append([Detection(1, 0.9, it["boxes"][0].numpy(), Pose(R, t), mask),
+                            Detection(1, 0.4, it["boxes"][0].numpy(), Pose(R, t + 0.5), mask)])
+        elif i == 1:
+            half = mask.copy()
+            half[:, int(it["boxes"][0, 0] + it["boxes"][0, 2]) // 2:] = False
+            answers.append([Detection(1, 0.9, it["boxes"][0].numpy(), Pose(R, t + [0.2 * d, 0, 0]), half)])
+            half_iou = half.sum() / mask.sum()
+        else:
+            answers.append([])
+    calls = iter(answers)
+    monkeypatch.setattr(network_eval, "predict_images", lambda *a, **k: [next(calls)])
+    m = evaluate_network(None, ds, objs)
+    assert m["det_recall"] == pytest.approx(2 / 3) and m["add_recall"] == pytest.approx(1 / 3)
+    assert m["rot_err_deg"] == pytest.approx(0.0, abs=0.05)  # float32 rotations: arccos near 1 magnifies rounding
+    assert m["trans_err_cm"] == pytest.approx(100 * 0.2 * d / 2)  # the median of 0 and 0.2 d
+    assert m["mask_iou"] == pytest.approx((1.0 + half_iou + 0.0) / 3)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from click.testing import CliRunner
 
-from poserefine.io.bop import read_results_csv
+from poserefine.io.bop_files import read_results_csv
 from poserefine.cli.main import cli
 from poserefine.model import load_model
 from poserefine.model.predict import predict_frame
