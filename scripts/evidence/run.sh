@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The CPU experiment behind docs/evidence/network (issues 6 and 7): stage-1 training on synthetic renders of the
-# LineMOD "can" (obj 5, the mesh shipped in samples/lmo-unlabeled), then self-supervised fine-tuning on unlabeled
-# frames of a differently rendered target domain. Run from the repository root with the project's venv.
-# OUT (default /tmp/poserefine-evidence) gets the data and the runs; the CSVs and PNGs here were copied from it.
+# The CPU experiment behind docs/evidence/network/ and docs/network.md (issues 6 and 7): stage-1 training on synthetic
+# renders of the LineMOD "can" (obj 5, the mesh shipped in samples/lmo-unlabeled), then self-supervised fine-tuning on
+# unlabeled frames of a differently rendered target domain. Run from the repository root with the project's venv.
+# OUT (default /tmp/poserefine-evidence) gets the data and the runs; the CSVs and PNGs in docs/evidence/network/ were
+# copied from it, and the JSON files there are written by the measurement scripts below.
 set -euo pipefail
 OUT=${OUT:-/tmp/poserefine-evidence}
 DATA=$OUT/data/can
@@ -23,7 +24,7 @@ poserefine train "$DATA" --split train_multi --val-split val_default --objects 5
     --freeze-stages 0 --batch-size 4 --branch-channels 64 --roi-size 16 --lr 3e-4 --epochs 5 --max-val-images 100 \
     --out "$OUT/stage1"
 # held-out numbers of the trained and of an untrained network (same config, random init)
-python docs/evidence/network/eval_stage1.py "$DATA" 5 "$OUT/stage1/model.pt" val_default test_target
+python scripts/evidence/eval_stage1.py "$DATA" 5 "$OUT/stage1/model.pt" val_default test_target
 
 # stage 2: fine-tune on the 300 unlabeled target frames (no label read), evaluated on the 100 held-out target frames
 # before training and after every epoch. No AlexNet weights can be downloaded here, so the perceptual term is off.
@@ -50,11 +51,11 @@ poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_nar
 # Why stage 2 did not help, measured on the held-out target frames at the stage-1 poses (1 thread, ~2 min each):
 # L_self per term at the stage-1 and at the true pose, without and with the geometric extent, and whether each
 # term's gradient points towards the truth.
-python docs/evidence/network/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 none \
+python scripts/evidence/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 none \
     docs/evidence/network/stage2_loss_at_gt_extent_none.json
-python docs/evidence/network/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 1.0 \
+python scripts/evidence/loss_at_gt.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 1.0 \
     docs/evidence/network/stage2_loss_at_gt_extent_1.json
-python docs/evidence/network/descent_directions.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 \
+python scripts/evidence/descent_directions.py "$DATA" test_target_narrow "$OUT/stage1_narrow/model.pt" 40 \
     docs/evidence/network/stage2_descent_directions.json
 # per-frame refinement of the stage-1 poses with the teacher's masks (60 held-out frames, 2 workers, 9 min)
 OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-model "$OUT/stage1_narrow/model.pt" \
@@ -64,7 +65,7 @@ OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-mod
 
 # the 300-frame network of above on the 300 frames it trained on (their labels read only here); the 300-frame run
 # again with the geometric extent (the default now; stopped by hand after epoch 2)
-python docs/evidence/network/compare_checkpoints.py "$DATA" train_target_narrow 300 "$OUT/stage1_narrow/model.pt" \
+python scripts/evidence/compare_checkpoints.py "$DATA" train_target_narrow 300 "$OUT/stage1_narrow/model.pt" \
     "$OUT/stage2_narrow/model.pt" docs/evidence/network/stage2_narrow_300_trainframes.json
 poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_narrow/model.pt" \
     --eval-split test_target_narrow --epochs 4 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
@@ -87,7 +88,7 @@ OMP_NUM_THREADS=1 poserefine finetune "$DATA" --split train_target_narrow_2400 -
     --eval-split test_target_narrow --epochs 2 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
     --train branches --out "$OUT/stage2_narrow_2400_branches"
 # paired check on 500 further held-out frames, and on 300 of the frames it trained on (their labels used only here)
-python docs/evidence/network/compare_checkpoints.py "$DATA" test_target_narrow_500 500 "$OUT/stage1_narrow/model.pt" \
+python scripts/evidence/compare_checkpoints.py "$DATA" test_target_narrow_500 500 "$OUT/stage1_narrow/model.pt" \
     "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_heldout500.json
-python docs/evidence/network/compare_checkpoints.py "$DATA" train_target_narrow_2400 300 "$OUT/stage1_narrow/model.pt" \
+python scripts/evidence/compare_checkpoints.py "$DATA" train_target_narrow_2400 300 "$OUT/stage1_narrow/model.pt" \
     "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_trainframes300.json
