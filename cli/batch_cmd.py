@@ -52,7 +52,7 @@ from .options import config_from_options, refine_options
 @handle_errors
 def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
               symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, seed, optimizer,
-              disable, only, aggregate, geom_extent, alexnet_weights, device, out_dir) -> None:
+              disable, only, aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
     """Refine every initial estimate in DATASET (a BOP root or a plain folder, see docs/formats.md) and write OUT/results.csv.
 
     Each instance's record goes to OUT/instances/ as soon as it is done; running the same command again skips
@@ -90,7 +90,8 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     items = shard_items(items, i, n)
     if not items:
         raise InputError(init_path, f"no initial estimate matches a frame of {dataset} (split {split}, filters, shard {i}/{n})")
-    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent)
+    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
+                                 appearance)
     settings = BatchSettings(spec, config, decimate, None if alexnet_weights is None else str(alexnet_weights), log_iterations)
     run_info = {"argv": sys.argv, "init": str(init_path), "masks": masks, "shard": f"{i}/{n}"}
     click.echo(f"{len(items)} instances in {len({(t.scene_id, t.im_id) for t in items})} images"

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from poserefine.refine.refiner import OBJECTIVES
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
 from poserefine.runs.report import summary_lines
 
@@ -20,8 +21,11 @@ from .common import IterationBar, handle_errors
 @click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps.")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet weights for the perceptual term.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
+              help="paper: Self6D's L_self exactly; unbiased: see `poserefine refine --help`.")
 @handle_errors
-def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Path | None, device: str) -> None:
+def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Path | None, device: str,
+             objective: str) -> None:
     """Refine the foam brick (obj 21) of the bundled YCB-Video frame from its ground truth perturbed by 15 deg and
     2 cm (seed 0), with the frame's visible mask as M^P, and compare initial and refined poses with the ground truth.
 
@@ -32,7 +36,7 @@ def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Pa
     click.echo(f"sample: {case.dataset.root} (scene 1, image 1, obj {DEMO_OBJ_ID}); initial pose = ground truth "
                f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}")
     with IterationBar(iters + 1) as bar:
-        outcome = refine_demo(case, out_dir, iters, alexnet_weights, device, on_iteration=bar)
+        outcome = refine_demo(case, out_dir, iters, alexnet_weights, device, on_iteration=bar, objective=objective)
     for line in summary_lines(outcome.result):
         click.echo(line)
     for table in outcome.tables:

@@ -8,6 +8,7 @@ import click
 
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
+from poserefine.refine.refiner import APPEARANCE_MODES, OBJECTIVES
 
 
 class GeomExtentType(click.ParamType):
@@ -47,6 +48,12 @@ def refine_options(fn):
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
                      help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
                           "RGB-only refinement from drifting away along z)."),
+        click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
+                     help="paper: Self6D's L_self exactly; unbiased: M^P softened like the render and, with depth, "
+                          "occluded rendered pixels left out (its minimum stays at the true pose on real frames)."),
+        click.option("--appearance", type=click.Choice(list(APPEARANCE_MODES)), default="auto", show_default=True,
+                     help="auto: a mesh without colours or texture switches L_ab, L_ms-ssim and L_perceptual off; "
+                          "on: compare its flat render all the same."),
         click.option("--geom-extent", type=GEOM_EXTENT, default="none", show_default=True, help=GEOM_EXTENT_HELP),
         click.option("--alexnet-weights", type=click.Path(path_type=Path),
                      help="ImageNet AlexNet state dict for the perceptual term."),
@@ -65,6 +72,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 
 
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
-                        geom_extent: float | None = None) -> RefineConfig:
+                        geom_extent: float | None = None, objective: str = "paper", appearance: str = "auto") -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
-                        device=device, aggregate=aggregate, geom_extent=geom_extent)
+                        device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
+                        appearance=appearance)

@@ -43,7 +43,7 @@ from .options import config_from_options, refine_options
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, init_model, obj_id,
                im_id, scene_id, mask_path, gt_path, symmetric, iters, seed, optimizer, disable, only,
-               aggregate, geom_extent, alexnet_weights, device, out_dir) -> None:
+               aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
     """Refine the pose of MODEL in one frame by minimising L_self, starting from --init (or the network of --init-model).
 
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
@@ -72,7 +72,8 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     if gt_path is not None:
         gt_pose, _ = read_pose_file(gt_path, obj_id, im_id, scene_id)
         gt = GroundTruth(gt_pose, symmetric)
-    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent)
+    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
+                                 appearance)
     perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)

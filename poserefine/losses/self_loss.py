@@ -9,15 +9,17 @@ the perceptual one without AlexNet weights.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor, nn
 
 from .color import ab_loss, rgb_to_ab
 from .geometric import SensorCloud, geom_loss, sensor_clouds
-from .mask import mask_loss
+from .mask import mask_loss, soft_target_mask
+from .occlusion import occluded_pixels
 from .msssim import ReferencePyramid, ms_ssim_loss, reference_pyramid
+from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
 from .perceptual import PerceptualLoss, sensor_features
 
 __all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache"]
@@ -73,6 +75,8 @@ class SensorCache:
     pyramid: ReferencePyramid | None = None
     clouds: list[SensorCloud] | None = None
     features: list[Tensor] | None = None
+    soft_target: Tensor | None = None
+    occlusion_tolerance: float | None = None
 
 
 class SelfLoss(nn.Module):
@@ -85,6 +89,13 @@ class SelfLoss(nn.Module):
         geom_max_points, geom_max_distance: see :func:`geom_loss`.
         geom_max_extent: ``max_extent`` of :func:`geom_loss` in metres (None: every M^P point counts); ``prepare``
             (or ``forward`` without a cache) can override it per call (per object).
+        soft_mask_target: compare the soft silhouette with M^P passed through the same soft operator
+            (:func:`soft_target_mask` with ``silhouette_sigma``, ``silhouette_band``: the renderer's settings) instead
+            of the hard M^P (the paper).
+        occlusion_tolerance: metres; when given (and depth is), rendered pixels outside M^P that the sensor sees in
+            front of the render by more than this (:func:`occluded_pixels`) leave L_mask's negatives, are blacked out
+            of the render the colour terms see, and leave L_geom's rendered cloud. None: the paper. ``prepare`` can
+            override it per call (per object).
     """
 
     def __init__(
@@ -94,6 +105,10 @@ class SelfLoss(nn.Module):
         geom_max_points: int = 2000,
         geom_max_distance: float | None = None,
         geom_max_extent: float | None = None,
+        soft_mask_target: bool = False,
+        silhouette_sigma: float = DIBR_SIGMA_PX2,
+        silhouette_band: float = DEFAULT_BAND,
+        occlusion_tolerance: float | None = None,
     ):
         super().__init__()
         self.weights = weights or LossWeights()
@@ -103,6 +118,10 @@ class SelfLoss(nn.Module):
         self.geom_max_points = geom_max_points
         self.geom_max_distance = geom_max_distance
         self.geom_max_extent = geom_max_extent
+        self.soft_mask_target = soft_mask_target
+        self.silhouette_sigma = silhouette_sigma
+        self.silhouette_band = silhouette_band
+        self.occlusion_tolerance = occlusion_tolerance
 
     def active_terms(self, has_depth: bool) -> tuple[str, ...]:
         """The terms that contribute, given whether sensor depth is available."""
@@ -119,12 +138,15 @@ class SelfLoss(nn.Module):
 
     @torch.no_grad()
     def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0,
-                geom_max_extent: float | None = None) -> SensorCache:
-        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features).
+                geom_max_extent: float | None = None, occlusion_tolerance: float | None = None) -> SensorCache:
+        """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features, the
+        soft target mask).
 
-        ``geom_max_extent``: for these clouds instead of the module's (e.g. a multiple of this object's diameter).
+        ``geom_max_extent``, ``occlusion_tolerance``: for this window instead of the module's (e.g. multiples of this
+        object's diameter).
         """
         extent = self.geom_max_extent if geom_max_extent is None else geom_max_extent
+        tolerance = self.occlusion_tolerance if occlusion_tolerance is None else occlusion_tolerance
         active = self.active_terms(sensor_depth is not None)
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
         return SensorCache(
@@ -132,6 +154,9 @@ class SelfLoss(nn.Module):
             pyramid=reference_pyramid(masked) if "ms_ssim" in active else None,
             clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed, extent) if "geom" in active else None,
             features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
+            soft_target=soft_target_mask(target_mask, self.silhouette_sigma, self.silhouette_band)
+            if "mask" in active and self.soft_mask_target else None,
+            occlusion_tolerance=tolerance if sensor_depth is not None else None,
         )
 
     def forward(
@@ -141,6 +166,7 @@ class SelfLoss(nn.Module):
         timings: dict[str, float] | None = None,
         cache: SensorCache | None = None,
         geom_max_extent: float | None = None,
+        occlusion_tolerance: float | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Weighted total and unweighted terms.
 
@@ -151,18 +177,20 @@ class SelfLoss(nn.Module):
             cache: :meth:`prepare` of the same sensor inputs, seed and extent (less work per call). Without one it is
                 prepared here, so ``loss(x, s)`` equals ``loss(x, s, cache=loss.prepare(..., s))`` exactly; either
                 way no gradient flows into the sensor images.
-            geom_max_extent: as in :meth:`prepare`, only without a cache (a cache holds the clouds it cut).
+            geom_max_extent, occlusion_tolerance: as in :meth:`prepare`, only without a cache (a cache holds them).
         """
         if cache is None:
-            cache = self.prepare(x.sensor_rgb, x.target_mask, x.sensor_depth, x.K, seed, geom_max_extent)
-        elif geom_max_extent is not None:
-            raise ValueError("geom_max_extent is fixed by the cache: pass it to prepare instead")
+            cache = self.prepare(x.sensor_rgb, x.target_mask, x.sensor_depth, x.K, seed, geom_max_extent,
+                                 occlusion_tolerance)
+        elif geom_max_extent is not None or occlusion_tolerance is not None:
+            raise ValueError("geom_max_extent and occlusion_tolerance are fixed by the cache: pass them to prepare")
         has_depth = x.sensor_depth is not None and x.rendered_depth is not None
+        x, occluded = self._without_occluded(x, cache.occlusion_tolerance)
         terms: dict[str, Tensor] = {}
         for term in self.active_terms(has_depth):
             start = time.perf_counter()
             if term == "mask":
-                terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask)
+                terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask, soft_target=cache.soft_target, ignore=occluded)
             elif term == "ab":
                 terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab)
             elif term == "ms_ssim":
@@ -182,3 +210,14 @@ class SelfLoss(nn.Module):
             raise ValueError("every loss term is switched off")
         total = sum(getattr(self.weights, k) * v for k, v in terms.items())
         return total, terms
+
+    @staticmethod
+    def _without_occluded(x: LossInputs, tolerance: float | None) -> tuple[LossInputs, Tensor | None]:
+        """The inputs with occluded rendered pixels blacked out of the render and dropped from its hard mask (so
+        from L_geom's rendered cloud), and those pixels; unchanged without a tolerance or depth."""
+        if tolerance is None or x.sensor_depth is None or x.rendered_depth is None:
+            return x, None
+        occluded = occluded_pixels(x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, tolerance)
+        visible = (~occluded).to(x.rendered_rgb.dtype)
+        return replace(x, rendered_rgb=x.rendered_rgb * visible[:, None],
+                       rendered_hard_mask=x.rendered_hard_mask.bool() & ~occluded), occluded

@@ -31,13 +31,19 @@ from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import LossWeights, PerceptualLoss, SelfLoss
+from ..losses.occlusion import occlusion_tolerance
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
+from ..render.silhouette import DIBR_SIGMA_PX2
 from .masks import fallback_mask
 from .optim import make_optimizer
 from .window import Box, ComparisonWindow, compare
 
 __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
+
+OBJECTIVES = ("paper", "unbiased")
+APPEARANCE_MODES = ("auto", "on")
+APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 
 Status = Literal["completed", "diverged", "empty-render", "out-of-frame"]
 
@@ -60,7 +66,14 @@ class RefineConfig:
         seed: seed of the point subsampling.
         device: torch device.
         sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
-        aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`).
+        aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`); ``objective="unbiased"``
+            always uses ``"nearest"`` (the fall-off its soft target assumes).
+        objective: ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion handling); ``"unbiased"``: L_mask
+            against M^P softened like the render (:func:`poserefine.losses.soft_target_mask`), and with depth,
+            rendered pixels the sensor shows occluded leave every term (:mod:`poserefine.losses.occlusion`; the
+            tolerance is :func:`~poserefine.losses.occlusion.occlusion_tolerance` of the object's diameter).
+        appearance: ``"auto"``: a mesh with neither vertex colours nor a texture renders flat, so L_ab, L_ms-ssim
+            and L_perceptual are switched off for it (with a note); ``"on"``: compare its flat render all the same.
         max_grad_norm: gradient norm cap per parameter and hypothesis.
     """
 
@@ -82,6 +95,19 @@ class RefineConfig:
     aggregate: str = "product"
     # RAdam's first steps are plain momentum SGD, scaled by the raw gradient
     max_grad_norm: float = 1.0
+    objective: str = "paper"
+    appearance: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise InputError("objective", f"expected one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        if self.appearance not in APPEARANCE_MODES:
+            raise InputError("appearance", f"expected one of {', '.join(APPEARANCE_MODES)}, got {self.appearance!r}")
+
+    @property
+    def silhouette_aggregate(self) -> str:
+        """The aggregation the renderer uses under this objective."""
+        return "nearest" if self.objective == "unbiased" else self.aggregate
 
 
 @dataclass
@@ -229,9 +255,27 @@ class Refiner:
         self.config = config or RefineConfig()
         if self.config.weights.perceptual > 0 and perceptual is None:
             perceptual = PerceptualLoss()
-        self.loss = SelfLoss(
-            self.config.weights, perceptual, self.config.geom_max_points, self.config.geom_max_distance
-        ).to(self.config.device)
+        self.loss = self._make_loss(self.config.weights, perceptual)
+        self._flat_loss: SelfLoss | None = None  # the same without the appearance terms, made on first use
+
+    def _make_loss(self, weights: LossWeights, perceptual: PerceptualLoss | None) -> SelfLoss:
+        cfg = self.config
+        unbiased = cfg.objective == "unbiased"
+        return SelfLoss(
+            weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance, soft_mask_target=unbiased,
+            silhouette_sigma=DIBR_SIGMA_PX2 if cfg.sigma is None else cfg.sigma,
+        ).to(cfg.device)
+
+    def _loss_for(self, mesh: Mesh) -> tuple[SelfLoss, list[str]]:
+        """The loss for this mesh, and the notes saying what was switched off for it."""
+        flat = mesh.vertex_colors is None and mesh.texture is None
+        active = [term for term in APPEARANCE_TERMS if getattr(self.config.weights, term) > 0]
+        if not (flat and active and self.config.appearance == "auto"):
+            return self.loss, []
+        if self._flat_loss is None:
+            self._flat_loss = self._make_loss(self.config.weights.without(*APPEARANCE_TERMS), self.loss.perceptual)
+        return self._flat_loss, [f"the mesh has neither vertex colours nor a texture: {', '.join(active)} off "
+                                 "(its render is flat; appearance='on' compares it all the same)"]
 
     # ------------------------------------------------------------------------------------------------------------
     def refine(
@@ -285,16 +329,21 @@ class Refiner:
         init_masks = init_render.hard_mask.cpu().numpy()
         hyps = self._hypotheses(frame, mesh, init_poses, labels, mask, init_masks, init_render.depth.cpu().numpy())
         extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
+        loss, notes = self._loss_for(mesh)
+        tolerance = occlusion_tolerance(mesh.diameter) if cfg.objective == "unbiased" else None
         window = ComparisonWindow.from_frame(
             frame, [h.target_mask for h in hyps], init_masks, cfg.crop_size, cfg.crop_scale,
-            self.loss, cfg.seed, geom_max_extent=extent, device=cfg.device)
-        active_terms = self.loss.active_terms(window.sensor_depth is not None)
-        if cfg.weights.perceptual > 0 and "perceptual" not in active_terms:
-            for h in hyps:
-                h.notes.append("perceptual term off: no ImageNet AlexNet weights")
+            loss, cfg.seed, geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance)
+        active_terms = loss.active_terms(window.sensor_depth is not None)
+        if cfg.weights.perceptual > 0 and "perceptual" not in active_terms and loss is self.loss:
+            notes.append("perceptual term off: no ImageNet AlexNet weights")
+        if tolerance is not None and window.sensor_depth is None:
+            notes.append("no depth: occlusion cannot be told (rendered pixels outside M^P count against the pose)")
+        for h in hyps:
+            h.notes.extend(notes)
         pose_errors = None if gt is None else _pose_errors(gt, mesh)
         start = time.perf_counter()
-        timings = self._optimise(hyps, window, rmesh, frame, pose_errors, on_iteration)
+        timings = self._optimise(hyps, window, rmesh, frame, loss, pose_errors, on_iteration)
         seconds = (time.perf_counter() - start) / len(hyps)
         return [h.result(box, active_terms, seconds, timings) for h, box in zip(hyps, window.boxes)]
 
@@ -326,7 +375,7 @@ class Refiner:
         return hyps
 
     def _optimise(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, frame: Frame,
-                  pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None) -> dict[str, float]:
+                  loss: SelfLoss, pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None) -> dict[str, float]:
         """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""
         cfg = self.config
         R0, t_init = _pose_tensors([h.init_pose for h in hyps], rmesh.device)
@@ -340,7 +389,7 @@ class Refiner:
             self._check_poses(hyps, R, t, frame, it)
             if not any(h.running for h in hyps):
                 break
-            total, terms, out = compare(window, rmesh, R, t, self.loss, cfg.seed + it, aggregate=cfg.aggregate,
+            total, terms, out = compare(window, rmesh, R, t, loss, cfg.seed + it, aggregate=cfg.silhouette_aggregate,
                                         sigma=cfg.sigma, timings=timings)
             for h, covered in zip(hyps, out.hard_mask.flatten(1).any(1).tolist()):
                 if h.running and not covered:

@@ -75,8 +75,9 @@ class DemoOutcome:
 
 
 def refine_demo(case: DemoCase, out_dir: str | Path, iters: int = 200, alexnet_weights: str | Path | None = None,
-                device: str = "cpu", on_iteration: Callable[[int], None] | None = None) -> DemoOutcome:
-    """Refine the demo's object from ``case.init`` (the paper's loss, the visible mask as M^P, ground truth for the
+                device: str = "cpu", on_iteration: Callable[[int], None] | None = None,
+                objective: str = "paper") -> DemoOutcome:
+    """Refine the demo's object from ``case.init`` (L_self under ``objective``, the visible mask as M^P, ground truth for the
     logged errors) and write, like ``poserefine refine``, ``refined.csv``, ``refined.json``, ``iterations.csv``,
     ``curves.png`` and ``overlay.png``, plus the evaluation tables ``init_eval.md`` and ``refined_eval.md``."""
     from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
@@ -89,7 +90,8 @@ def refine_demo(case: DemoCase, out_dir: str | Path, iters: int = 200, alexnet_w
     frame = ds.load_frame(1, 1)
     inst = next(i for i in ds.instances(1, 1) if i.obj_id == DEMO_OBJ_ID)
     mesh = ds.mesh(DEMO_OBJ_ID)
-    refiner = Refiner(RefineConfig(iters=iters, weights=LossWeights(), device=device), PerceptualLoss(alexnet_weights))
+    refiner = Refiner(RefineConfig(iters=iters, weights=LossWeights(), device=device, objective=objective),
+                      PerceptualLoss(alexnet_weights))
     result = refiner.refine(frame, mesh, case.init, mask=ds.load_mask_visib(inst),
                             gt=GroundTruth(inst.pose, ds.is_symmetric(DEMO_OBJ_ID)), on_iteration=on_iteration)
     paths = write_refine_outputs(out_dir, result, frame, mesh, (1, 1, DEMO_OBJ_ID), inst.pose, device=device)
