@@ -21,7 +21,7 @@ from .common import IterationBar, handle_errors
 @click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps.")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet weights for the perceptual term.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
-@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
+@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="unbiased", show_default=True,
               help="paper: Self6D's L_self exactly; unbiased: see `poserefine refine --help`.")
 @handle_errors
 def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Path | None, device: str,

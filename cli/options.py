@@ -48,7 +48,7 @@ def refine_options(fn):
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
                      help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
                           "RGB-only refinement from drifting away along z)."),
-        click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
+        click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="unbiased", show_default=True,
                      help="paper: Self6D's L_self exactly; unbiased: M^P softened like the render and, with depth, "
                           "occluded rendered pixels left out (its minimum stays at the true pose on real frames)."),
         click.option("--appearance", type=click.Choice(list(APPEARANCE_MODES)), default="auto", show_default=True,
@@ -72,7 +72,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 
 
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
-                        geom_extent: float | None = None, objective: str = "paper", appearance: str = "auto") -> RefineConfig:
+                        geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto") -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
                         appearance=appearance)

@@ -68,7 +68,7 @@ class RefineConfig:
         sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
         aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`); ``objective="unbiased"``
             always uses ``"nearest"`` (the fall-off its soft target assumes).
-        objective: ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion handling); ``"unbiased"``: L_mask
+        objective: ``"unbiased"`` (default) or ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion handling); ``"unbiased"``: L_mask
             against M^P softened like the render (:func:`poserefine.losses.soft_target_mask`), and with depth,
             rendered pixels the sensor shows occluded leave every term (:mod:`poserefine.losses.occlusion`; the
             tolerance is :func:`~poserefine.losses.occlusion.occlusion_tolerance` of the object's diameter).
@@ -95,7 +95,8 @@ class RefineConfig:
     aggregate: str = "product"
     # RAdam's first steps are plain momentum SGD, scaled by the raw gradient
     max_grad_norm: float = 1.0
-    objective: str = "paper"
+    # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
+    objective: str = "unbiased"
     appearance: str = "auto"
 
     def __post_init__(self) -> None:

@@ -115,8 +115,8 @@ class BatchSettings:
 # Fields that do not change results: a rerun may change them and still resume.
 _NOT_FINGERPRINTED = {BatchSettings: ("alexnet_weights",), RefineConfig: ("device",)}
 # The fields of each settings dataclass in the first fingerprint (version 1). A field added since then is left out
-# while it has its default value (the behaviour from before it existed), so runs started before it still resume; a
-# field not at its default is part of the fingerprint like any other.
+# while it has the value that reproduces the behaviour from before it existed (its entry in _VALUE_BEFORE_FIELD, else
+# its default), so runs started before it still resume; any other value is part of the fingerprint like any field.
 _FINGERPRINT_V1_FIELDS = {
     BatchSettings: ("dataset", "config", "decimate", "log_iterations"),
     DatasetSpec: ("root", "split", "symmetric_obj_ids", "K", "depth_scale", "model_paths"),
@@ -124,6 +124,8 @@ _FINGERPRINT_V1_FIELDS = {
                    "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
     LossWeights: ("mask", "ab", "ms_ssim", "perceptual", "geom"),
 }
+# Fields added after version 1 whose default is not the earlier behaviour: the value that is.
+_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on"}}
 
 
 def _field_default(f: dataclasses.Field):
@@ -142,7 +144,8 @@ def _fingerprint(settings) -> dict:
         value = getattr(settings, f.name)
         if f.name in _NOT_FINGERPRINTED.get(kind, ()):
             continue
-        if f.name not in _FINGERPRINT_V1_FIELDS.get(kind, ()) and value == _field_default(f):
+        before = _VALUE_BEFORE_FIELD.get(kind, {}).get(f.name, _field_default(f))
+        if f.name not in _FINGERPRINT_V1_FIELDS.get(kind, ()) and value == before:
             continue
         doc[f.name] = _fingerprint(value) if dataclasses.is_dataclass(value) else value
     return doc

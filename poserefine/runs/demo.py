@@ -76,7 +76,7 @@ class DemoOutcome:
 
 def refine_demo(case: DemoCase, out_dir: str | Path, iters: int = 200, alexnet_weights: str | Path | None = None,
                 device: str = "cpu", on_iteration: Callable[[int], None] | None = None,
-                objective: str = "paper") -> DemoOutcome:
+                objective: str = "unbiased") -> DemoOutcome:
     """Refine the demo's object from ``case.init`` (L_self under ``objective``, the visible mask as M^P, ground truth for the
     logged errors) and write, like ``poserefine refine``, ``refined.csv``, ``refined.json``, ``iterations.csv``,
     ``curves.png`` and ``overlay.png``, plus the evaluation tables ``init_eval.md`` and ``refined_eval.md``."""

@@ -91,10 +91,15 @@ def test_object_leaving_the_frame_stops_with_best_pose(case):
 
 def test_nearest_aggregation_is_passed_to_the_renderer(case):
     frame, mesh, inst, mask = case
-    a = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"))).refine(frame, mesh, inst.pose, mask)
-    b = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
+    a = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), objective="paper")).refine(frame, mesh, inst.pose, mask)
+    b = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), objective="paper", aggregate="nearest")).refine(
+        frame, mesh, inst.pose, mask)
     # the nearest-edge band is narrower on this 16k-face mesh, so the background half of L_mask is lower
     assert b.iterations[0]["mask"] < a.iterations[0]["mask"]
+    # the unbiased objective renders with the nearest edge whatever aggregate says (its soft target assumes it)
+    c = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="product")).refine(frame, mesh, inst.pose, mask)
+    d = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
+    assert c.iterations[0]["mask"] == d.iterations[0]["mask"]
 
 
 def test_geom_extent_drops_mask_pixels_on_a_far_background(case):

@@ -180,7 +180,8 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
     spec, ds, ests = sample
     stray = PoseEstimate(1, 1, 5, ests[0].pose, 0.5)  # a failed record too
     items = plan_batch(ds, [ests[2], stray], "mask_visib")
-    config = dataclasses.replace(FAST, iters=1)
+    # a version-1 run had the paper's objective and compared appearance on every mesh (before those options)
+    config = dataclasses.replace(FAST, iters=1, objective="paper", appearance="on")
     out = tmp_path / "old"
     run_batch(ds, items, BatchSettings(spec, config), out, progress=False, evaluate=False)
     before = {name: (out / name).read_text() for name in ("results.csv", "init.csv", "instances.csv")}
@@ -191,6 +192,9 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
     # an option added since (here the geometric extent) that is on is a different setting
     with pytest.raises(InputError, match=r"config.geom_extent: None -> 1.0"):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, geom_extent=1.0)), out, progress=False)
+    # so is today's default objective, whose default differs from the behaviour before it existed
+    with pytest.raises(InputError, match=r"config.objective"):
+        run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, objective="unbiased")), out, progress=False)
 
 
 def test_records_read_back_as_written_and_refuse_newer_versions(sample, tmp_path):

@@ -1,0 +1,56 @@
+"""Is a good start made worse? Refine the sample's ground-truth poses perturbed by at most 2 deg / 5 mm.
+
+For each sample object, N seeded starts (rotation 0-2 deg about a random axis, translation 0-5 mm, z weighted x2) are
+refined together; prints the fraction of runs whose refined rotation and translation errors are both no larger than
+the start's, and the median errors before and after.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/good_start.py --n 20 --iters 200 [--objective unbiased]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from poserefine import BopDataset, LossWeights, RefineConfig, Refiner
+from poserefine.eval.metrics import rotation_error_deg, translation_error
+from poserefine.geometry.pose import perturb_pose
+
+SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--iters", type=int, default=200)
+    ap.add_argument("--objective", default="unbiased")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
+    frame = ds.load_frame(1, 1)
+    refiner = Refiner(RefineConfig(iters=args.iters, weights=LossWeights(perceptual=0.0), objective=args.objective))
+    for inst in ds.instances(1, 1):
+        gt = inst.pose
+        starts = [perturb_pose(gt, np.random.default_rng(2000 + s), (0.0, 2.0), (0.0, 0.005)) for s in range(args.n)]
+        results = refiner.refine_hypotheses(frame, ds.mesh(inst.obj_id), starts, mask=ds.load_mask_visib(inst))
+
+        def err(p):
+            return rotation_error_deg(p.R, gt.R), 1e3 * translation_error(p.t, gt.t)
+
+        before = np.array([err(p) for p in starts])
+        after = np.array([err(r.pose) for r in results])
+        ok = (after[:, 0] <= before[:, 0]) & (after[:, 1] <= before[:, 1])
+        print(f"obj {inst.obj_id:2d} ({args.objective}): not worse in {ok.mean():.0%} of {args.n}; median "
+              f"{np.median(before[:, 0]):.2f} deg / {np.median(before[:, 1]):.2f} mm -> "
+              f"{np.median(after[:, 0]):.2f} deg / {np.median(after[:, 1]):.2f} mm; rotation not worse "
+              f"{(after[:, 0] <= before[:, 0]).mean():.0%}, translation not worse {(after[:, 1] <= before[:, 1]).mean():.0%}",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
