@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def make_folder(tmp_path: Path, with_camera: bool = True, with_models: bool = True, name: str = "frame_000007") -> Path:
+    """A plain folder of frames (``rgb/NAME.png``, ``depth/NAME.png``, optionally ``camera.json`` and ``models/``) made
+    from the sample's RGB-D frame."""
+    src = YCBV / "test" / "000001"
+    root = tmp_path / "frames"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    shutil.copy(src / "rgb" / "000001.png", root / "rgb" / f"{name}.png")
+    shutil.copy(src / "depth" / "000001.png", root / "depth" / f"{name}.png")
+    if with_camera:
+        cam = json.loads((src / "scene_camera.json").read_text())["1"]
+        (root / "camera.json").write_text(json.dumps({"cam_K": cam["cam_K"], "depth_scale": cam["depth_scale"]}))
+    if with_models:
+        (root / "models").mkdir()
+        shutil.copy(YCBV / "models" / f"obj_{FOAM_BRICK:06d}.ply", root / "models")
+    return root

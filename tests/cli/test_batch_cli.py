@@ -1,13 +1,11 @@
 """batch, merge and study commands on the bundled sample (few iterations; the loop is tested elsewhere)."""
 
-import shutil
-
 from click.testing import CliRunner
 
 from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.cli.main import cli
 from poserefine.runs.study import perturbed_estimates
-from tests.conftest import FOAM_BRICK, YCBV
+from tests.conftest import FOAM_BRICK, YCBV, make_folder
 
 FAST = ["--iters", "2", "--disable", "perceptual"]
 
@@ -39,12 +37,7 @@ def test_batch_shards_merge_and_rerun(tmp_path, ycbv):
 
 
 def test_batch_on_a_plain_folder_with_fallback_masks(tmp_path, ycbv):
-    src = YCBV / "test" / "000001"
-    root = tmp_path / "frames"
-    (root / "rgb").mkdir(parents=True)
-    (root / "depth").mkdir()
-    shutil.copy(src / "rgb" / "000001.png", root / "rgb" / "000004.png")
-    shutil.copy(src / "depth" / "000001.png", root / "depth" / "000004.png")
+    root = make_folder(tmp_path, with_camera=False, with_models=False, name="000004")
     gt = next(i for i in ycbv.instances(1, 1) if i.obj_id == FOAM_BRICK)
     est = perturbed_estimates(ycbv, 3, 5.0, 5.0, seed=0)[2]
     write_results_csv(root / "init.csv", [PoseEstimate(0, 4, 1, est.pose)])

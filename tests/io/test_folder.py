@@ -2,32 +2,13 @@
 
 from __future__ import annotations
 
-import json
-import shutil
-
 import numpy as np
 import pytest
 
-from tests.conftest import FOAM_BRICK, YCBV
+from tests.conftest import FOAM_BRICK, YCBV, make_folder
 from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
 from poserefine.io.folder import FolderDataset, open_dataset
-
-
-def make_folder(tmp_path, with_camera=True, with_models=True):
-    src = YCBV / "test" / "000001"
-    root = tmp_path / "frames"
-    (root / "rgb").mkdir(parents=True)
-    (root / "depth").mkdir()
-    shutil.copy(src / "rgb" / "000001.png", root / "rgb" / "frame_000007.png")
-    shutil.copy(src / "depth" / "000001.png", root / "depth" / "frame_000007.png")
-    if with_camera:
-        cam = json.loads((src / "scene_camera.json").read_text())["1"]
-        (root / "camera.json").write_text(json.dumps({"cam_K": cam["cam_K"], "depth_scale": cam["depth_scale"]}))
-    if with_models:
-        (root / "models").mkdir()
-        shutil.copy(YCBV / "models" / f"obj_{FOAM_BRICK:06d}.ply", root / "models")
-    return root
 
 
 def test_folder_frame_equals_bop_frame(tmp_path):
