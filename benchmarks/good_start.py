@@ -4,7 +4,10 @@ For each sample object, N seeded starts (rotation 0-2 deg about a random axis, t
 refined together; prints the fraction of runs whose refined rotation and translation errors are both no larger than
 the start's, and the median errors before and after.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/good_start.py --n 20 --iters 200 [--objective unbiased]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/good_start.py --n 20 --iters 200 [--objective unbiased] [--icp]
+
+With ``--icp``, Open3D point-to-plane ICP from the same starts is scored the same way: a start closer to the truth
+than the depth can tell (or than the annotation is right) gets worse under ICP too.
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ import torch
 from poserefine import BopDataset, LossWeights, RefineConfig, Refiner
 from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
+from poserefine.refine.icp import icp_refine
+
+from objectives import CANDIDATES  # benchmarks/objectives.py
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 
@@ -27,28 +33,33 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--iters", type=int, default=200)
-    ap.add_argument("--objective", default="unbiased")
+    ap.add_argument("--objective", default="unbiased", help=f"of {','.join(CANDIDATES)}")
+    ap.add_argument("--icp", action="store_true", help="score ICP from the same starts too")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
-    refiner = Refiner(RefineConfig(iters=args.iters, weights=LossWeights(perceptual=0.0), objective=args.objective))
+    refiner = Refiner(RefineConfig(iters=args.iters, weights=LossWeights(perceptual=0.0), objective=CANDIDATES[args.objective]))
     for inst in ds.instances(1, 1):
         gt = inst.pose
         starts = [perturb_pose(gt, np.random.default_rng(2000 + s), (0.0, 2.0), (0.0, 0.005)) for s in range(args.n)]
-        results = refiner.refine_hypotheses(frame, ds.mesh(inst.obj_id), starts, mask=ds.load_mask_visib(inst))
+        mesh, mask = ds.mesh(inst.obj_id), ds.load_mask_visib(inst)
+        methods = {args.objective: [r.pose for r in refiner.refine_hypotheses(frame, mesh, starts, mask=mask)]}
+        if args.icp:
+            methods["icp"] = [icp_refine(frame, mesh, p, mask) for p in starts]
 
         def err(p):
             return rotation_error_deg(p.R, gt.R), 1e3 * translation_error(p.t, gt.t)
 
         before = np.array([err(p) for p in starts])
-        after = np.array([err(r.pose) for r in results])
-        ok = (after[:, 0] <= before[:, 0]) & (after[:, 1] <= before[:, 1])
-        print(f"obj {inst.obj_id:2d} ({args.objective}): not worse in {ok.mean():.0%} of {args.n}; median "
-              f"{np.median(before[:, 0]):.2f} deg / {np.median(before[:, 1]):.2f} mm -> "
-              f"{np.median(after[:, 0]):.2f} deg / {np.median(after[:, 1]):.2f} mm; rotation not worse "
-              f"{(after[:, 0] <= before[:, 0]).mean():.0%}, translation not worse {(after[:, 1] <= before[:, 1]).mean():.0%}",
-              flush=True)
+        for name, poses in methods.items():
+            after = np.array([err(p) for p in poses])
+            ok = (after[:, 0] <= before[:, 0]) & (after[:, 1] <= before[:, 1])
+            print(f"obj {inst.obj_id:2d} ({name}): not worse in {ok.mean():.0%} of {args.n}; median "
+                  f"{np.median(before[:, 0]):.2f} deg / {np.median(before[:, 1]):.2f} mm -> "
+                  f"{np.median(after[:, 0]):.2f} deg / {np.median(after[:, 1]):.2f} mm; rotation not worse "
+                  f"{(after[:, 0] <= before[:, 0]).mean():.0%}, translation not worse "
+                  f"{(after[:, 1] <= before[:, 1]).mean():.0%}", flush=True)
     return 0
 
 

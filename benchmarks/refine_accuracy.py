@@ -1,10 +1,11 @@
 """Accuracy of the refiner on the bundled sample from seeded perturbed initial poses, against point-to-plane ICP.
 
 Usage: python benchmarks/refine_accuracy.py [--n 20] [--iters 200] [--levels small,medium,large]
-       [--variants full,unbiased,no_geom,mask_geom,icp] [--obj 8,14,21]
+       [--variants full,unbiased,occlusion_only,soft_target_only,no_geom,mask_geom,icp] [--obj 8,14,21]
 
-``full``, ``no_geom`` and ``mask_geom`` use the paper's objective, ``unbiased`` the unbiased one (all terms but the
-perceptual one; appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``).
+``full``, ``no_geom`` and ``mask_geom`` use the paper's objective, ``unbiased`` the unbiased one, ``occlusion_only`` and
+``soft_target_only`` one of its two changes each (benchmarks/objectives.py); all use every term but the perceptual
+one (appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``).
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
 large 30-60 / 4-8. Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d and
@@ -28,10 +29,14 @@ from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, t
 from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
 
+from objectives import CANDIDATES  # benchmarks/objectives.py
+
 LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}
 VARIANTS = {  # name -> (weights, objective)
     "full": (LossWeights(perceptual=0.0), "paper"),
     "unbiased": (LossWeights(perceptual=0.0), "unbiased"),
+    "occlusion_only": (LossWeights(perceptual=0.0), CANDIDATES["occlusion_only"]),
+    "soft_target_only": (LossWeights(perceptual=0.0), CANDIDATES["soft_target_only"]),
     "no_geom": (LossWeights(perceptual=0.0, geom=0.0), "paper"),
     "mask_geom": (LossWeights().only("mask", "geom"), "paper"),
 }

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from poserefine.refine.refiner import OBJECTIVES
+from poserefine.losses.objective import OBJECTIVES
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
 from poserefine.runs.report import summary_lines
 

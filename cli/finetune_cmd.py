@@ -8,7 +8,7 @@ import click
 
 from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
-from poserefine.losses import LOSS_TERMS
+from poserefine.losses import LOSS_TERMS, OBJECTIVES
 from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.train.finetune import FinetuneConfig, finetune
@@ -34,6 +34,8 @@ from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 @click.option("--geom-extent", type=GEOM_EXTENT, default="1.0", show_default=True, help=GEOM_EXTENT_HELP)
 @click.option("--train", "trainable", type=click.Choice(["all", "branches"]), default="all", show_default=True,
               help="What learns: the whole network (the paper), or only the ROI pose branches on stage-1 features.")
+@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
+              help="L_self as in Self6D (paper) or the unbiased one of refinement.")
 @click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable).")
 @click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
@@ -43,7 +45,7 @@ from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
-                 lr, score_threshold, crop_size, geom_extent, trainable, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
+                 lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT with L_self (Self6D stage 2).
 
     A frozen copy of the stage-1 network gives the boxes and visible masks M^P; the network's poses are rendered and
@@ -65,7 +67,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
     cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
                          resume=resume, score_threshold=score_threshold, crop_size=crop_size,
-                         geom_extent=geom_extent, trainable=trainable,
+                         geom_extent=geom_extent, trainable=trainable, objective=objective,
                          weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
                          alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
     click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "

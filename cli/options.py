@@ -8,7 +8,8 @@ import click
 
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
-from poserefine.refine.refiner import APPEARANCE_MODES, OBJECTIVES
+from poserefine.losses.objective import OBJECTIVES
+from poserefine.refine.refiner import APPEARANCE_MODES
 
 
 class GeomExtentType(click.ParamType):

@@ -31,17 +31,15 @@ from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import LossWeights, PerceptualLoss, SelfLoss
-from ..losses.occlusion import occlusion_tolerance
+from ..losses.objective import Objective, make_self_loss, resolve_objective
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
-from ..render.silhouette import DIBR_SIGMA_PX2
 from .masks import fallback_mask
 from .optim import make_optimizer
 from .window import Box, ComparisonWindow, compare
 
 __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
 
-OBJECTIVES = ("paper", "unbiased")
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 
@@ -68,10 +66,10 @@ class RefineConfig:
         sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
         aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`); ``objective="unbiased"``
             always uses ``"nearest"`` (the fall-off its soft target assumes).
-        objective: ``"unbiased"`` (default) or ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion handling); ``"unbiased"``: L_mask
-            against M^P softened like the render (:func:`poserefine.losses.soft_target_mask`), and with depth,
-            rendered pixels the sensor shows occluded leave every term (:mod:`poserefine.losses.occlusion`; the
-            tolerance is :func:`~poserefine.losses.occlusion.occlusion_tolerance` of the object's diameter).
+        objective: a name of :data:`poserefine.losses.OBJECTIVES` or an :class:`~poserefine.losses.Objective`:
+            ``"unbiased"`` (default): L_mask against M^P softened like the render, and with depth, rendered pixels the
+            sensor shows occluded leave every term; ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion
+            handling). See :mod:`poserefine.losses.objective`.
         appearance: ``"auto"``: a mesh with neither vertex colours nor a texture renders flat, so L_ab, L_ms-ssim
             and L_perceptual are switched off for it (with a note); ``"on"``: compare its flat render all the same.
         max_grad_norm: gradient norm cap per parameter and hypothesis.
@@ -96,19 +94,18 @@ class RefineConfig:
     # RAdam's first steps are plain momentum SGD, scaled by the raw gradient
     max_grad_norm: float = 1.0
     # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
-    objective: str = "unbiased"
+    objective: str | Objective = "unbiased"
     appearance: str = "auto"
 
     def __post_init__(self) -> None:
-        if self.objective not in OBJECTIVES:
-            raise InputError("objective", f"expected one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        resolve_objective(self.objective)
         if self.appearance not in APPEARANCE_MODES:
             raise InputError("appearance", f"expected one of {', '.join(APPEARANCE_MODES)}, got {self.appearance!r}")
 
     @property
     def silhouette_aggregate(self) -> str:
         """The aggregation the renderer uses under this objective."""
-        return "nearest" if self.objective == "unbiased" else self.aggregate
+        return resolve_objective(self.objective).silhouette_aggregate(self.aggregate)
 
 
 @dataclass
@@ -261,11 +258,8 @@ class Refiner:
 
     def _make_loss(self, weights: LossWeights, perceptual: PerceptualLoss | None) -> SelfLoss:
         cfg = self.config
-        unbiased = cfg.objective == "unbiased"
-        return SelfLoss(
-            weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance, soft_mask_target=unbiased,
-            silhouette_sigma=DIBR_SIGMA_PX2 if cfg.sigma is None else cfg.sigma,
-        ).to(cfg.device)
+        return make_self_loss(cfg.objective, weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance,
+                              cfg.sigma).to(cfg.device)
 
     def _loss_for(self, mesh: Mesh) -> tuple[SelfLoss, list[str]]:
         """The loss for this mesh, and the notes saying what was switched off for it."""
@@ -331,7 +325,7 @@ class Refiner:
         hyps = self._hypotheses(frame, mesh, init_poses, labels, mask, init_masks, init_render.depth.cpu().numpy())
         extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
         loss, notes = self._loss_for(mesh)
-        tolerance = occlusion_tolerance(mesh.diameter) if cfg.objective == "unbiased" else None
+        tolerance = resolve_objective(cfg.objective).occlusion_tolerance(mesh.diameter)
         window = ComparisonWindow.from_frame(
             frame, [h.target_mask for h in hyps], init_masks, cfg.crop_size, cfg.crop_scale,
             loss, cfg.seed, geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance)

@@ -196,7 +196,7 @@ class ComparisonWindow:
     @torch.no_grad()
     def from_tensors(
         cls, images: Tensor, depth: Tensor, K: Tensor, target_masks: Tensor, size: int, crop_scale: float,
-        loss: SelfLoss, seed: int = 0, geom_max_extent: float | None = None,
+        loss: SelfLoss, seed: int = 0, geom_max_extent: float | None = None, occlusion_tolerance: float | None = None,
     ) -> "ComparisonWindow":
         """Windows of frames already on the device, cropped in torch (:func:`crop_windows`); no initial silhouette.
 
@@ -205,7 +205,7 @@ class ComparisonWindow:
             depth: ``(B, H, W)`` metres; 0 is no measurement, and windows with no depth at all drop L_geom.
             K: ``(B, 3, 3)`` intrinsics of the frames.
             target_masks: ``(B, H, W)`` bool M^P, none empty.
-            size, crop_scale, loss, seed, geom_max_extent: as in :meth:`from_frame` (extent in metres).
+            size, crop_scale, loss, seed, geom_max_extent, occlusion_tolerance: as in :meth:`from_frame` (metres).
         """
         boxes = [window_box(b, None, crop_scale) for b in _tensor_mask_boxes(target_masks)]
         K_win = torch.stack([crop_camera(K[n].float(), box, size) for n, box in enumerate(boxes)])
@@ -213,7 +213,8 @@ class ComparisonWindow:
         target = crop_windows(target_masks[:, None].float(), boxes, size, nearest=True)[:, 0]
         sensor_depth = crop_windows(depth[:, None].float(), boxes, size, nearest=True)[:, 0]
         sensor_depth = sensor_depth if bool((sensor_depth > 0).any()) else None
-        cache = loss.prepare(rgb, target, sensor_depth, K_win, seed, geom_max_extent=geom_max_extent)
+        cache = loss.prepare(rgb, target, sensor_depth, K_win, seed, geom_max_extent=geom_max_extent,
+                             occlusion_tolerance=occlusion_tolerance)
         return cls(boxes, size, K_win, rgb, target, sensor_depth, cache)
 
 

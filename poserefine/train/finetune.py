@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..io.mesh import Mesh
-from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss
+from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss, make_self_loss, resolve_objective
 from ..model.checkpoint import network_from_checkpoint, read_checkpoint
 from ..model.network import Self6DNet
 from ..model.predict import predict_images
@@ -57,6 +57,8 @@ class FinetuneConfig(RunConfig):
         geom_extent: L_geom keeps the observed points within this many object diameters of their median
             (:func:`poserefine.losses.geometric.within_extent`): teacher-mask pixels on the background behind the
             object would otherwise pull it backwards. None: every M^P point counts, as in the paper.
+        objective: the L_self variant (:data:`poserefine.losses.OBJECTIVES`), as in refinement; ``"paper"`` here by
+            default (Self6D's loss), ``aggregate`` is the renderer's unless the objective fixes it.
         max_eval_images: images of the evaluation split per evaluation (None: all).
         trainable: ``"all"`` (the paper) or ``"branches"``: only the ROI pose branches learn, the backbone, FPN and
             detector stay as in stage 1, so the rotation branch moves only by its own gradient and not with features
@@ -73,6 +75,8 @@ class FinetuneConfig(RunConfig):
     geom_max_points: int = 1000
     geom_extent: float | None = 1.0
     aggregate: str = "product"
+    # Self6D's loss until fine-tuning with the unbiased objective has been measured
+    objective: str = "paper"
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
     trainable: str = "all"
@@ -156,13 +160,15 @@ def _object_self_loss(
     frames = torch.tensor([b for b, _ in dets], dtype=torch.long, device=device)
     masks = torch.stack([torch.as_tensor(d.mask, dtype=torch.bool) for _, d in dets]).to(device)
     extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
+    objective = resolve_objective(cfg.objective)
     window = ComparisonWindow.from_tensors(batch["image"][frames], batch["depth"][frames], batch["K"][frames], masks,
-                                           cfg.crop_size, cfg.crop_scale, loss, seed, geom_max_extent=extent)
+                                           cfg.crop_size, cfg.crop_scale, loss, seed, geom_max_extent=extent,
+                                           occlusion_tolerance=objective.occlusion_tolerance(mesh.diameter))
     # a pose that cannot be rendered is replaced by one that can; its loss does not count
     R_safe = torch.where(ok[:, None, None], R, torch.eye(3, device=device).expand_as(R))
     t_safe = torch.where(ok[:, None], t, torch.tensor([0.0, 0.0, 1.0], device=device).expand_as(t))
     total, terms, rend = compare(window, cached_render_mesh(mesh, device), R_safe, t_safe, loss, seed,
-                                 aggregate=cfg.aggregate)
+                                 aggregate=objective.silhouette_aggregate(cfg.aggregate))
     return total, terms, ok & rend.hard_mask.flatten(1).any(1) & torch.isfinite(total)
 
 
@@ -272,7 +278,7 @@ def finetune(
     objects = net.objects
     model = run.wrap(net, find_unused_parameters=True)  # the detector head gets no gradient from L_self
     perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
-    loss = SelfLoss(cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
+    loss = make_self_loss(cfg.objective, cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
     run.prepare(net, train_set, "frames")
     board = _Board(run.out_dir / "tensorboard", run.is_main)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from poserefine.losses import LossWeights, SelfLoss
+from poserefine.losses import LossWeights, SelfLoss, make_self_loss, resolve_objective
 from poserefine.model import NetworkConfig, ObjectSet, Self6DNet
 from poserefine.model.checkpoint import save_checkpoint
 from poserefine.model.predict import Detection
@@ -187,9 +187,10 @@ def test_running_mean_of_the_loss_curve_skips_steps_without_detections():
     assert np.isnan(_running_mean(np.array([np.nan, np.nan]), 2)).all()
 
 
-def test_self_supervised_loss_equals_the_refiners_window_on_the_same_frames():
+@pytest.mark.parametrize("objective", ["paper", "unbiased"])
+def test_self_supervised_loss_equals_the_refiners_window_on_the_same_frames(objective):
     """Fine-tuning crops on the device (torch), the refiner crops numpy frames (cv2): the same windows, M^P and depth,
-    and L_self within the RGB's uint8 rounding, which only the cv2 path has."""
+    and L_self within the RGB's uint8 rounding, which only the cv2 path has; under either objective."""
     from poserefine.io.frame import Frame
     from poserefine.refine import ComparisonWindow, compare
     from poserefine.render.mesh_data import cached_render_mesh
@@ -198,8 +199,9 @@ def test_self_supervised_loss_equals_the_refiners_window_on_the_same_frames():
     batch = collate_pose_batch([ds[i] for i in range(3)])
     R = torch.stack([ds[i]["R"][0] for i in range(3)]).float()
     t = torch.stack([ds[i]["t"][0] for i in range(3)]).float() + torch.tensor([0.004, -0.003, 0.01])  # off the truth
-    loss = SelfLoss(WEIGHTS, None, 300)
-    cfg = FinetuneConfig(crop_size=176, geom_extent=1.0)
+    loss = make_self_loss(objective, WEIGHTS, None, 300)
+    obj = resolve_objective(objective)
+    cfg = FinetuneConfig(crop_size=176, geom_extent=1.0, objective=objective)
     total, terms, used = self_supervised_loss(_FixedPose(R, t), gt_teacher(ds, range(3)), batch, {1: ds.mesh}, loss, cfg,
                                               seed=7)
     assert used == 3
@@ -210,8 +212,10 @@ def test_self_supervised_loss_equals_the_refiners_window_on_the_same_frames():
         rgb = (it["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         frame = Frame(rgb, it["K"].double().numpy(), it["depth"].numpy())
         window = ComparisonWindow.from_frame(frame, [it["masks"][0].numpy()], None, cfg.crop_size, cfg.crop_scale, loss,
-                                             seed=7, geom_max_extent=cfg.geom_extent * ds.mesh.diameter)
-        tot, trm, _ = compare(window, rmesh, R[i : i + 1], t[i : i + 1], loss, seed=7)
+                                             seed=7, geom_max_extent=cfg.geom_extent * ds.mesh.diameter,
+                                             occlusion_tolerance=obj.occlusion_tolerance(ds.mesh.diameter))
+        tot, trm, _ = compare(window, rmesh, R[i : i + 1], t[i : i + 1], loss, seed=7,
+                              aggregate=obj.silhouette_aggregate(cfg.aggregate))
         ref_totals.append(float(tot[0]))
         ref_terms.append({k: float(v[0]) for k, v in trm.items()})
     assert float(total.detach()) == pytest.approx(np.mean(ref_totals), rel=1e-3)

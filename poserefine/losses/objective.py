@@ -1,0 +1,84 @@
+"""The objectives: how L_self compares a render with the frame, and the one function that builds its loss.
+
+Self6D's L_self (``"paper"``) compares DIB-R's one-sided soft silhouette with a hard M^P and counts every rendered
+pixel outside M^P as a negative. On real frames its minimum is not at the true pose: a slightly smaller or farther
+silhouette pays, and occluded object pixels pay more (docs/results.md). ``"unbiased"`` changes exactly three
+things: the silhouette keeps its nearest contour edge only (``aggregate="nearest"``), M^P is passed through that
+same fall-off (:func:`poserefine.losses.mask.soft_target_mask`), and with depth, rendered pixels that the sensor
+shows covered by something in front leave every term (:mod:`poserefine.losses.occlusion`).
+
+The refiner and stage-2 fine-tuning both build their loss with :func:`make_self_loss`, so an objective means the same
+thing everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import InputError
+from ..render.silhouette import DIBR_SIGMA_PX2
+from .occlusion import occlusion_tolerance
+from .perceptual import PerceptualLoss
+from .self_loss import LossWeights, SelfLoss
+
+__all__ = ["Objective", "OBJECTIVES", "resolve_objective", "make_self_loss"]
+
+
+@dataclass(frozen=True)
+class Objective:
+    """How L_self compares the render with the frame.
+
+    Attributes:
+        name: how outputs name it.
+        soft_mask_target: L_mask compares the soft silhouette with M^P softened by the same fall-off (else hard M^P).
+        occlusion_aware: with depth, rendered pixels the sensor shows occluded are left out of every term.
+        nearest_silhouette: the renderer's soft silhouette keeps the nearest contour edge only (the fall-off the soft
+            target assumes) instead of the aggregation the caller asks for.
+    """
+
+    name: str
+    soft_mask_target: bool
+    occlusion_aware: bool
+    nearest_silhouette: bool
+
+    def silhouette_aggregate(self, requested: str) -> str:
+        """The renderer's soft-silhouette aggregation under this objective, given the one asked for."""
+        return "nearest" if self.nearest_silhouette else requested
+
+    def occlusion_tolerance(self, diameter: float) -> float | None:
+        """Metres in front of the render that make a sensor pixel an occluder (None: not occlusion-aware)."""
+        return occlusion_tolerance(diameter) if self.occlusion_aware else None
+
+
+OBJECTIVES: dict[str, Objective] = {
+    "paper": Objective("paper", soft_mask_target=False, occlusion_aware=False, nearest_silhouette=False),
+    "unbiased": Objective("unbiased", soft_mask_target=True, occlusion_aware=True, nearest_silhouette=True),
+}
+
+
+def resolve_objective(objective: str | Objective, what: str = "objective") -> Objective:
+    """The :class:`Objective` of a name of :data:`OBJECTIVES` (an :class:`Objective` is returned as it is).
+
+    Raises:
+        InputError: an unknown name, naming ``what``.
+    """
+    if isinstance(objective, Objective):
+        return objective
+    if objective not in OBJECTIVES:
+        raise InputError(what, f"expected one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    return OBJECTIVES[objective]
+
+
+def make_self_loss(
+    objective: str | Objective,
+    weights: LossWeights,
+    perceptual: PerceptualLoss | None = None,
+    geom_max_points: int = 2000,
+    geom_max_distance: float | None = None,
+    silhouette_sigma: float | None = None,
+) -> SelfLoss:
+    """The L_self module of ``objective`` (see :class:`poserefine.losses.SelfLoss` for the other arguments;
+    ``silhouette_sigma`` None: the renderer's DIB-R default)."""
+    obj = resolve_objective(objective)
+    return SelfLoss(weights, perceptual, geom_max_points, geom_max_distance, soft_mask_target=obj.soft_mask_target,
+                    silhouette_sigma=DIBR_SIGMA_PX2 if silhouette_sigma is None else silhouette_sigma)
