@@ -4,7 +4,8 @@ Usage: python benchmarks/refine_accuracy.py [--n 20] [--iters 200] [--levels sma
        [--variants full,unbiased,occlusion_only,soft_target_only,no_geom,mask_geom,icp] [--obj 8,14,21]
 
 ``full``, ``no_geom`` and ``mask_geom`` use the paper's objective, ``unbiased`` the unbiased one, ``occlusion_only`` and
-``soft_target_only`` one of its two changes each (benchmarks/objectives.py); all use every term but the perceptual
+``soft_target_only`` one of its two changes each (benchmarks/objectives.py), ``unbiased_converge`` the unbiased one
+with Adam and the converge schedule (it stops once converged); all use every term but the perceptual
 one (appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``).
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
@@ -27,16 +28,18 @@ from poserefine.refine.icp import icp_refine
 from poserefine.losses import LossWeights
 from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
-from poserefine.refine import RefineConfig, Refiner
+from poserefine.refine import RefineConfig, Refiner, StepSchedule
 
 from objectives import CANDIDATES  # benchmarks/objectives.py
 
 LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}
-VARIANTS = {  # name -> (weights, objective)
+FAST = {"optimizer": "adam", "schedule": StepSchedule()}  # the converge schedule (stops when converged)
+VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields])
     "full": (LossWeights(perceptual=0.0), "paper"),
     "unbiased": (LossWeights(perceptual=0.0), "unbiased"),
     "occlusion_only": (LossWeights(perceptual=0.0), CANDIDATES["occlusion_only"]),
     "soft_target_only": (LossWeights(perceptual=0.0), CANDIDATES["soft_target_only"]),
+    "unbiased_converge": (LossWeights(perceptual=0.0), "unbiased", FAST),
     "no_geom": (LossWeights(perceptual=0.0, geom=0.0), "paper"),
     "mask_geom": (LossWeights().only("mask", "geom"), "paper"),
 }
@@ -90,17 +93,22 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
         if variant == "icp":
             poses = [icp_refine(frame, mesh, p, mask) for p in inits]
         elif variant != "init":
-            weights, objective = VARIANTS[variant]
+            weights, objective, *extra = VARIANTS[variant]
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=objective, lr_rot=args.lr_rot,
-                                           lr_trans=args.lr_trans))
-            poses = [r.pose for r in refiner.refine_hypotheses(frame, mesh, inits, mask=mask)]
+                                           lr_trans=args.lr_trans, **(extra[0] if extra else {})))
+            results = refiner.refine_hypotheses(frame, mesh, inits, mask=mask)
+            poses = [r.pose for r in results]
+            steps = float(np.mean([len(r.iterations) - 1 for r in results]))
         if variant != "init":
             out[variant] = {**scores(poses, inst.pose, pts, mesh.diameter, sym),
                             "seconds_per_pose": (time.perf_counter() - start) / len(inits)}
+            if variant != "icp":
+                out[variant]["mean_steps"] = steps
         row = out[variant]
         print(f"[{level}] obj {obj_id:2d} {variant:9s} ADD(-S)<0.1/0.05/0.02d {row['add_s_recall_0.1d']:5.0%} "
               f"{row['add_s_recall_0.05d']:5.0%} {row['add_s_recall_0.02d']:5.0%}  median rot {row['median_rot_deg']:5.2f} deg "
-              f"trans {row['median_trans_mm']:6.2f} mm", flush=True)
+              f"trans {row['median_trans_mm']:6.2f} mm" + (f"  {row['mean_steps']:.0f} steps" if "mean_steps" in row else ""),
+              flush=True)
     return out
 
 

@@ -9,7 +9,7 @@ import click
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
 from poserefine.losses.objective import OBJECTIVES
-from poserefine.refine.refiner import APPEARANCE_MODES
+from poserefine.refine.refiner import APPEARANCE_MODES, StepSchedule
 
 
 class GeomExtentType(click.ParamType):
@@ -40,10 +40,16 @@ def refine_options(fn):
     """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, geometric extent, weights,
     device."""
     options = [
-        click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps."),
+        click.option("--iters", type=int, default=200, show_default=True,
+                     help="Most optimisation steps (with --schedule converge a refinement stops once converged)."),
+        click.option("--schedule", type=click.Choice(["constant", "converge"]), default="constant", show_default=True,
+                     help="constant: constant steps for exactly --iters steps; converge: a hypothesis's step halves "
+                          "when its mean loss stops falling, and it stops once the step is small (with --optimizer "
+                          "adam about half the steps)."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
         click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead",
-                     show_default=True),
+                     show_default=True, help="radam_lookahead (Self6D's) stays at a good start; adam converges in fewer "
+                                             "steps but less precisely near the optimum."),
         click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable)."),
         click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable)."),
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
@@ -73,7 +79,8 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 
 
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
-                        geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto") -> RefineConfig:
+                        geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
+                        schedule: str = "constant") -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
-                        appearance=appearance)
+                        appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None)

@@ -42,7 +42,7 @@ from .options import config_from_options, refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, init_model, obj_id,
-               im_id, scene_id, mask_path, gt_path, symmetric, iters, seed, optimizer, disable, only,
+               im_id, scene_id, mask_path, gt_path, symmetric, iters, schedule, seed, optimizer, disable, only,
                aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
     """Refine the pose of MODEL in one frame by minimising L_self, starting from --init (or the network of --init-model).
 
@@ -73,7 +73,7 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         gt_pose, _ = read_pose_file(gt_path, obj_id, im_id, scene_id)
         gt = GroundTruth(gt_pose, symmetric)
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance)
+                                 appearance, schedule)
     perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)

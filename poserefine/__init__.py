@@ -40,6 +40,7 @@ _EXPORTS = {
     "Refiner": "refine.refiner",
     "RefineConfig": "refine.refiner",
     "RefineResult": "refine.refiner",
+    "StepSchedule": "refine.refiner",
     "GroundTruth": "refine.refiner",
     "icp_refine": "refine.icp",
     # eval

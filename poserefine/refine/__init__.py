@@ -3,10 +3,10 @@ stage-2 fine-tuning."""
 
 from .masks import fallback_mask
 from .optim import Lookahead, make_optimizer
-from .refiner import GroundTruth, RefineConfig, Refiner, RefineResult
+from .refiner import GroundTruth, RefineConfig, Refiner, RefineResult, StepSchedule
 from .window import ComparisonWindow, compare, crop_windows, window_box
 
 __all__ = [
-    "fallback_mask", "Lookahead", "make_optimizer", "GroundTruth", "RefineConfig", "Refiner", "RefineResult",
+    "fallback_mask", "Lookahead", "make_optimizer", "GroundTruth", "RefineConfig", "Refiner", "RefineResult", "StepSchedule",
     "ComparisonWindow", "compare", "crop_windows", "window_box",
 ]

@@ -6,7 +6,7 @@ from typing import Iterable
 
 import torch
 
-__all__ = ["Lookahead", "make_optimizer"]
+__all__ = ["Lookahead", "make_optimizer", "scale_last_step"]
 
 
 class Lookahead(torch.optim.Optimizer):
@@ -27,6 +27,7 @@ class Lookahead(torch.optim.Optimizer):
         self.defaults = inner.defaults
         self.state = inner.state
         self._steps = 0
+        self.synchronised = False  # whether the last step moved the fast weights to the slow ones
         self._slow = [[p.detach().clone() for p in g["params"]] for g in self.param_groups]
 
     def zero_grad(self, set_to_none: bool = True) -> None:
@@ -36,12 +37,21 @@ class Lookahead(torch.optim.Optimizer):
     def step(self, closure=None):
         loss = self.inner.step(closure)
         self._steps += 1
-        if self._steps % self.k == 0:
+        self.synchronised = self._steps % self.k == 0
+        if self.synchronised:
             for group, slows in zip(self.param_groups, self._slow):
                 for p, slow in zip(group["params"], slows):
                     slow.add_(p - slow, alpha=self.alpha)
                     p.copy_(slow)
         return loss
+
+    def slow_weights(self, param: torch.Tensor) -> torch.Tensor:
+        """The slow weights of one of the optimised parameters."""
+        for group, slows in zip(self.param_groups, self._slow):
+            for p, slow in zip(group["params"], slows):
+                if p is param:
+                    return slow
+        raise KeyError("not a parameter of this optimiser")
 
     def state_dict(self):
         return {"inner": self.inner.state_dict(), "slow": self._slow, "steps": self._steps}
@@ -66,3 +76,22 @@ def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") 
     if name == "adam":
         return torch.optim.Adam(groups)
     raise ValueError(f"unknown optimizer {name!r}; use radam_lookahead, radam or adam")
+
+
+@torch.no_grad()
+def scale_last_step(opt: torch.optim.Optimizer, param: torch.Tensor, before: torch.Tensor, scale: torch.Tensor) -> None:
+    """Scale the step ``opt`` just took on each row of ``param``: ``param = before + scale * (param - before)``.
+
+    A per-row step size on top of the optimiser's (row k: hypothesis k of a batched refinement); ``scale`` 0 keeps a
+    row where it was, 1 leaves the step as it is. When a :class:`Lookahead` step has just synchronised, its slow
+    weights follow, so the next synchronisation starts from the scaled position.
+
+    Args:
+        param: ``(B, ...)`` the optimised parameter after ``opt.step()``.
+        before: ``(B, ...)`` its value before the step.
+        scale: ``(B,)`` factors.
+    """
+    shape = (-1,) + (1,) * (param.dim() - 1)
+    param.copy_(before + scale.to(param.dtype).reshape(shape) * (param - before))
+    if isinstance(opt, Lookahead) and opt.synchronised:
+        opt.slow_weights(param).copy_(param)

@@ -35,7 +35,7 @@ from ..losses.objective import Objective, make_self_loss, resolve_objective
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
 from .masks import fallback_mask
-from .optim import make_optimizer
+from .optim import make_optimizer, scale_last_step
 from .window import Box, ComparisonWindow, compare
 
 __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
@@ -43,7 +43,41 @@ __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 
-Status = Literal["completed", "diverged", "empty-render", "out-of-frame"]
+Status = Literal["completed", "converged", "diverged", "empty-render", "out-of-frame"]
+
+
+@dataclass(frozen=True)
+class StepSchedule:
+    """Per hypothesis, the step shrinks when the loss stops falling, and the hypothesis stops once the step is small.
+
+    Every ``patience`` evaluated poses, the mean loss of the last ``patience`` is compared with that of the
+    ``patience`` before; when it has not fallen by more than ``min_improvement`` of it, the hypothesis's step (on
+    top of the optimiser's learning rates) is multiplied by ``decay``; once it is below ``min_scale`` the hypothesis
+    has converged. Window means, not the best loss: the optimisers' first steps overshoot, and the loss can take
+    tens of iterations to come back under an early best while it is falling steadily. Smaller steps near the optimum also make the result more
+    precise than constant steps, which keep circling it.
+
+    Attributes:
+        patience: length of the compared windows, evaluated poses.
+        warmup: the step grows linearly to full size over the first this many iterations (1: no ramp; RAdam has its
+            own warm-up, Adam's first steps are full-size whatever the gradient, which throws a start at the optimum off).
+        decay: factor applied at each plateau.
+        min_scale: converged below this step scale.
+        min_improvement: relative fall of the window mean that counts as progress.
+        stop: stop a converged hypothesis (status ``converged``); False runs every iteration, the last ones at
+            ``min_scale`` (fixed-length runs whose curves are compared, such as the study).
+    """
+
+    patience: int = 8
+    warmup: int = 10
+    decay: float = 0.5
+    min_scale: float = 0.1
+    min_improvement: float = 1e-3
+    stop: bool = True
+
+    def __post_init__(self) -> None:
+        if self.patience < 1 or self.warmup < 1 or not 0.0 < self.decay < 1.0 or not 0.0 < self.min_scale <= 1.0:
+            raise InputError("schedule", f"needs patience >= 1, warmup >= 1, 0 < decay < 1 and 0 < min_scale <= 1, got {self}")
 
 
 @dataclass
@@ -73,6 +107,8 @@ class RefineConfig:
         appearance: ``"auto"``: a mesh with neither vertex colours nor a texture renders flat, so L_ab, L_ms-ssim
             and L_perceptual are switched off for it (with a note); ``"on"``: compare its flat render all the same.
         max_grad_norm: gradient norm cap per parameter and hypothesis.
+        schedule: the per-hypothesis step schedule and convergence stop (:class:`StepSchedule`; ``iters`` stays the
+            cap); None: constant steps for exactly ``iters`` iterations.
     """
 
     iters: int = 200
@@ -96,6 +132,9 @@ class RefineConfig:
     # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
     objective: str | Objective = "unbiased"
     appearance: str = "auto"
+    # constant steps for all ``iters`` by default: with RAdam + Lookahead the schedule hardly stops earlier, and
+    # Adam with it, twice as fast, moves a start at the truth by more than 0.5 deg (docs/results.md)
+    schedule: StepSchedule | None = None
 
     def __post_init__(self) -> None:
         resolve_objective(self.objective)
@@ -123,7 +162,8 @@ class RefineResult:
     Attributes:
         pose: the best pose by loss (model-to-camera, metres).
         init_pose: the starting pose.
-        status: ``completed`` or why the run stopped early (``diverged``, ``empty-render``, ``out-of-frame``).
+        status: ``completed`` (ran ``iters`` steps), ``converged`` (stopped by the :class:`StepSchedule`) or why the
+            run stopped early (``diverged``, ``empty-render``, ``out-of-frame``).
         message: a human sentence about the status.
         best_iter: iteration whose pose is returned (0 = the initial pose).
         best_loss: its total loss.
@@ -171,6 +211,8 @@ class _Hypothesis:
     best_iter: int = 0
     best_pose: Pose | None = None
     log: list[dict] = field(default_factory=list)
+    step_scale: float = 1.0  # on top of the optimiser's learning rates (StepSchedule)
+    window_mean: float = math.inf  # mean loss of the last full schedule window
 
     def __post_init__(self) -> None:
         if self.best_pose is None:
@@ -184,6 +226,24 @@ class _Hypothesis:
         self.log.append(entry)
         if entry["total"] < self.best_loss:
             self.best_loss, self.best_iter, self.best_pose = entry["total"], entry["iter"], self.pose
+
+    def follow_schedule(self, schedule: StepSchedule, it: int) -> None:
+        """At the end of each window: shrink the step after a plateau; stop (or keep the smallest step) once
+        converged."""
+        n = schedule.patience
+        if not self.running or len(self.log) % n:
+            return
+        mean = sum(e["total"] for e in self.log[-n:]) / n
+        previous, self.window_mean = self.window_mean, mean
+        if not math.isfinite(previous) or mean < previous - schedule.min_improvement * abs(previous):
+            return
+        self.step_scale *= schedule.decay
+        if self.step_scale >= schedule.min_scale:
+            return
+        if schedule.stop:
+            self.stop("converged", f"converged at iteration {it} (the mean loss stopped falling at the smallest step)")
+        else:
+            self.step_scale = schedule.min_scale
 
     def result(self, box: Box, active_terms: tuple[str, ...], seconds: float, timings: dict[str, float]) -> RefineResult:
         if not self.log:
@@ -391,7 +451,7 @@ class Refiner:
                     h.stop("empty-render", f"iteration {it}: the object left the crop window (empty render)")
             if not any(h.running for h in hyps):
                 break
-            self._record(hyps, total, terms, it, pose_errors)
+            self._record(hyps, total, terms, it, pose_errors, cfg.schedule)
             if on_iteration is not None:
                 on_iteration(it)
             if it == cfg.iters or not any(h.running for h in hyps):
@@ -410,8 +470,9 @@ class Refiner:
 
     @staticmethod
     def _record(hyps: list[_Hypothesis], total: Tensor, terms: dict[str, Tensor], it: int,
-                pose_errors: Callable[[Pose], dict] | None) -> None:
-        """Log the loss (and pose errors) of the running hypotheses; a non-finite loss stops one."""
+                pose_errors: Callable[[Pose], dict] | None, schedule: StepSchedule | None) -> None:
+        """Log the loss (and pose errors) of the running hypotheses, then follow the step schedule; a non-finite
+        loss stops one."""
         values = total.detach().cpu().numpy()
         term_values = {name: v.detach().cpu().numpy() for name, v in terms.items()}
         for k, h in enumerate(hyps):
@@ -424,6 +485,8 @@ class Refiner:
             if pose_errors is not None:
                 entry.update(pose_errors(h.pose))
             h.record(entry)
+            if schedule is not None:
+                h.follow_schedule(schedule, it)
 
     def _update(self, hyps: list[_Hypothesis], opt: torch.optim.Optimizer, w: Tensor, t: Tensor, total: Tensor,
                 it: int, timings: dict[str, float]) -> None:
@@ -441,12 +504,13 @@ class Refiner:
                 param.grad.nan_to_num_(0.0)
                 norm = param.grad.norm(dim=1, keepdim=True)
                 param.grad.mul_((self.config.max_grad_norm / norm.clamp(min=1e-12)).clamp(max=1.0))
-            frozen_w, frozen_t = w.detach().clone(), t.detach().clone()
+            before_w, before_t = w.detach().clone(), t.detach().clone()
             opt.step()
-            # stopped hypotheses keep their parameters (momentum would otherwise move them on)
-            running = _running(hyps, w.device)[:, None]
-            w.copy_(torch.where(running, w, frozen_w))
-            t.copy_(torch.where(running, t, frozen_t))
+            # each hypothesis's own step size; stopped ones keep their parameters (momentum would move them on)
+            ramp = min(1.0, (it + 1) / sched.warmup) if (sched := self.config.schedule) is not None else 1.0
+            scale = torch.tensor([ramp * h.step_scale if h.running else 0.0 for h in hyps], device=w.device)
+            scale_last_step(opt, w, before_w, scale)
+            scale_last_step(opt, t, before_t, scale)
         _tick(timings, "optimizer", t0)
 
     @staticmethod

@@ -125,7 +125,7 @@ _FINGERPRINT_V1_FIELDS = {
     LossWeights: ("mask", "ab", "ms_ssim", "perceptual", "geom"),
 }
 # Fields added after version 1 whose default is not the earlier behaviour: the value that is.
-_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on"}}
+_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None}}
 
 
 def _field_default(f: dataclasses.Field):
@@ -504,7 +504,7 @@ def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: 
         "wall_seconds_this_run": wall_seconds,
         "failures": [{"key": r.key, "reason": r.message} for r in records if r.failed],
         "not_completed": [{"key": r.key, "status": r.status, "reason": r.message}
-                          for r in records if r.status not in ("failed", "completed")],
+                          for r in records if r.status not in ("failed", "completed", "converged")],
     }
     atomic_write_text(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
     md = [f"# {title}", "", f"- planned instances: {len(items)}, finished: {len(records)}",

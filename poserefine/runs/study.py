@@ -375,6 +375,9 @@ def run_study(
     plans = _plan_study(datasets, study, out, init_csv, obj_ids)
     names = [p.name for p in plans]
     base, notes = _without_missing_perceptual(base, alexnet_weights)
+    if base.schedule is not None and base.schedule.stop:
+        # every instance runs all iterations, so the curves average the same number of poses at every iteration
+        base = dataclasses.replace(base, schedule=dataclasses.replace(base.schedule, stop=False))
     records = _run_configs(loss_configs(base, study.ablate), plans, out, decimate, alexnet_weights,
                            workers=workers, threads=threads, progress=progress)
     diameters = {f"{p.name}/{it.key}": p.ds.object_info(it.obj_id).diameter for p in plans for it in p.items}

@@ -65,3 +65,27 @@ def test_lookahead_state_round_trip_keeps_lr_changes_reaching_the_inner_optimise
         (x ** 2).sum().backward()
         o.step()
     torch.testing.assert_close(p, q)  # the restored optimiser continues exactly as the original
+
+
+@pytest.mark.parametrize("name", ["adam", "radam_lookahead"])
+def test_scale_last_step_scales_each_row_and_keeps_lookahead_consistent(name):
+    from poserefine.refine.optim import Lookahead, scale_last_step
+
+    p = torch.zeros(3, 2, requires_grad=True)
+    opt = make_optimizer([{"params": [p], "lr": 0.1}], name)
+    free = torch.zeros(3, 2, requires_grad=True)
+    free_opt = make_optimizer([{"params": [free], "lr": 0.1}], name)
+    for step in range(12):
+        before, free_before = p.detach().clone(), free.detach().clone()
+        for q, o in ((p, opt), (free, free_opt)):
+            o.zero_grad()
+            ((q - torch.tensor([1.0, -2.0])) ** 2).sum().backward()
+            o.step()
+        scale_last_step(opt, p, before, torch.tensor([1.0, 0.5, 0.0]))
+        if step == 0:  # the same optimiser state so far: the first steps compare exactly
+            full = free.detach() - free_before
+            assert torch.allclose(p.detach() - before, full * torch.tensor([1.0, 0.5, 0.0])[:, None])
+        if isinstance(opt, Lookahead) and opt.synchronised:
+            assert torch.equal(opt.slow_weights(p), p.detach())  # the next sync starts from the scaled position
+    assert torch.equal(p.detach()[2], torch.zeros(2))  # scale 0 never moves
+    assert torch.allclose(p.detach()[0], free.detach()[0])  # scale 1 is the optimiser's own step

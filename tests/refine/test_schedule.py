@@ -1,0 +1,71 @@
+"""The converge schedule: the step shrinks when the window mean of the loss stops falling, and a hypothesis stops
+once converged; a falling loss keeps full steps."""
+
+import math
+
+import numpy as np
+import pytest
+
+from poserefine.errors import InputError
+from poserefine.geometry.pose import Pose, perturb_pose
+from poserefine.losses import LossWeights
+from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
+from poserefine.refine.refiner import _Hypothesis
+
+
+def _feed(losses, schedule):
+    pose = Pose(np.eye(3), np.array([0.0, 0.0, 1.0]))
+    h = _Hypothesis("initial pose", pose, np.ones((2, 2), bool), "given", [], "completed", pose)
+    scales = []
+    for it, loss in enumerate(losses):
+        if not h.running:
+            break
+        h.record({"iter": it, "total": loss})
+        h.follow_schedule(schedule, it)
+        scales.append(h.step_scale)
+    return h, scales
+
+
+def test_a_steadily_falling_loss_keeps_full_steps():
+    h, scales = _feed([1.0 / (1 + 0.1 * i) for i in range(100)], StepSchedule(patience=8))
+    assert h.running and set(scales) == {1.0}
+
+
+def test_a_flat_loss_halves_the_step_each_window_then_converges():
+    sched = StepSchedule(patience=5, decay=0.5, min_scale=0.1)
+    h, scales = _feed([2.0] * 100, sched)
+    # windows end at 5, 10, ...: the first sets the reference, each later one halves the step; 1/16 < 0.1 stops
+    assert scales[9] == 0.5 and scales[14] == 0.25 and scales[19] == 0.125
+    assert h.status == "converged" and len(h.log) == 25 and not h.running
+    assert "converged at iteration 24" in h.message
+
+
+def test_an_early_overshoot_does_not_count_as_a_plateau():
+    # the optimiser's first steps overshoot: the best loss comes early, while the window means keep falling
+    losses = [3.0, 1.0] + [2.0 - 0.02 * i for i in range(60)]
+    h, scales = _feed(losses, StepSchedule(patience=8))
+    assert h.running and set(scales) == {1.0}
+
+
+def test_without_stop_the_smallest_step_is_kept():
+    h, scales = _feed([2.0] * 80, StepSchedule(patience=5, min_scale=0.1, stop=False))
+    assert h.running and scales[-1] == 0.1 and math.isclose(min(scales), 0.1)
+
+
+def test_bad_schedule_names_the_input():
+    with pytest.raises(InputError, match="schedule"):
+        StepSchedule(decay=1.5)
+
+
+def test_adam_with_the_schedule_converges_early_near_the_truth(case):
+    """On the real frame, from 10-20 deg / 1-3 cm: it stops before the cap and ends as close as 200 constant steps
+    of the default optimiser."""
+    frame, mesh, inst, mask = case
+    gt = GroundTruth(inst.pose, True)
+    init = perturb_pose(inst.pose, np.random.default_rng(1001), (10, 20), (0.01, 0.03))
+    weights = LossWeights(perceptual=0.0)
+    fast = Refiner(RefineConfig(iters=200, weights=weights, optimizer="adam", schedule=StepSchedule()))
+    res = fast.refine(frame, mesh, init, mask, gt)
+    assert res.status == "converged" and len(res.iterations) < 150
+    best = res.iterations[res.best_iter]
+    assert best["trans_err_mm"] < 1.5 and best["rot_err_deg"] < 2.0
