@@ -1,10 +1,18 @@
-"""Seconds per frame of `Refiner.refine` at the defaults (200 iterations, 256 x 256 crop), with a per-stage breakdown.
+"""Seconds per frame of `Refiner.refine`, per stage, and the accuracy of each timed configuration, against ICP.
 
-Usage: python benchmarks/refine.py [--iters 200] [--repeats 2] [--threads N]
+Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,14,21] [--perceptual]
 
-Runs on the bundled sample's foam brick (16k faces) from a perturbed pose, with all terms but the perceptual one
-(no ImageNet weights can be downloaded here), and then with the perceptual term on a randomly initialised AlexNet of
-the same architecture: its cost is what is measured, not its value.
+On each of the sample's three objects (the foam brick's mesh has 16k faces) from the same ``--n`` seeded starts
+(10-20 deg, 1-3 cm), one frame at a time, it times:
+
+- ``default``: ``Refiner`` at its defaults (Adam, the converge schedule; ``--iters`` is the cap);
+- ``fixed``: exactly ``--iters`` constant steps of RAdam + Lookahead (the loop before the schedule);
+- ``icp``: Open3D point-to-plane ICP (``poserefine.refine.icp``).
+
+It prints seconds per frame, the ratios to ICP, ms per iteration per stage, and for each configuration ADD(-S)
+recall at 0.1 / 0.02 d and the median errors, so a faster configuration cannot hide a less accurate one. All terms
+but the perceptual one (no ImageNet weights here); ``--perceptual`` adds it on a randomly initialised AlexNet of the
+same architecture, for timing only. Note the machine's load (printed): other busy processes change every figure.
 """
 
 from __future__ import annotations
@@ -18,50 +26,74 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
+from poserefine.geometry.pose import perturb_pose
 from poserefine.io.bop import BopDataset
 from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
-from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
+from poserefine.refine.icp import icp_refine
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
+CONFIGS = {"default": {}, "fixed": {"optimizer": "radam_lookahead", "schedule": None}}
+
+
+def random_alexnet() -> PerceptualLoss:
+    """A PerceptualLoss on an untrained AlexNet: the cost of the term, not its value."""
+    loss = PerceptualLoss.__new__(PerceptualLoss)
+    torch.nn.Module.__init__(loss)
+    loss.net = AlexNetFeatures().eval().requires_grad_(False)
+    return loss
+
+
+def accuracy(poses, gt, mesh, symmetric: bool) -> str:
+    pts = mesh.vertices.astype(np.float64)
+    e = np.array([(adds_error if symmetric else add_error)(p.R, p.t, gt.R, gt.t, pts) / mesh.diameter for p in poses])
+    rot = np.median([rotation_error_deg(p.R, gt.R) for p in poses])
+    trans = np.median([1e3 * translation_error(p.t, gt.t) for p in poses])
+    return f"ADD(-S) <0.1d {np.mean(e < 0.1):4.0%} <0.02d {np.mean(e < 0.02):4.0%}, median {rot:5.2f} deg {trans:5.2f} mm"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--iters", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    ap.add_argument("--obj", default="8,14,21")
+    ap.add_argument("--perceptual", action="store_true", help="time the perceptual term too (random AlexNet)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     if args.threads:
         torch.set_num_threads(args.threads)
-    ds = BopDataset(SAMPLE)
+    ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
-    inst = next(i for i in ds.instances(1, 1) if i.obj_id == 21)
-    mesh, mask = ds.mesh(21), ds.load_mask_visib(inst)
-    init = perturb_pose(inst.pose, np.random.default_rng(0))
-    print(f"torch threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f}, {mesh.num_faces} faces")
-
-    random_alexnet = PerceptualLoss.__new__(PerceptualLoss)
-    torch.nn.Module.__init__(random_alexnet)
-    random_alexnet.net = AlexNetFeatures().eval().requires_grad_(False)
-    for label, weights, perceptual in (
-        ("all terms but perceptual", LossWeights(perceptual=0.0), None),
-        ("all terms (perceptual on a random AlexNet, for timing)", LossWeights(), random_alexnet),
-    ):
-        refiner = Refiner(RefineConfig(iters=args.iters, weights=weights), perceptual)
-        refiner.refine(frame, mesh, init, mask)  # warm-up
-        runs = []
-        for _ in range(args.repeats):
-            start = time.perf_counter()
-            res = refiner.refine(frame, mesh, init, mask)
-            runs.append((time.perf_counter() - start, res.timings))
-        wall, timings = min(runs, key=lambda r: r[0])
-        print(f"\n{label}: {wall:.2f} s per frame ({args.iters} iterations, best of {args.repeats})")
-        other = wall - sum(timings.values())
-        for stage, sec in sorted(timings.items(), key=lambda kv: -kv[1]):
-            print(f"  {stage:<18} {sec:7.2f} s  {1e3 * sec / (args.iters + 1):7.1f} ms/iter")
-        print(f"  {'other':<18} {other:7.2f} s")
+    weights = LossWeights() if args.perceptual else LossWeights(perceptual=0.0)
+    perceptual = random_alexnet() if args.perceptual else None
+    print(f"torch threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs), "
+          f"{args.n} starts per object, perceptual {'on (random AlexNet)' if args.perceptual else 'off'}")
+    for obj_id in (int(o) for o in args.obj.split(",")):
+        inst = next(i for i in ds.instances(1, 1) if i.obj_id == obj_id)
+        mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
+        starts = [perturb_pose(gt, np.random.default_rng(1000 + s), (10, 20), (0.01, 0.03)) for s in range(args.n)]
+        t0 = time.perf_counter()
+        icp = [icp_refine(frame, mesh, p, mask) for p in starts]
+        icp_s = (time.perf_counter() - t0) / args.n
+        print(f"\nobj {obj_id} ({mesh.num_faces} faces): icp {icp_s:6.2f} s/frame; {accuracy(icp, gt, mesh, ds.is_symmetric(obj_id))}")
+        for name, extra in CONFIGS.items():
+            refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, **extra), perceptual)
+            refiner.refine(frame, mesh, starts[0], mask)  # warm-up (caches, first-call costs)
+            results, stages = [], {}
+            t0 = time.perf_counter()
+            for p in starts:
+                results.append(refiner.refine(frame, mesh, p, mask))
+            seconds = (time.perf_counter() - t0) / args.n
+            steps = sum(len(r.iterations) for r in results)
+            for r in results:
+                for stage, sec in r.timings.items():
+                    stages[stage] = stages.get(stage, 0.0) + sec
+            per_iter = ", ".join(f"{k} {1e3 * v / steps:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
+            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} evaluated poses; "
+                  f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
+            print(f"           ms per evaluated pose: {per_iter}", flush=True)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import warnings
 
@@ -33,6 +34,15 @@ FLAGS = {
     # train
     "image_size": "--image-size",
 }
+
+
+def refinement_threads() -> None:
+    """One torch thread for the refinement commands, unless the user set ``OMP_NUM_THREADS`` (see ``cli/__init__``):
+    their many small ops gain little from a second thread and lose much beside other busy processes."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def error_line(exc: InputError) -> str:

@@ -10,7 +10,7 @@ from poserefine.losses.objective import OBJECTIVES
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
 from poserefine.runs.report import summary_lines
 
-from .common import IterationBar, handle_errors
+from .common import IterationBar, handle_errors, refinement_threads
 
 
 @click.command("demo")
@@ -32,6 +32,7 @@ def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Pa
     Writes OUT/init.csv and, like `poserefine refine`, refined.csv, refined.json, iterations.csv, curves.png and
     overlay.png, plus the evaluation tables init_eval.md and refined_eval.md.
     """
+    refinement_threads()
     case = prepare_demo(out_dir, sample)
     click.echo(f"sample: {case.dataset.root} (scene 1, image 1, obj {DEMO_OBJ_ID}); initial pose = ground truth "
                f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}")

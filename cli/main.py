@@ -27,3 +27,7 @@ def cli() -> None:
 
 for command in (batch_cmd, demo_cmd, eval_cmd, finetune_cmd, merge_cmd, predict_cmd, refine_cmd, render_cmd, study_cmd, synth_cmd, train_cmd):
     cli.add_command(command)
+
+
+if __name__ == "__main__":  # python -m poserefine.cli.main, and torchrun -m poserefine.cli.main
+    cli()

@@ -42,14 +42,13 @@ def refine_options(fn):
     options = [
         click.option("--iters", type=int, default=200, show_default=True,
                      help="Most optimisation steps (with --schedule converge a refinement stops once converged)."),
-        click.option("--schedule", type=click.Choice(["constant", "converge"]), default="constant", show_default=True,
-                     help="constant: constant steps for exactly --iters steps; converge: a hypothesis's step halves "
-                          "when its mean loss stops falling, and it stops once the step is small (with --optimizer "
-                          "adam about half the steps)."),
+        click.option("--schedule", type=click.Choice(["converge", "constant"]), default="converge", show_default=True,
+                     help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops once "
+                          "the step is small; constant: constant steps for exactly --iters steps."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
-        click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="radam_lookahead",
-                     show_default=True, help="radam_lookahead (Self6D's) stays at a good start; adam converges in fewer "
-                                             "steps but less precisely near the optimum."),
+        click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="adam",
+                     show_default=True, help="adam: about half the steps of radam_lookahead (Self6D's) with the "
+                                             "converge schedule."),
         click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable)."),
         click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable)."),
         click.option("--aggregate", type=click.Choice(["product", "nearest"]), default="product", show_default=True,
@@ -80,7 +79,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
                         geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
-                        schedule: str = "constant") -> RefineConfig:
+                        schedule: str = "converge") -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
                         appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None)

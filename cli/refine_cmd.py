@@ -15,7 +15,7 @@ from poserefine.refine import GroundTruth, Refiner
 from poserefine.runs.initial import network_initial_pose
 from poserefine.runs.report import summary_lines, write_refine_outputs
 
-from .common import IterationBar, handle_errors
+from .common import IterationBar, handle_errors, refinement_threads
 from .options import config_from_options, refine_options
 
 
@@ -49,6 +49,7 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
     curves.png and overlay.png (ground truth blue, initial red, refined green) and prints a summary.
     """
+    refinement_threads()
     if (K_text is None) == (camera is None):
         raise InputError("--K/--camera", "give exactly one of --K or --camera")
     if camera is not None:

@@ -67,7 +67,8 @@ class Lookahead(torch.optim.Optimizer):
 
 
 def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") -> torch.optim.Optimizer:
-    """``"radam_lookahead"`` (default, as in Self6D) or ``"adam"``; ``param_groups`` carry their own ``lr``."""
+    """``"adam"``, ``"adam_lookahead"``, ``"radam_lookahead"`` (as in Self6D) or ``"radam"``; ``param_groups`` carry
+    their own ``lr``."""
     groups = list(param_groups)
     if name == "radam_lookahead":
         return Lookahead(torch.optim.RAdam(groups))
@@ -75,7 +76,9 @@ def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") 
         return torch.optim.RAdam(groups)
     if name == "adam":
         return torch.optim.Adam(groups)
-    raise ValueError(f"unknown optimizer {name!r}; use radam_lookahead, radam or adam")
+    if name == "adam_lookahead":
+        return Lookahead(torch.optim.Adam(groups))
+    raise ValueError(f"unknown optimizer {name!r}; use adam, adam_lookahead, radam_lookahead or radam")
 
 
 @torch.no_grad()

@@ -70,8 +70,8 @@ class StepSchedule:
 
     patience: int = 8
     warmup: int = 10
-    decay: float = 0.5
-    min_scale: float = 0.1
+    decay: float = 0.3
+    min_scale: float = 0.03
     min_improvement: float = 1e-3
     stop: bool = True
 
@@ -112,7 +112,8 @@ class RefineConfig:
     """
 
     iters: int = 200
-    optimizer: str = "radam_lookahead"
+    # with the converge schedule, Adam reaches the optimum in about half the steps of RAdam + Lookahead
+    optimizer: str = "adam"
     lr_rot: float = 0.03
     lr_trans: float = 0.002
     weights: LossWeights = field(default_factory=LossWeights)
@@ -132,9 +133,8 @@ class RefineConfig:
     # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
     objective: str | Objective = "unbiased"
     appearance: str = "auto"
-    # constant steps for all ``iters`` by default: with RAdam + Lookahead the schedule hardly stops earlier, and
-    # Adam with it, twice as fast, moves a start at the truth by more than 0.5 deg (docs/results.md)
-    schedule: StepSchedule | None = None
+    # stop once converged; None: constant steps for exactly ``iters`` (the loop before the schedule existed)
+    schedule: StepSchedule | None = field(default_factory=StepSchedule)
 
     def __post_init__(self) -> None:
         resolve_objective(self.objective)
@@ -241,7 +241,7 @@ class _Hypothesis:
         if self.step_scale >= schedule.min_scale:
             return
         if schedule.stop:
-            self.stop("converged", f"converged at iteration {it} (the mean loss stopped falling at the smallest step)")
+            self.stop("converged", f"at iteration {it} the mean loss stopped falling at the smallest step")
         else:
             self.step_scale = schedule.min_scale
 
@@ -444,7 +444,9 @@ class Refiner:
             self._check_poses(hyps, R, t, frame, it)
             if not any(h.running for h in hyps):
                 break
-            total, terms, out = compare(window, rmesh, R, t, loss, cfg.seed + it, aggregate=cfg.silhouette_aggregate,
+            # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
+            # normalised steps followed the noise near the optimum
+            total, terms, out = compare(window, rmesh, R, t, loss, cfg.seed, aggregate=cfg.silhouette_aggregate,
                                         sigma=cfg.sigma, timings=timings)
             for h, covered in zip(hyps, out.hard_mask.flatten(1).any(1).tolist()):
                 if h.running and not covered:

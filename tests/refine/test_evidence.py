@@ -1,4 +1,4 @@
-"""Issue evidence: 20 seeded perturbed initial poses of the sample's foam brick, 200 iterations at the defaults.
+"""Issue evidence: 20 seeded perturbed initial poses of the sample's foam brick, at the defaults (at most 200 steps).
 
 Perturbations: rotation 10-20 deg about a random axis, translation 1-3 cm with z weighted x2. Criteria: at least 80%
 of the refined poses have ADD(-S) < 0.1 x diameter, from at most 30% initially, and the median rotation and translation
@@ -39,4 +39,6 @@ def test_refinement_from_20_perturbed_poses(ycbv):
     assert add0 <= 0.3
     assert add1 >= 0.8 and adds1 >= 0.8
     assert rot1 <= 0.5 * rot0 and trans1 <= 0.5 * trans0
-    assert all(r.status == "completed" for r in results)
+    # the default schedule stops each hypothesis once converged, before the cap of 200
+    assert all(r.status in ("completed", "converged") for r in results)
+    assert np.mean([len(r.iterations) - 1 for r in results]) < 150

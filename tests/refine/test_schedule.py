@@ -37,7 +37,7 @@ def test_a_flat_loss_halves_the_step_each_window_then_converges():
     # windows end at 5, 10, ...: the first sets the reference, each later one halves the step; 1/16 < 0.1 stops
     assert scales[9] == 0.5 and scales[14] == 0.25 and scales[19] == 0.125
     assert h.status == "converged" and len(h.log) == 25 and not h.running
-    assert "converged at iteration 24" in h.message
+    assert "at iteration 24" in h.message
 
 
 def test_an_early_overshoot_does_not_count_as_a_plateau():

@@ -57,7 +57,7 @@ def occluded_scene(brick: Mesh):
     return (rgb * 255).round().astype(np.uint8), depth.astype(np.float32), visible
 
 
-def _refine(scene, terms, objective, iters=60, noise=0.0, start=TRUTH, mesh=None, **extra):
+def _refine(scene, terms, objective, iters=200, noise=0.0, start=TRUTH, mesh=None, **extra):
     rgb, depth, visible = scene
     if noise:
         depth = depth + np.random.default_rng(0).normal(0.0, noise, depth.shape).astype(np.float32)
@@ -123,7 +123,8 @@ def test_appearance_terms_only_with_appearance(scene, brick):
 def test_a_good_start_is_not_made_worse(scene, brick):
     rgb, depth, visible = scene
     starts = [perturb_pose(TRUTH, np.random.default_rng(seed), (0.5, 2.0), (0.001, 0.005)) for seed in range(5)]
-    refiner = Refiner(RefineConfig(iters=60, objective="unbiased", weights=LossWeights(perceptual=0.0), **FAST))
+    # the default cap: the default refiner stops once converged (55-90 steps here)
+    refiner = Refiner(RefineConfig(iters=200, objective="unbiased", weights=LossWeights(perceptual=0.0), **FAST))
     results = refiner.refine_hypotheses(Frame(rgb, K, depth), brick, starts, mask=visible)
     for start, result in zip(starts, results):
         assert _drift(result.pose)[0] <= _drift(start)[0] and _drift(result.pose)[1] <= _drift(start)[1], (

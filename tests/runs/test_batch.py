@@ -16,7 +16,7 @@ from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_result
 from poserefine.errors import InputError
 from poserefine.losses import LossWeights
 from poserefine.geometry.pose import Pose
-from poserefine.refine import RefineConfig
+from poserefine.refine import RefineConfig, StepSchedule
 from poserefine.runs.study import perturbed_estimates
 
 FAST = RefineConfig(iters=3, weights=LossWeights().without("perceptual"), geom_max_points=300)
@@ -180,8 +180,10 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
     spec, ds, ests = sample
     stray = PoseEstimate(1, 1, 5, ests[0].pose, 0.5)  # a failed record too
     items = plan_batch(ds, [ests[2], stray], "mask_visib")
-    # a version-1 run had the paper's objective and compared appearance on every mesh (before those options)
-    config = dataclasses.replace(FAST, iters=1, objective="paper", appearance="on")
+    # a version-1 run had the paper's objective, compared appearance on every mesh and ran constant steps of RAdam +
+    # Lookahead (before those options and defaults)
+    config = dataclasses.replace(FAST, iters=1, objective="paper", appearance="on", schedule=None,
+                                 optimizer="radam_lookahead")
     out = tmp_path / "old"
     run_batch(ds, items, BatchSettings(spec, config), out, progress=False, evaluate=False)
     before = {name: (out / name).read_text() for name in ("results.csv", "init.csv", "instances.csv")}
@@ -195,6 +197,8 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
     # so is today's default objective, whose default differs from the behaviour before it existed
     with pytest.raises(InputError, match=r"config.objective"):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, objective="unbiased")), out, progress=False)
+    with pytest.raises(InputError, match=r"config.schedule"):
+        run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, schedule=StepSchedule())), out, progress=False)
 
 
 def test_records_read_back_as_written_and_refuse_newer_versions(sample, tmp_path):
