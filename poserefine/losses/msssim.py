@@ -74,6 +74,10 @@ class ReferencePyramid:
     means: list[Tensor]
     squares: list[Tensor]
 
+    def select(self, rows: Tensor) -> "ReferencePyramid":
+        """The pyramid of the images ``rows`` (a ``(K,)`` long index) of the batch."""
+        return ReferencePyramid(*([x[rows] for x in xs] for xs in (self.images, self.means, self.squares)))
+
 
 def reference_pyramid(x: Tensor, levels: int = len(MS_SSIM_WEIGHTS)) -> ReferencePyramid:
     """Prepare ``x`` ``(B, C, H, W)`` for :func:`ms_ssim` (no gradient is kept through it)."""

@@ -78,6 +78,22 @@ class SensorCache:
     soft_target: Tensor | None = None
     occlusion_tolerance: float | None = None
 
+    def select(self, rows: list[int]) -> "SensorCache":
+        """The cache of the images ``rows`` of the batch (each image's entries are its own)."""
+        idx = torch.as_tensor(rows, dtype=torch.long)
+
+        def pick(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x[idx.to(x.device)]
+
+        return SensorCache(
+            ab=pick(self.ab),
+            pyramid=None if self.pyramid is None else self.pyramid.select(idx.to(self.pyramid.images[0].device)),
+            clouds=None if self.clouds is None else [self.clouds[k] for k in rows],
+            features=None if self.features is None else [pick(f) for f in self.features],
+            soft_target=pick(self.soft_target),
+            occlusion_tolerance=self.occlusion_tolerance,
+        )
+
 
 class SelfLoss(nn.Module):
     """The self-supervised loss; returns the weighted total ``(B,)`` and each unweighted term ``(B,)``.

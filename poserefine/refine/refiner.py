@@ -295,6 +295,40 @@ def _pose_errors(gt: GroundTruth, mesh: Mesh) -> Callable[[Pose], dict[str, floa
     return errors
 
 
+class _RunningComparison:
+    """Renders and compares only the hypotheses still running (stopped ones would be wasted work), and returns the
+    loss of every hypothesis in the batch order (0 for stopped ones)."""
+
+    def __init__(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, loss: SelfLoss,
+                 cfg: RefineConfig):
+        self.hyps, self.window, self.rmesh, self.loss, self.cfg = hyps, window, rmesh, loss, cfg
+        self._rows: list[int] = list(range(len(hyps)))
+        self._sub = window
+
+    def compare(self, R: Tensor, t: Tensor, timings: dict[str, float]) -> tuple[Tensor, dict[str, Tensor], list[bool]]:
+        """Total ``(B,)``, each term ``(B,)`` and whether each hypothesis's render covers a pixel (True if stopped)."""
+        rows = [k for k, h in enumerate(self.hyps) if h.running]
+        if rows != self._rows:
+            self._rows, self._sub = rows, self.window.select(rows)
+        idx = torch.as_tensor(rows, dtype=torch.long, device=R.device)
+        full = len(rows) == len(self.hyps)
+        # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
+        # normalised steps followed the noise near the optimum
+        total, terms, out = compare(self._sub, self.rmesh, R if full else R[idx], t if full else t[idx], self.loss,
+                                    self.cfg.seed, aggregate=self.cfg.silhouette_aggregate, sigma=self.cfg.sigma,
+                                    timings=timings)
+        covered = [True] * len(self.hyps)
+        for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
+            covered[k] = c
+        if full:
+            return total, terms, covered
+
+        def scatter(x: Tensor) -> Tensor:
+            return x.new_zeros(len(self.hyps)).index_copy(0, idx, x)
+
+        return scatter(total), {name: scatter(v) for name, v in terms.items()}, covered
+
+
 class Refiner:
     """Refines object poses in single frames with L_self (Self6D).
 
@@ -439,16 +473,14 @@ class Refiner:
         t = t_init.clone().requires_grad_(True)
         opt = make_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}], cfg.optimizer)
         timings: dict[str, float] = {}
+        running = _RunningComparison(hyps, window, rmesh, loss, cfg)
         for it in range(cfg.iters + 1):
             R = rotvec_to_matrix(w) @ R0
             self._check_poses(hyps, R, t, frame, it)
             if not any(h.running for h in hyps):
                 break
-            # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
-            # normalised steps followed the noise near the optimum
-            total, terms, out = compare(window, rmesh, R, t, loss, cfg.seed, aggregate=cfg.silhouette_aggregate,
-                                        sigma=cfg.sigma, timings=timings)
-            for h, covered in zip(hyps, out.hard_mask.flatten(1).any(1).tolist()):
+            total, terms, covered_rows = running.compare(R, t, timings)
+            for h, covered in zip(hyps, covered_rows):
                 if h.running and not covered:
                     h.stop("empty-render", f"iteration {it}: the object left the crop window (empty render)")
             if not any(h.running for h in hyps):

@@ -151,6 +151,13 @@ class ComparisonWindow:
     sensor_depth: Tensor | None
     cache: SensorCache
 
+    def select(self, rows: list[int]) -> "ComparisonWindow":
+        """The windows ``rows`` only (the hypotheses still running, say), with their part of the cache."""
+        idx = torch.as_tensor(rows, dtype=torch.long, device=self.K.device)
+        return ComparisonWindow([self.boxes[k] for k in rows], self.size, self.K[idx], self.sensor_rgb[idx],
+                                self.target_mask[idx], None if self.sensor_depth is None else self.sensor_depth[idx],
+                                self.cache.select(rows))
+
     @classmethod
     def from_frame(
         cls,

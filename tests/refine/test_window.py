@@ -148,3 +148,24 @@ def _silhouette(rmesh, R, t, frame) -> np.ndarray:
     K = torch.as_tensor(frame.K, dtype=torch.float32)
     with torch.no_grad():
         return render(rmesh, R, t, K, frame.width, frame.height).hard_mask[0].numpy()
+
+
+def test_a_selected_window_compares_as_the_rows_of_the_whole(case):
+    """The refiner compares only the hypotheses still running: window.select(rows) gives those rows' losses."""
+    from poserefine.geometry.pose import perturb_pose
+
+    frame, mesh, inst, mask = case
+    loss = SelfLoss(FAST, None, 300, soft_mask_target=True)
+    poses = [perturb_pose(inst.pose, np.random.default_rng(s), (2, 6), (0.003, 0.01)) for s in range(3)]
+    R = torch.as_tensor(np.stack([p.R for p in poses]), dtype=torch.float32)
+    t = torch.as_tensor(np.stack([p.t for p in poses]), dtype=torch.float32)
+    window = ComparisonWindow.from_frame(frame, [mask] * 3, None, 176, 1.5, loss, seed=3, occlusion_tolerance=0.01)
+    rmesh = cached_render_mesh(mesh, torch.device("cpu"))
+    total, terms, _ = compare(window, rmesh, R, t, loss, 3)
+    part = window.select([2, 0])
+    sub_total, sub_terms, _ = compare(part, rmesh, R[[2, 0]], t[[2, 0]], loss, 3)
+    assert part.boxes == [window.boxes[2], window.boxes[0]] and len(part.cache.clouds) == 2
+    assert torch.allclose(sub_total, total[[2, 0]], rtol=1e-5)
+    assert set(sub_terms) == set(terms) == {"mask", "ab", "ms_ssim", "geom"}
+    for name in terms:
+        assert torch.allclose(sub_terms[name], terms[name][[2, 0]], rtol=1e-5, atol=1e-7), name
