@@ -26,15 +26,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
 from poserefine.io.bop import BopDataset
 from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.icp import icp_refine
 
+from refine_accuracy import FIXED, LEVELS, scores  # benchmarks/refine_accuracy.py
+
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
-CONFIGS = {"default": {}, "fixed": {"optimizer": "radam_lookahead", "schedule": None}}
+CONFIGS = {"default": {}, "fixed": FIXED}
 
 
 def random_alexnet() -> PerceptualLoss:
@@ -46,11 +47,9 @@ def random_alexnet() -> PerceptualLoss:
 
 
 def accuracy(poses, gt, mesh, symmetric: bool) -> str:
-    pts = mesh.vertices.astype(np.float64)
-    e = np.array([(adds_error if symmetric else add_error)(p.R, p.t, gt.R, gt.t, pts) / mesh.diameter for p in poses])
-    rot = np.median([rotation_error_deg(p.R, gt.R) for p in poses])
-    trans = np.median([1e3 * translation_error(p.t, gt.t) for p in poses])
-    return f"ADD(-S) <0.1d {np.mean(e < 0.1):4.0%} <0.02d {np.mean(e < 0.02):4.0%}, median {rot:5.2f} deg {trans:5.2f} mm"
+    s = scores(poses, gt, mesh.vertices.astype(np.float64), mesh.diameter, symmetric)
+    return (f"ADD(-S) <0.1d {s['add_s_recall_0.1d']:4.0%} <0.02d {s['add_s_recall_0.02d']:4.0%}, median "
+            f"{s['median_rot_deg']:5.2f} deg {s['median_trans_mm']:5.2f} mm")
 
 
 def main() -> None:
@@ -73,7 +72,7 @@ def main() -> None:
     for obj_id in (int(o) for o in args.obj.split(",")):
         inst = next(i for i in ds.instances(1, 1) if i.obj_id == obj_id)
         mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
-        starts = [perturb_pose(gt, np.random.default_rng(1000 + s), (10, 20), (0.01, 0.03)) for s in range(args.n)]
+        starts = [perturb_pose(gt, np.random.default_rng(1000 + s), *LEVELS["small"]) for s in range(args.n)]
         t0 = time.perf_counter()
         icp = [icp_refine(frame, mesh, p, mask) for p in starts]
         icp_s = (time.perf_counter() - t0) / args.n

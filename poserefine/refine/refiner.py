@@ -54,13 +54,14 @@ class StepSchedule:
     ``patience`` before; when it has not fallen by more than ``min_improvement`` of it, the hypothesis's step (on
     top of the optimiser's learning rates) is multiplied by ``decay``; once it is below ``min_scale`` the hypothesis
     has converged. Window means, not the best loss: the optimisers' first steps overshoot, and the loss can take
-    tens of iterations to come back under an early best while it is falling steadily. Smaller steps near the optimum also make the result more
-    precise than constant steps, which keep circling it.
+    tens of iterations to come back under an early best while it is falling steadily. Smaller steps near the optimum
+    also keep the pose from circling it as constant steps do.
 
     Attributes:
         patience: length of the compared windows, evaluated poses.
         warmup: the step grows linearly to full size over the first this many iterations (1: no ramp; RAdam has its
-            own warm-up, Adam's first steps are full-size whatever the gradient, which throws a start at the optimum off).
+            own warm-up, Adam's first steps are full-size whatever the gradient, which throws a start at the optimum
+            off).
         decay: factor applied at each plateau.
         min_scale: converged below this step scale.
         min_improvement: relative fall of the window mean that counts as progress.
@@ -77,12 +78,18 @@ class StepSchedule:
 
     def __post_init__(self) -> None:
         if self.patience < 1 or self.warmup < 1 or not 0.0 < self.decay < 1.0 or not 0.0 < self.min_scale <= 1.0:
-            raise InputError("schedule", f"needs patience >= 1, warmup >= 1, 0 < decay < 1 and 0 < min_scale <= 1, got {self}")
+            raise InputError("schedule",
+                             f"needs patience >= 1, warmup >= 1, 0 < decay < 1 and 0 < min_scale <= 1, got {self}")
+
+    def warmup_factor(self, it: int) -> float:
+        """The fraction of the full step taken at step ``it`` (counting from 0) of the warm-up ramp."""
+        return min(1.0, (it + 1) / self.warmup)
 
 
 @dataclass
 class RefineConfig:
-    """Settings of the refinement loop (defaults: the paper's loss weights, 200 iterations, RAdam + Lookahead).
+    """Settings of the refinement loop (defaults: the paper's loss weights, the unbiased objective, Adam with the
+    converge schedule, at most 200 iterations).
 
     Attributes:
         iters: optimiser steps (``iters + 1`` poses are evaluated).
@@ -303,15 +310,15 @@ class _RunningComparison:
                  cfg: RefineConfig):
         self.hyps, self.window, self.rmesh, self.loss, self.cfg = hyps, window, rmesh, loss, cfg
         self._rows: list[int] = list(range(len(hyps)))
-        self._sub = window
+        self._sub, self._idx = window, torch.arange(len(hyps), device=window.K.device)
 
     def compare(self, R: Tensor, t: Tensor, timings: dict[str, float]) -> tuple[Tensor, dict[str, Tensor], list[bool]]:
         """Total ``(B,)``, each term ``(B,)`` and whether each hypothesis's render covers a pixel (True if stopped)."""
         rows = [k for k, h in enumerate(self.hyps) if h.running]
         if rows != self._rows:
             self._rows, self._sub = rows, self.window.select(rows)
-        idx = torch.as_tensor(rows, dtype=torch.long, device=R.device)
-        full = len(rows) == len(self.hyps)
+            self._idx = torch.as_tensor(rows, dtype=torch.long, device=R.device)
+        idx, full = self._idx, len(rows) == len(self.hyps)
         # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
         # normalised steps followed the noise near the optimum
         total, terms, out = compare(self._sub, self.rmesh, R if full else R[idx], t if full else t[idx], self.loss,
@@ -541,7 +548,8 @@ class Refiner:
             before_w, before_t = w.detach().clone(), t.detach().clone()
             opt.step()
             # each hypothesis's own step size; stopped ones keep their parameters (momentum would move them on)
-            ramp = min(1.0, (it + 1) / sched.warmup) if (sched := self.config.schedule) is not None else 1.0
+            schedule = self.config.schedule
+            ramp = 1.0 if schedule is None else schedule.warmup_factor(it)
             scale = torch.tensor([ramp * h.step_scale if h.running else 0.0 for h in hyps], device=w.device)
             scale_last_step(opt, w, before_w, scale)
             scale_last_step(opt, t, before_t, scale)

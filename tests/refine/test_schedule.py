@@ -69,3 +69,9 @@ def test_adam_with_the_schedule_converges_early_near_the_truth(case):
     assert res.status == "converged" and len(res.iterations) < 150
     best = res.iterations[res.best_iter]
     assert best["trans_err_mm"] < 1.5 and best["rot_err_deg"] < 2.0
+
+
+def test_the_warmup_ramps_the_step_up_to_full_size():
+    sched = StepSchedule(warmup=10)
+    assert [sched.warmup_factor(it) for it in (0, 4, 9, 50)] == [0.1, 0.5, 1.0, 1.0]
+    assert StepSchedule(warmup=1).warmup_factor(0) == 1.0
