@@ -9,6 +9,7 @@ import click
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
 from poserefine.losses.objective import OBJECTIVES
+from poserefine.refine.optim import OPTIMIZERS
 from poserefine.refine.refiner import APPEARANCE_MODES, StepSchedule
 
 
@@ -46,7 +47,7 @@ def refine_options(fn):
                      help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops once "
                           "the step is small; constant: constant steps for exactly --iters steps."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
-        click.option("--optimizer", type=click.Choice(["radam_lookahead", "radam", "adam"]), default="adam",
+        click.option("--optimizer", type=click.Choice(list(OPTIMIZERS)), default="adam",
                      show_default=True, help="adam: about half the steps of radam_lookahead (Self6D's) with the "
                                              "converge schedule."),
         click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable)."),

@@ -1,12 +1,13 @@
-"""Optimisers for pose refinement: RAdam wrapped in Lookahead (the paper's choice, a.k.a. "Ranger"), or Adam."""
+"""Optimisers for pose refinement: Adam or RAdam, either inside Lookahead (RAdam + Lookahead, a.k.a. "Ranger", is the
+paper's choice), and the per-hypothesis scaling of a step."""
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Callable, Iterable
 
 import torch
 
-__all__ = ["Lookahead", "make_optimizer", "scale_last_step"]
+__all__ = ["Lookahead", "OPTIMIZERS", "make_optimizer", "scale_last_step"]
 
 
 class Lookahead(torch.optim.Optimizer):
@@ -66,19 +67,20 @@ class Lookahead(torch.optim.Optimizer):
         self._steps = state["steps"]
 
 
+# name -> the optimiser over the parameter groups (each group carries its own ``lr``)
+OPTIMIZERS: dict[str, Callable[[list[dict]], torch.optim.Optimizer]] = {
+    "adam": lambda groups: torch.optim.Adam(groups),
+    "adam_lookahead": lambda groups: Lookahead(torch.optim.Adam(groups)),
+    "radam_lookahead": lambda groups: Lookahead(torch.optim.RAdam(groups)),  # as in Self6D
+    "radam": lambda groups: torch.optim.RAdam(groups),
+}
+
+
 def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") -> torch.optim.Optimizer:
-    """``"adam"``, ``"adam_lookahead"``, ``"radam_lookahead"`` (as in Self6D) or ``"radam"``; ``param_groups`` carry
-    their own ``lr``."""
-    groups = list(param_groups)
-    if name == "radam_lookahead":
-        return Lookahead(torch.optim.RAdam(groups))
-    if name == "radam":
-        return torch.optim.RAdam(groups)
-    if name == "adam":
-        return torch.optim.Adam(groups)
-    if name == "adam_lookahead":
-        return Lookahead(torch.optim.Adam(groups))
-    raise ValueError(f"unknown optimizer {name!r}; use adam, adam_lookahead, radam_lookahead or radam")
+    """The optimiser :data:`OPTIMIZERS` names; ``param_groups`` carry their own ``lr``."""
+    if name not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {name!r}; use {', '.join(OPTIMIZERS)}")
+    return OPTIMIZERS[name](list(param_groups))
 
 
 @torch.no_grad()

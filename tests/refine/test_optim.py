@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from poserefine.refine import Lookahead, make_optimizer
+from poserefine.refine.optim import OPTIMIZERS
 
 
 def test_lookahead_syncs_every_k_steps_halfway():
@@ -20,7 +21,7 @@ def test_lookahead_syncs_every_k_steps_halfway():
     assert p.item() == pytest.approx(2.0)
 
 
-@pytest.mark.parametrize("name", ["radam_lookahead", "radam", "adam"])
+@pytest.mark.parametrize("name", list(OPTIMIZERS))
 def test_optimizers_minimise_a_quadratic(name):
     x = torch.tensor([1.0, -2.0], requires_grad=True)
     opt = make_optimizer([{"params": [x], "lr": 0.05}], name)
