@@ -38,7 +38,7 @@ from .masks import fallback_mask
 from .optim import make_optimizer, scale_last_step
 from .window import Box, ComparisonWindow, compare
 
-__all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth"]
+__all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth", "StepSchedule"]
 
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
