@@ -6,11 +6,12 @@ import csv
 import io
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from ..io.bop_files import PoseEstimate, write_results_csv
-from ..io.files import atomic_write_text
+from ..io.files import atomic_write_text, staged_outputs
 from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..io.pose_file import pose_to_json
@@ -19,7 +20,7 @@ from ..refine import RefineResult
 from ..viz.curves import plot_refine_curves
 from ..viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
-__all__ = ["write_iterations_csv", "write_refine_outputs", "summary_lines"]
+__all__ = ["write_iterations_csv", "write_refine_outputs", "summary_lines", "REFINE_OUTPUTS"]
 
 
 def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
@@ -35,8 +36,8 @@ def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
-def summary_lines(result: RefineResult) -> list[str]:
-    """A short human summary of a refinement."""
+def summary_lines(result: RefineResult, input_notes: Sequence[str] = ()) -> list[str]:
+    """A short human summary of a refinement (``input_notes``: the warnings about its inputs)."""
     first, best = result.iterations[0], result.iterations[result.best_iter]
     lines = [
         f"status: {result.status} ({result.message}); best iteration {result.best_iter}, {result.seconds:.1f} s",
@@ -49,8 +50,12 @@ def summary_lines(result: RefineResult) -> list[str]:
             f"translation {first['trans_err_mm']:.1f} -> {best['trans_err_mm']:.1f} mm, "
             f"ADD(-S) {first['add_mm']:.1f} -> {best['add_mm']:.1f} mm"
         )
-    lines += [f"note: {n}" for n in result.notes]
+    lines += [f"note: {n}" for n in [*input_notes, *result.notes]]
     return lines
+
+
+REFINE_OUTPUTS = ("refined.csv", "refined.json", "iterations.csv", "curves.png", "overlay.png")
+"""The files of a refinement, written together (staged) by :func:`write_refine_outputs`."""
 
 
 def write_refine_outputs(
@@ -61,12 +66,24 @@ def write_refine_outputs(
     ids: tuple[int, int, int] = (0, 0, 0),
     gt_pose: Pose | None = None,
     device: str = "cpu",
+    input_notes: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Write ``refined.csv`` (one BOP row, time = seconds), ``refined.json``, ``iterations.csv``, ``curves.png`` and
-    ``overlay.png`` (ground truth blue, initial red, refined green) into ``out_dir``."""
-    out = Path(out_dir)
+    ``overlay.png`` (ground truth blue, initial red, refined green) into ``out_dir``.
+
+    All five are written into a staging folder first and moved into ``out_dir`` together once every one is written
+    (:func:`~poserefine.io.files.staged_outputs`): a failure leaves an earlier result there complete and untouched.
+    ``input_notes`` (warnings about the inputs) go first in ``refined.json``'s ``notes``. Returns the final paths.
+    """
+    with staged_outputs(out_dir) as stage:
+        _write_refine_files(stage, result, frame, mesh, ids, gt_pose, device, input_notes)
+    return {name: Path(out_dir) / name for name in REFINE_OUTPUTS}
+
+
+def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mesh, ids: tuple[int, int, int],
+                        gt_pose: Pose | None, device: str, input_notes: Sequence[str]) -> None:
     scene_id, im_id, obj_id = ids
-    paths = {name: out / name for name in ("refined.csv", "refined.json", "iterations.csv", "curves.png", "overlay.png")}
+    paths = {name: out / name for name in REFINE_OUTPUTS}
     write_results_csv(
         paths["refined.csv"],
         [PoseEstimate(scene_id, im_id, obj_id, result.pose, score=float(np.exp(-result.best_loss)), time=result.seconds)],
@@ -76,7 +93,7 @@ def write_refine_outputs(
         "pose": pose_to_json(result.pose), "init_pose": pose_to_json(result.init_pose),
         "status": result.status, "message": result.message, "best_iter": result.best_iter,
         "best_loss": result.best_loss, "iterations_run": len(result.iterations) - 1, "seconds": result.seconds,
-        "mask_source": result.mask_source, "active_terms": list(result.active_terms), "notes": result.notes,
+        "mask_source": result.mask_source, "active_terms": list(result.active_terms), "notes": [*input_notes, *result.notes],
         "crop_box": list(result.crop_box), "timings_s": result.timings,
         "convention": "model-to-camera, OpenCV camera; R row-major; t in metres (t_m) and millimetres (t_mm)",
     }
@@ -89,4 +106,3 @@ def write_refine_outputs(
     layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
         PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
     save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))
-    return paths
