@@ -34,3 +34,19 @@ def require_file(path: str | Path, what: str = "file") -> Path:
     if not p.is_file():
         raise InputError(p, f"{what} is not a regular file")
     return p
+
+
+class InputWarning(UserWarning):
+    """Input that is usable but implausible (8-bit depth, depth far from the pose, a mesh of the wrong size...)."""
+
+
+def warn_input(notes: list[str] | None, source: str | Path | None, problem: str) -> str:
+    """Warn about implausible input (``<source>: <problem>``, shown by the CLI as ``warning: ...``) and append the
+    same line to ``notes`` (the run's record: ``refined.json``, ``instances.csv``); returns the line."""
+    import warnings
+
+    line = problem if source is None else f"{source}: {problem}"
+    warnings.warn(line, InputWarning, stacklevel=2)
+    if notes is not None:
+        notes.append(line)
+    return line

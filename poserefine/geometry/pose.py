@@ -29,13 +29,15 @@ class Pose:
         object.__setattr__(self, "R", np.asarray(self.R, dtype=np.float64).reshape(3, 3))
         object.__setattr__(self, "t", np.asarray(self.t, dtype=np.float64).reshape(3))
 
-    def check(self, source: str | Path | None = None) -> "Pose":
-        """Raise :class:`InputError` for a NaN pose, a non-rotation R or an object behind the camera."""
+    def check(self, source: str | Path | None = None, in_front: bool = True) -> "Pose":
+        """Raise :class:`InputError` for a NaN or infinite pose, an R that is not a rotation (not orthonormal, or a
+        reflection with det -1) or, with ``in_front``, an object behind the camera. Every command checks its poses
+        here (``eval`` without ``in_front``: an estimate behind the camera is a wrong estimate, not bad input)."""
         if not (np.isfinite(self.R).all() and np.isfinite(self.t).all()):
             raise InputError(source, "pose contains NaN or infinite values")
         if abs(np.linalg.det(self.R) - 1.0) > 1e-3 or np.abs(self.R @ self.R.T - np.eye(3)).max() > 1e-3:
             raise InputError(source, "R is not a rotation matrix (det != 1 or not orthonormal)")
-        if self.t[2] <= 0:
+        if in_front and self.t[2] <= 0:
             raise InputError(source, f"object is behind the camera (t_z = {self.t[2]:.4f} m)")
         return self
 

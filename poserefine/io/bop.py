@@ -182,15 +182,17 @@ class BopDataset:
         K, depth_scale = self.camera(scene_id, im_id)
         rgb_path = self.rgb_path(scene_id, im_id)
         rgb = load_rgb(rgb_path)
-        depth = None
+        depth, notes = None, []
         dpath = self.depth_path(scene_id, im_id) if with_depth else None
         if dpath is not None:
             if depth_scale is None:
                 raise InputError(self.scene_dir(scene_id) / SCENE_CAMERA, f"image {im_id} has depth but no depth_scale")
-            depth = load_depth(dpath, depth_scale, allow_empty=allow_empty_depth)
+            depth = load_depth(dpath, depth_scale, allow_empty=allow_empty_depth, notes=notes)
             if depth.shape != rgb.shape[:2]:
                 raise InputError(dpath, f"depth image is {depth.shape[1]}x{depth.shape[0]} but {rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}")
-        return Frame(rgb=rgb, K=K, depth=depth, source=str(rgb_path))
+        elif with_depth:
+            notes.append(f"no depth image for {rgb_path.name} (looked in {rgb_path.parent.parent / 'depth'}): RGB-only")
+        return Frame(rgb=rgb, K=K, depth=depth, source=str(rgb_path), notes=notes)
 
     def instances(self, scene_id: int, im_id: int) -> list[GtInstance]:
         """Ground-truth instances of an image (empty when the scene has no scene_gt.json)."""

@@ -324,16 +324,23 @@ def write_results_csv(path: str | Path, estimates: Iterable[PoseEstimate]) -> No
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def read_results_csv(path: str | Path, check_times: bool = True) -> list[PoseEstimate]:
-    """Read a BOP results CSV (bop_toolkit's ``load_bop_results``); ``t`` converted to metres.
+def read_results_csv(path: str | Path, check_times: bool = True, check_poses: bool = False) -> list[PoseEstimate]:
+    """Read a BOP results CSV (bop_toolkit's ``load_bop_results``); ``t`` converted to metres. A UTF-8 byte order
+    mark (spreadsheet exports) is skipped.
 
     Args:
         check_times: raise when the estimates of one image have different times, as bop_toolkit's evaluation does.
+        check_poses: raise for a pose with NaN or infinite values or an R that is not a rotation
+            (:meth:`Pose.check`; an estimate behind the camera is allowed).
     """
     path = require_file(path, "results CSV")
-    lines = path.read_text().splitlines()
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (not UTF-8); expected a BOP results CSV") from None
     if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:
-        raise InputError(path, f"first line must be the header {RESULTS_HEADER!r}")
+        got = repr(lines[0][:60]) if lines else "an empty file"
+        raise InputError(path, f"first line must be the header {RESULTS_HEADER!r}, got {got}")
     out: list[PoseEstimate] = []
     times: dict[tuple[int, int], float] = {}
     for lineno, line in enumerate(lines[1:], start=2):
@@ -356,7 +363,13 @@ def read_results_csv(path: str | Path, check_times: bool = True) -> list[PoseEst
         if check_times and key in times and abs(times[key] - time) > 1e-9:
             raise InputError(path, f"line {lineno}: time {time} differs from {times[key]} for the same image (scene {scene_id}, image {im_id})")
         times[key] = time
-        out.append(PoseEstimate(scene_id, im_id, obj_id, Pose(R.reshape(3, 3), t * 1e-3), score, time))
+        pose = Pose(R.reshape(3, 3), t * 1e-3)
+        if check_poses:
+            try:
+                pose.check(path, in_front=False)
+            except InputError as exc:
+                raise InputError(path, f"line {lineno}: {exc.problem}") from None
+        out.append(PoseEstimate(scene_id, im_id, obj_id, pose, score, time))
     return out
 
 

@@ -8,13 +8,13 @@ measurement. Intrinsics come from a BOP ``scene_camera.json`` or a small JSON (`
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..errors import InputError, require_file
+from ..errors import InputError, require_file, warn_input
 from .bop_files import decode_depth
 
 __all__ = ["Camera", "Frame", "load_rgb", "load_depth", "load_mask", "load_camera", "parse_K", "load_frame"]
@@ -37,12 +37,14 @@ class Frame:
         K: ``(3, 3)`` float64 intrinsics, OpenCV convention.
         depth: ``(H, W)`` float32 metres, 0 = no measurement; None for RGB-only frames.
         source: a label for messages (usually the RGB path).
+        notes: warnings about the inputs found while reading them (8-bit depth...), for the run's record.
     """
 
     rgb: np.ndarray
     K: np.ndarray
     depth: np.ndarray | None = None
     source: str = "frame"
+    notes: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.rgb.ndim != 3 or self.rgb.shape[2] != 3:
@@ -87,11 +89,16 @@ def load_rgb(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def load_depth(path: str | Path, depth_scale: float = 1.0, allow_empty: bool = False) -> np.ndarray:
+def load_depth(path: str | Path, depth_scale: float = 1.0, allow_empty: bool = False,
+               notes: list[str] | None = None) -> np.ndarray:
     """Read a uint16 depth PNG as ``(H, W)`` float32 **metres**: ``value * depth_scale`` is millimetres, 0 = invalid.
+
+    An 8-bit image is read with a warning (its 255 steps cannot hold a depth range; usually the wrong file), a float
+    TIFF's NaN, infinite and negative values count as no measurement.
 
     Args:
         allow_empty: if False, an image without a single valid pixel raises.
+        notes: where the warnings about the file are recorded as well.
 
     Raises:
         InputError: missing file, not a single-channel 16-bit image, or (unless allowed) no valid pixel at all.
@@ -103,8 +110,15 @@ def load_depth(path: str | Path, depth_scale: float = 1.0, allow_empty: bool = F
         raise InputError(path, f"depth image must be uint16, got {img.dtype}")
     if depth_scale is None or not np.isfinite(depth_scale) or depth_scale <= 0:
         raise InputError(path, f"depth_scale must be a positive number, got {depth_scale}")
+    if img.dtype == np.float32:
+        finite = np.isfinite(img)
+        if not allow_empty and not finite.any():
+            raise InputError(path, "depth image has no finite value (all NaN or infinite)")
+        img = np.where(finite & (img > 0), img, np.float32(0))
     if not allow_empty and not (img > 0).any():
         raise InputError(path, "depth image is all zeros (no valid measurement)")
+    if img.dtype == np.uint8:
+        warn_input(notes, path, "depth image is 8-bit; depth PNGs are uint16 (value x depth_scale = mm)")
     return decode_depth(img, depth_scale)
 
 
@@ -167,16 +181,16 @@ def load_camera(path: str | Path, im_id: int | None = None) -> Camera:
             if str(int(im_id)) not in data:
                 raise InputError(path, f"has no entry for image {im_id}")
             entry = data[str(int(im_id))]
+    if not any(k in entry for k in ("cam_K", "K", "fx")):
+        raise InputError(path, "no intrinsics found (expected cam_K, K or fx/fy/cx/cy)")
     try:
         if "cam_K" in entry:
             K = np.array(entry["cam_K"], np.float64).reshape(3, 3)
         elif "K" in entry:
             K = np.array(entry["K"], np.float64).reshape(3, 3)
-        elif all(k in entry for k in ("fx", "fy", "cx", "cy")):
-            K = np.array([[entry["fx"], 0, entry["cx"]], [0, entry["fy"], entry["cy"]], [0, 0, 1]], np.float64)
         else:
-            raise InputError(path, "no intrinsics found (expected cam_K, K or fx/fy/cx/cy)")
-    except (TypeError, ValueError) as exc:
+            K = np.array([[entry["fx"], 0, entry["cx"]], [0, entry["fy"], entry["cy"]], [0, 0, 1]], np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
         raise InputError(path, f"malformed intrinsics: {exc}") from exc
     scale = entry.get("depth_scale")
     return Camera(_check_K(K, path), None if scale is None else float(scale))
@@ -190,13 +204,13 @@ def load_frame(
 ) -> Frame:
     """Read an RGB(-D) frame; depth in metres. Raises :class:`InputError` on missing files or mismatched sizes."""
     rgb = load_rgb(rgb_path)
-    depth = None
+    depth, notes = None, []
     if depth_path is not None:
-        depth = load_depth(depth_path, depth_scale)
+        depth = load_depth(depth_path, depth_scale, notes=notes)
         if depth.shape != rgb.shape[:2]:
             raise InputError(
                 depth_path,
                 f"depth image is {depth.shape[1]}x{depth.shape[0]} but the RGB image {rgb_path} is "
                 f"{rgb.shape[1]}x{rgb.shape[0]}",
             )
-    return Frame(rgb=rgb, K=K, depth=depth, source=str(rgb_path))
+    return Frame(rgb=rgb, K=K, depth=depth, source=str(rgb_path), notes=notes)

@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from ..data.loading import collate_pose_batch
+from ..errors import InputError
 from ..io.files import atomic_write_text
 from ..model.checkpoint import ObjectSet, read_checkpoint, save_checkpoint
 from ..refine.optim import make_optimizer
@@ -192,7 +193,7 @@ class TrainingRun:
         self.sampler, self.loader = epoch_loader(train_set, cfg.batch_size, self.world, self.rank, cfg.seed, cfg.workers)
         self.steps_per_epoch = len(self.loader)
         if self.steps_per_epoch == 0:
-            raise ValueError(f"{len(train_set)} {what} are fewer than one batch of {cfg.batch_size}")
+            raise InputError("batch_size", f"{len(train_set)} {what} are fewer than one batch of {cfg.batch_size}")
         self.total_steps = self.steps_per_epoch * cfg.epochs
         if self.resume_doc is not None and "train" in self.resume_doc:
             st = self.resume_doc["train"]

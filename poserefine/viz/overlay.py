@@ -17,7 +17,7 @@ from ..io.files import atomic_write
 from ..io.mesh import Mesh
 from ..geometry.pose import Pose
 
-__all__ = ["PoseLayer", "COLORS", "draw_pose_overlay", "save_png", "box_edges"]
+__all__ = ["PoseLayer", "COLORS", "draw_pose_overlay", "save_png", "box_edges", "clip_segment"]
 
 COLORS = {"gt": (40, 90, 255), "init": (230, 40, 40), "refined": (30, 200, 60), "pose": (30, 200, 60)}
 """RGB colours of the paper's figures."""
@@ -39,9 +39,36 @@ class PoseLayer:
         return self.color or COLORS.get(self.label, (255, 200, 0))
 
 
-def _project(mesh_points: np.ndarray, pose: Pose, K: np.ndarray) -> np.ndarray:
+def _project(mesh_points: np.ndarray, pose: Pose, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``(N, 2)`` and camera depths ``(N,)`` of model points."""
     pts = transform_points(torch.from_numpy(pose.R), torch.from_numpy(pose.t), torch.from_numpy(mesh_points).double())
-    return project_points(pts, torch.from_numpy(np.asarray(K, np.float64))).numpy()
+    return project_points(pts, torch.from_numpy(np.asarray(K, np.float64))).numpy(), pts[:, 2].numpy()
+
+
+def clip_segment(a: np.ndarray, b: np.ndarray, width: int, height: int, margin: float = 8.0
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The part of segment ``a``-``b`` (pixels, float) inside the image grown by ``margin`` (Liang-Barsky), or None.
+
+    cv2 draws with 32-bit fixed-point coordinates: a box projected far off the image (a mesh in the wrong units)
+    overflows them, so every segment is clipped first.
+    """
+    lo, hi = np.array([-margin, -margin]), np.array([width + margin, height + margin])
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    for k in range(2):
+        for p, q in ((-d[k], a[k] - lo[k]), (d[k], hi[k] - a[k])):
+            if p == 0:
+                if q < 0:
+                    return None
+                continue
+            r = q / p
+            if p < 0:
+                t0 = max(t0, r)
+            else:
+                t1 = min(t1, r)
+            if t0 > t1:
+                return None
+    return a + t0 * d, a + t1 * d
 
 
 def draw_pose_overlay(
@@ -90,13 +117,14 @@ def draw_pose_overlay(
         m = renders[id(layer)].hard_mask[0].cpu().numpy().astype(np.uint8)
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, layer.rgb, 1, lineType=cv2.LINE_AA)
-        if layer.pose.t[2] <= 0:
-            continue
-        uv = _project(corners, layer.pose, K) - 0.5  # to cv2's integer pixel centres
-        pts = np.round(uv * 16).astype(np.int64)
+        uv, z = _project(corners, layer.pose, K)
+        uv = uv - 0.5  # to cv2's integer pixel centres
         for a, b in box_edges:
-            cv2.line(out, tuple(int(v) for v in pts[a]), tuple(int(v) for v in pts[b]), layer.rgb, thickness,
-                     lineType=cv2.LINE_AA, shift=4)
+            seg = clip_segment(uv[a], uv[b], w, h) if min(z[a], z[b]) > 1e-6 and np.isfinite(uv[[a, b]]).all() else None
+            if seg is None:
+                continue  # off the image, or an edge reaching behind the camera
+            p, q = (tuple(int(v) for v in np.round(e * 16)) for e in seg)
+            cv2.line(out, p, q, layer.rgb, thickness, lineType=cv2.LINE_AA, shift=4)
     y = 18
     for layer in layers:
         cv2.putText(out, layer.label, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
