@@ -27,21 +27,23 @@ import numpy as np
 
 from ..io.bop import BopDataset, GtInstance
 from ..io.bop_files import PoseEstimate, read_mask_pred_info, read_results_csv, write_results_csv
-from ..errors import InputError
+from ..errors import InputError, warn_input
 from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
 from ..io.folder import open_dataset
-from ..io.files import atomic_write_text
+from ..io.files import atomic_write_text, check_output_dir, check_output_file
 from ..io.frame import Frame, load_mask
 from ..io.pose_file import pose_from_json, pose_to_json
 from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
 from .parallel import WorkerCrashed, run_tasks
-from .records import InstanceId, InstanceRecord, count_statuses, read_records, records_to_estimates, write_instance_log
+from .plausibility import check_inputs
+from .records import (InstanceId, InstanceRecord, count_statuses, count_usage, read_records, records_to_estimates,
+                      write_instance_log)
 from ..geometry.pose import Pose
 from ..losses import LossWeights
 from ..refine import GroundTruth, RefineConfig, Refiner
 
 __all__ = [
-    "DatasetSpec", "BatchItem", "BatchSettings", "plan_batch", "shard_items", "parse_shard", "default_masks",
+    "DatasetSpec", "BatchItem", "BatchSettings", "BatchPlan", "plan_batch", "shard_items", "parse_shard", "default_masks",
     "refine_item", "failure_record", "run_batch", "BatchSummary", "merge_results", "MASK_MODES",
 ]
 
@@ -200,6 +202,14 @@ def default_masks(ds: BopDataset) -> str:
     return "fallback"
 
 
+class BatchPlan(list):
+    """The items of :func:`plan_batch` (a list), with ``notes`` on what the plan left out (init rows of no image)."""
+
+    def __init__(self, items: Sequence[BatchItem] = (), notes: Sequence[str] = ()):
+        super().__init__(items)
+        self.notes = list(notes)
+
+
 def plan_batch(
     ds: BopDataset,
     estimates: Sequence[PoseEstimate],
@@ -217,10 +227,21 @@ def plan_batch(
             ``"mask_pred"`` (the split's own ``mask_pred_info.json``), a folder of predicted masks
             (``<scene:06d>/mask_pred_info.json`` or one ``mask_pred_info.json``), or ``"fallback"`` (from depth).
         max_per_object: keep at most this many estimates per object and image, highest score first.
+
+    Returns:
+        a :class:`BatchPlan`; estimates of images the dataset does not have are counted in its ``notes`` and warned
+        about.
     """
     frames = {(f.scene_id, f.im_id) for f in ds.frames(scene_ids)}
     if not frames:
         raise InputError(ds.split_dir, "no frames (with the given scene filter)")
+    every_frame = frames if scene_ids is None else {(f.scene_id, f.im_id) for f in ds.frames()}
+    strays = sorted({(e.scene_id, e.im_id) for e in estimates if (e.scene_id, e.im_id) not in every_frame})
+    notes: list[str] = []
+    if strays:
+        n = sum((e.scene_id, e.im_id) not in every_frame for e in estimates)
+        examples = ", ".join(f"scene {s} image {i}" for s, i in strays[:3]) + (", ..." if len(strays) > 3 else "")
+        warn_input(notes, None, f"{n} initial estimates match no image of the dataset and are left out ({examples})")
     mask_root = None if masks in ("mask_visib", "fallback") else _mask_pred_root(ds, masks)
     groups: dict[tuple[int, int, int], list[PoseEstimate]] = {}
     for e in estimates:
@@ -256,7 +277,7 @@ def plan_batch(
                     gt_R=None if gt is None else tuple(gt.pose.R.reshape(-1)),
                     gt_t=None if gt is None else tuple(gt.pose.t), symmetric=symmetric,
                 ))
-    return items
+    return BatchPlan(items, notes)
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -360,6 +381,8 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
     frame = st.frame(settings.dataset, item.scene_id, item.im_id)
     mesh = ds.mesh(item.obj_id, settings.decimate)
     init = item.init_pose.check(f"initial pose of {item.key}")
+    depth_source = ds.depth_path(item.scene_id, item.im_id) or "depth"
+    notes = check_inputs(mesh, init, frame.K, frame.width, frame.height, frame.depth, depth_source, list(frame.notes))
     mask, mask_note = None, ""
     if item.mask[0] == "given":
         mask = load_mask(item.mask[1], shape=(frame.height, frame.width))
@@ -378,7 +401,7 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
         **item.instance_id(), status=result.status, message=result.message, init=result.init_pose, refined=result.pose,
         best_iter=result.best_iter, best_loss=result.best_loss, init_loss=result.iterations[0]["total"],
         iterations_run=len(result.iterations) - 1, mask_source=result.mask_source, mask_file=mask_note,
-        active_terms=list(result.active_terms), notes=result.notes,
+        active_terms=list(result.active_terms), notes=[*notes, *result.notes],
         gt_idx=None if gt_pose is None else item.gt_idx, errors=errors,
         iterations=result.iterations if settings.log_iterations else None, seconds=time.perf_counter() - start,
     )
@@ -409,6 +432,19 @@ class BatchSummary:
     paths: dict[str, Path]
     tables: list[str] = field(default_factory=list)
     failures: list[tuple[str, str]] = field(default_factory=list)
+    usage: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def usage_lines(self) -> list[str]:
+        """Which masks and loss terms the refined instances used, and which ran RGB-only (no depth image)."""
+        u = self.usage
+        fmt = lambda counts: ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "none"  # noqa: E731
+        lines = [f"masks (M^P): {fmt(u.get('masks', {}))}", f"loss terms: {fmt(u.get('terms', {}))}"]
+        if u.get("rgb_only"):
+            keys = u["rgb_only"]
+            lines.append(f"RGB-only (no depth image, geometric term off): {len(keys)} instances ("
+                         + ", ".join(keys[:5]) + (", ..." if len(keys) > 5 else "") + ")")
+        return lines + [f"note: {n}" for n in self.notes]
 
     @property
     def succeeded(self) -> int:
@@ -493,12 +529,15 @@ def _evaluation_tables(ds: BopDataset, items: Sequence[BatchItem], paths: dict[s
 
 
 def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: Sequence[InstanceRecord],
-                   wall_seconds: float, title: str, tables: list[str]) -> None:
-    """``summary.json`` (counts, times, failures, runs that stopped early) and ``summary.md`` (the same with tables)."""
+                   wall_seconds: float, title: str, tables: list[str], notes: Sequence[str] = ()) -> None:
+    """``summary.json`` (counts, masks and terms used, times, failures, runs that stopped early, notes on the plan)
+    and ``summary.md`` (the same with tables)."""
     statuses = count_statuses(records)
+    usage = count_usage(records)
     refine_s = [r.seconds for r in records if not r.failed]
     summary = {
-        "title": title, "planned": len(items), "finished": len(records), "statuses": statuses,
+        "title": title, "planned": len(items), "finished": len(records), "statuses": statuses, "usage": usage,
+        "notes": list(notes),
         "seconds_per_instance_mean": float(np.mean(refine_s)) if refine_s else math.nan,
         "refine_seconds_total": float(np.sum(refine_s)) if refine_s else 0.0,
         "wall_seconds_this_run": wall_seconds,
@@ -509,7 +548,11 @@ def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: 
     atomic_write_text(paths["summary_json"], json.dumps(summary, indent=2) + "\n")
     md = [f"# {title}", "", f"- planned instances: {len(items)}, finished: {len(records)}",
           "- statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())),
+          "- masks (M^P): " + ", ".join(f"{k} {v}" for k, v in sorted(usage["masks"].items())),
+          "- loss terms: " + ", ".join(f"{k} {v}" for k, v in sorted(usage["terms"].items())),
+          f"- RGB-only (no depth image): {len(usage['rgb_only'])}",
           f"- mean seconds per instance: {summary['seconds_per_instance_mean']:.2f}", ""]
+    md += [f"- note: {n}" for n in notes] + ([""] if notes else [])
     if summary["failures"]:
         md += ["## Failures", ""] + [f"- `{f['key']}`: {f['reason']}" for f in summary["failures"]] + [""]
     for t in tables:
@@ -518,7 +561,8 @@ def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: 
 
 
 def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], records: Sequence[InstanceRecord],
-                  wall_seconds: float, title: str, evaluate_gt: bool = True) -> tuple[dict[str, Path], list[str]]:
+                  wall_seconds: float, title: str, evaluate_gt: bool = True, notes: Sequence[str] = ()
+                  ) -> tuple[dict[str, Path], list[str]]:
     """results.csv, init.csv, instances.csv, summary.json/.md and, with ground truth, the evaluation tables."""
     paths = {"results": out_dir / "results.csv", "init": out_dir / "init.csv", "log": out_dir / "instances.csv",
              "summary_json": out_dir / "summary.json", "summary_md": out_dir / "summary.md"}
@@ -528,7 +572,7 @@ def write_outputs(out_dir: Path, ds: BopDataset, items: Sequence[BatchItem], rec
     tables: list[str] = []
     if evaluate_gt and any(it.gt_R is not None for it in items):
         tables = _evaluation_tables(ds, items, paths, title)
-    _write_summary(paths, items, records, wall_seconds, title, tables)
+    _write_summary(paths, items, records, wall_seconds, title, tables, notes)
     return paths, tables
 
 
@@ -574,6 +618,7 @@ def run_batch(
     flush_seconds: float = 20.0,
     evaluate: bool = True,
     title: str | None = None,
+    notes: Sequence[str] | None = None,
 ) -> BatchSummary:
     """Refine ``items`` (resuming from ``out_dir``), writing every record as it finishes, then the outputs.
 
@@ -588,11 +633,13 @@ def run_batch(
         flush_seconds: rewrite results.csv / instances.csv at most this often while running (and at the end).
         evaluate: with ground truth, evaluate the initial and refined poses (BOP protocol, one estimate per GT).
         title: heading of the summary and tables (default ``<dataset>/<split>``).
+        notes: what the summary should say about the plan (default: the ``notes`` of a :class:`BatchPlan`).
 
     Raises:
         InputError: (``out_dir``) the folder holds a run with other settings and ``overwrite`` is off.
     """
-    out = Path(out_dir)
+    notes = list(getattr(items, "notes", ()) if notes is None else notes)
+    out = check_output_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     records = _resume(out, items, settings, overwrite, run_info)
     skipped = len(records)
@@ -612,12 +659,12 @@ def run_batch(
             bar.close()
     wall = time.perf_counter() - start
     recs = [records[k] for k in sorted(records)]
-    paths, tables = write_outputs(out, ds, items, recs, wall, title, evaluate)
+    paths, tables = write_outputs(out, ds, items, recs, wall, title, evaluate, notes)
     statuses = count_statuses(recs)
     return BatchSummary(
         out_dir=out, planned=len(items), skipped=skipped, refined=len(recs) - skipped, failed=statuses.get("failed", 0),
         crashed=len(sink.crashed), statuses=statuses, wall_seconds=wall, paths=paths, tables=tables,
-        failures=[(r.key, r.message) for r in recs if r.failed] + sink.crashed,
+        failures=[(r.key, r.message) for r in recs if r.failed] + sink.crashed, usage=count_usage(recs), notes=notes,
     )
 
 
@@ -630,25 +677,27 @@ def merge_results(inputs: Sequence[str | Path], out_csv: str | Path) -> tuple[in
     Also writes ``<stem>_instances.csv`` from the folders' instance records. Returns ``(rows, images)``.
 
     Raises:
-        InputError: a missing input, or an image present in two inputs (overlapping shards).
+        InputError: a missing input, an unusable pose, an output that cannot be written, or an image present in
+            two inputs (overlapping shards), whether its instances succeeded or failed.
     """
+    out_csv = check_output_file(out_csv, "out_csv")
     rows: list[PoseEstimate] = []
     records: list[InstanceRecord] = []
     owner: dict[tuple[int, int], Path] = {}
     for inp in inputs:
         p = Path(inp)
         csv_path = p / "results.csv" if p.is_dir() else p
-        ests = read_results_csv(csv_path)
-        for key in {(e.scene_id, e.im_id) for e in ests}:
+        ests = read_results_csv(csv_path, check_poses=True)
+        recs = read_records(p / "instances") if p.is_dir() else []
+        # an image counts whatever its instances' status: one whose instances all failed has no results row
+        for key in sorted({(e.scene_id, e.im_id) for e in ests} | {(r.scene_id, r.im_id) for r in recs}):
             if key in owner:
                 raise InputError(csv_path, f"scene {key[0]} image {key[1]} is also in {owner[key]} (overlapping shards?)")
             owner[key] = csv_path
         rows += ests
-        if p.is_dir():
-            records += read_records(p / "instances")
+        records += recs
     if not inputs:
         raise InputError("inputs", "no inputs given")
-    out_csv = Path(out_csv)
     rows.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id))
     write_results_csv(out_csv, rows)
     if records:

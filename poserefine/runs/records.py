@@ -26,7 +26,7 @@ from ..io.files import atomic_write_text
 from ..io.pose_file import pose_from_json, pose_to_json
 
 __all__ = ["RECORD_VERSION", "InstanceId", "InstanceRecord", "read_records", "records_to_estimates", "count_statuses",
-           "write_instance_log", "LOG_FIELDS"]
+           "write_instance_log", "LOG_FIELDS", "count_usage"]
 
 RECORD_VERSION = 2
 _POSE_FIELDS = ("init", "refined")
@@ -150,6 +150,8 @@ class InstanceRecord(InstanceId):
     def log_row(self) -> dict:
         """The record's line of ``instances.csv`` (keys :data:`LOG_FIELDS`; None for what the record lacks)."""
         row = {k: getattr(self, k, None) for k in LOG_FIELDS}
+        row["active_terms"] = None if self.active_terms is None else "+".join(self.active_terms)
+        row["notes"] = "; ".join(self.notes) if self.notes else None
         for stage, prefix in (("init", "init_"), ("refined", "")):
             for k, v in (self.errors or {}).get(stage, {}).items():
                 row[prefix + k] = v
@@ -157,13 +159,29 @@ class InstanceRecord(InstanceId):
 
 
 LOG_FIELDS = ("key", "scene_id", "im_id", "obj_id", "est_idx", "score", "status", "message", "seconds", "best_iter",
-              "init_loss", "best_loss", "mask_source", "mask_file", "init_rot_err_deg", "rot_err_deg",
-              "init_trans_err_mm", "trans_err_mm", "init_add_mm", "add_mm")
+              "init_loss", "best_loss", "mask_source", "mask_file", "active_terms", "notes", "init_rot_err_deg",
+              "rot_err_deg", "init_trans_err_mm", "trans_err_mm", "init_add_mm", "add_mm")
+"""Columns of ``instances.csv``: ``mask_source`` / ``mask_file`` say which M^P was used, ``active_terms`` the loss
+terms (``+``-joined) and ``notes`` why terms were off (no depth: RGB-only) and the warnings about the inputs."""
 
 
 def read_records(records_dir: str | Path) -> list[InstanceRecord]:
     """Every record in ``records_dir`` (``*.json``), in file name order (none when the folder does not exist)."""
     return [InstanceRecord.read(p) for p in sorted(Path(records_dir).glob("*.json"))]
+
+
+def count_usage(records: Sequence[InstanceRecord]) -> dict:
+    """How the refined records ran: ``{"masks": {mask_source: n}, "terms": {"mask+ab+...": n}, "rgb_only": [keys
+    refined without depth]}`` (their notes say why: no depth image)."""
+    usage: dict = {"masks": {}, "terms": {}, "rgb_only": []}
+    for r in records:
+        if r.failed:
+            continue
+        for kind, value in (("masks", r.mask_source or "?"), ("terms", "+".join(r.active_terms or ()) or "none")):
+            usage[kind][value] = usage[kind].get(value, 0) + 1
+        if any("RGB-only" in n for n in r.notes or ()):
+            usage["rgb_only"].append(r.key)
+    return usage
 
 
 def count_statuses(records: Sequence[InstanceRecord]) -> dict[str, int]:
