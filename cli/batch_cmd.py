@@ -15,6 +15,7 @@ from poserefine.runs.initial import folder_initial_poses, predict_initial_poses
 from poserefine.io.bop import parse_symmetric_spec
 from poserefine.io.bop_files import read_results_csv
 from poserefine.errors import InputError
+from poserefine.io.files import check_output_dir
 from poserefine.io.frame import parse_K
 
 from .common import handle_errors, parse_ids
@@ -34,15 +35,15 @@ from .options import config_from_options, refine_options
                    "(<scene>/mask_pred_info.json), or auto (mask_visib if present, else mask_pred, else fallback).")
 @click.option("--scenes", help="Only these scene ids (comma-separated).")
 @click.option("--objects", help="Only these object ids (comma-separated).")
-@click.option("--max-per-object", type=int, help="Refine at most this many estimates per object and image (best score first).")
-@click.option("--limit", type=int, help="Only the first N instances of the plan (a quick try).")
+@click.option("--max-per-object", type=click.IntRange(min=1), help="Refine at most this many estimates per object and image (best score first).")
+@click.option("--limit", type=click.IntRange(min=1), help="Only the first N instances of the plan (a quick try).")
 @click.option("--shard", help="Run shard i of n (i/n, 1-based): whole images dealt round-robin; merge with `poserefine merge`.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
-@click.option("--threads", type=int, default=1, show_default=True, help="Torch threads per worker.")
-@click.option("--decimate", type=int, help="Simplify meshes to about this many faces first.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Worker processes.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="Torch threads per worker.")
+@click.option("--decimate", type=click.IntRange(min=1), help="Simplify meshes to about this many faces first.")
 @click.option("--symmetric", default="auto", show_default=True, help="ADD-S objects for the evaluation (as in `eval`).")
 @click.option("--K", "K_text", help="Plain folder: intrinsics fx,fy,cx,cy for all frames (instead of camera.json).")
-@click.option("--depth-scale", type=float, help="Plain folder: millimetres per depth unit (instead of camera.json).")
+@click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), help="Plain folder: millimetres per depth unit (instead of camera.json).")
 @click.option("--model", "model_path", type=click.Path(path_type=Path), help="Plain folder: the mesh (mm), instead of models/.")
 @click.option("--obj-id", type=int, default=1, show_default=True, help="Plain folder: object id of --model.")
 @click.option("--log-iterations", is_flag=True, help="Keep every iteration's losses (and errors with GT) in the records.")
@@ -60,6 +61,8 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     init.csv, instances.csv (one line per instance), summary.json/.md, and with ground truth the evaluation of the
     initial and refined poses (init_eval.md, results_eval.md). Exit code 1 when no instance succeeded.
     """
+    out_dir = check_output_dir(out_dir)  # before anything is loaded or refined
+    i, n = parse_shard(shard)
     sym_ids, _ = parse_symmetric_spec(symmetric, dataset)
     spec = DatasetSpec(
         root=str(dataset), split=split, symmetric_obj_ids=tuple(sym_ids),
@@ -84,10 +87,8 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     if masks == "auto":
         masks = default_masks(ds)
         click.echo(f"masks: {masks}", err=True)
-    items = plan_batch(ds, estimates, masks, parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), max_per_object)
-    items = items[:limit] if limit is not None else items
-    i, n = parse_shard(shard)
-    items = shard_items(items, i, n)
+    plan = plan_batch(ds, estimates, masks, parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), max_per_object)
+    items = shard_items(plan[:limit] if limit is not None else plan, i, n)
     if not items:
         raise InputError(init_path, f"no initial estimate matches a frame of {dataset} (split {split}, filters, shard {i}/{n})")
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
@@ -96,9 +97,12 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     run_info = {"argv": sys.argv, "init": str(init_path), "masks": masks, "shard": f"{i}/{n}"}
     click.echo(f"{len(items)} instances in {len({(t.scene_id, t.im_id) for t in items})} images"
                + (f" (shard {i}/{n})" if n > 1 else "") + f", {workers} worker(s)", err=True)
-    summary = run_batch(ds, items, settings, out_dir, workers=workers, threads=threads, overwrite=overwrite, run_info=run_info)
+    summary = run_batch(ds, items, settings, out_dir, workers=workers, threads=threads, overwrite=overwrite,
+                        run_info=run_info, notes=plan.notes)
     click.echo(f"{summary.planned} instances: {summary.skipped} already done, {summary.refined} refined now in "
                f"{summary.wall_seconds:.1f} s; " + ", ".join(f"{k} {v}" for k, v in sorted(summary.statuses.items())))
+    for line in summary.usage_lines():
+        click.echo(line)
     for key, reason in summary.failures[:20]:
         click.echo(f"failed {key}: {reason}")
     if len(summary.failures) > 20:
@@ -119,7 +123,8 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
 def merge_cmd(inputs, out_csv) -> None:
     """Combine shard outputs (batch output folders or results CSVs) into one BOP results CSV.
 
-    Refuses overlapping shards (an image in two inputs). With folders, also writes <stem>_instances.csv.
+    Refuses overlapping shards (an image in two inputs, whatever the status of its instances). With folders, also
+    writes <stem>_instances.csv.
     """
     rows, images = merge_results(inputs, out_csv)
     click.echo(f"merged {len(inputs)} inputs: {rows} estimates in {images} images -> {out_csv}")

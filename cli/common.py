@@ -32,8 +32,29 @@ FLAGS = {
     "lighting": "--light", "depth_noise": "--depth-noise", "background_depth": "--background-depth",
     "images_per_scene": "--images-per-scene",
     # train
-    "image_size": "--image-size",
+    "image_size": "--image-size", "batch_size": "--batch-size",
+    # outputs and devices (checked before any work)
+    "out_path": "--out", "out_csv": "--out", "save_depth": "--save-depth", "save_mask": "--save-mask",
+    "device": "--device",
 }
+
+
+class DeviceType(click.ParamType):
+    """``--device``: a torch device that exists on this machine (:func:`poserefine.device.resolve_device`), checked
+    while the arguments are parsed, before anything is loaded."""
+
+    name = "device"
+
+    def convert(self, value, param, ctx):
+        from poserefine.device import resolve_device
+
+        try:
+            return resolve_device(value)
+        except InputError as exc:
+            self.fail(exc.problem, param, ctx)
+
+
+DEVICE = DeviceType()
 
 
 def refinement_threads() -> None:

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.losses.objective import OBJECTIVES
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
 from poserefine.runs.report import summary_lines
 
-from .common import IterationBar, handle_errors, refinement_threads
+from .common import DEVICE, IterationBar, handle_errors, refinement_threads
 
 
 @click.command("demo")
@@ -18,9 +19,9 @@ from .common import IterationBar, handle_errors, refinement_threads
               help="Output folder.")
 @click.option("--sample", type=click.Path(path_type=Path), default=None,
               help="BOP root of the sample (default: samples/ycbv-real of the checkout).")
-@click.option("--iters", type=int, default=200, show_default=True, help="Optimisation steps.")
+@click.option("--iters", type=click.IntRange(min=1), default=200, show_default=True, help="Optimisation steps.")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet weights for the perceptual term.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="unbiased", show_default=True,
               help="paper: Self6D's L_self exactly; unbiased: see `poserefine refine --help`.")
 @handle_errors
@@ -33,6 +34,7 @@ def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Pa
     overlay.png, plus the evaluation tables init_eval.md and refined_eval.md.
     """
     refinement_threads()
+    check_output_dir(out_dir)
     case = prepare_demo(out_dir, sample)
     click.echo(f"sample: {case.dataset.root} (scene 1, image 1, obj {DEMO_OBJ_ID}); initial pose = ground truth "
                f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}")

@@ -17,7 +17,7 @@ from .common import handle_errors, parse_ids
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.argument("results", type=click.Path(path_type=Path))
 @click.option("--split", default="test", show_default=True, help="Split folder of the BOP dataset.")
-@click.option("--k", "k", default=0.1, show_default=True, help="ADD(-S) threshold as a fraction of the diameter.")
+@click.option("--k", "k", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True, help="ADD(-S) threshold as a fraction of the diameter.")
 @click.option("--symmetric", default="auto", show_default=True,
               help="ADD-S objects: ids (13,21), a bop_toolkit dataset name (ycbv, lm, lmo), 'none', or 'auto' "
                    "(dataset name from the root folder's name). models_info symmetries always count.")
@@ -33,7 +33,7 @@ def eval_cmd(dataset: Path, results: Path, split: str, k: float, symmetric: str,
     """
     sym_ids, sym_source = parse_symmetric_spec(symmetric, dataset)
     ds = BopDataset(dataset, split=split, symmetric_obj_ids=sym_ids)
-    estimates = read_results_csv(results)
+    estimates = read_results_csv(results, check_poses=True)
     res = evaluate(ds, estimates, k=k, scene_ids=parse_ids(scenes, "--scenes"), obj_ids=parse_ids(objects, "--objects"))
     if not res:
         raise click.ClickException(f"no ground-truth instances in {dataset}/{split} (with the given filters)")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
 from poserefine.losses import LOSS_TERMS, OBJECTIVES
@@ -13,7 +14,7 @@ from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.train.finetune import FinetuneConfig, finetune
 
-from .common import handle_errors, parse_ids
+from .common import DEVICE, handle_errors, parse_ids
 from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 
 
@@ -40,7 +41,7 @@ from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 @click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable).")
 @click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
 @click.option("--workers", type=int, default=0, show_default=True, help="DataLoader worker processes.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
@@ -53,6 +54,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     epochs.csv (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1)
     and curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
     """
+    check_output_dir(out_dir)
     doc = read_checkpoint(stage1)
     size = doc["config"].get("input_size")
     size = tuple(size) if size else None

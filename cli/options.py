@@ -12,6 +12,8 @@ from poserefine.losses.objective import OBJECTIVES
 from poserefine.refine.optim import OPTIMIZERS
 from poserefine.refine.refiner import APPEARANCE_MODES, StepSchedule
 
+from .common import DEVICE
+
 
 class GeomExtentType(click.ParamType):
     """``--geom-extent``: a positive multiple of the object diameter, or ``none``."""
@@ -41,7 +43,7 @@ def refine_options(fn):
     """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, geometric extent, weights,
     device."""
     options = [
-        click.option("--iters", type=int, default=200, show_default=True,
+        click.option("--iters", type=click.IntRange(min=1), default=200, show_default=True,
                      help="Most optimisation steps (with --schedule converge a refinement stops once converged)."),
         click.option("--schedule", type=click.Choice(["converge", "constant"]), default="converge", show_default=True,
                      help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops once "
@@ -64,7 +66,7 @@ def refine_options(fn):
         click.option("--geom-extent", type=GEOM_EXTENT, default="none", show_default=True, help=GEOM_EXTENT_HELP),
         click.option("--alexnet-weights", type=click.Path(path_type=Path),
                      help="ImageNet AlexNet state dict for the perceptual term."),
-        click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda)."),
+        click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda)."),
     ]
     for option in reversed(options):
         fn = option(fn)

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.model.predict import predict_dataset
 
-from .common import handle_errors, parse_ids
+from .common import DEVICE, handle_errors, parse_ids
 
 
 @click.command("predict")
@@ -20,7 +21,7 @@ from .common import handle_errors, parse_ids
 @click.option("--objects", help="Object ids to report, comma-separated (default: all the network knows).")
 @click.option("--score-threshold", type=float, default=0.05, show_default=True, help="Minimum detection score.")
 @click.option("--max-per-object", type=int, default=1, show_default=True, help="Detections kept per object and image.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @handle_errors
 def predict_cmd(dataset_root, model_path, out_dir, split, scenes, objects, score_threshold, max_per_object, device) -> None:
     """Detect objects and estimate their poses and visible masks in every image of DATASET_ROOT/SPLIT.
@@ -30,6 +31,7 @@ def predict_cmd(dataset_root, model_path, out_dir, split, scenes, objects, score
     """
     from tqdm import tqdm
 
+    check_output_dir(out_dir)
     with tqdm(desc="predicting", unit="img", leave=False) as bar:
         summary = predict_dataset(model_path, dataset_root, out_dir, split, parse_ids(scenes, "--scenes"),
                                   parse_ids(objects, "--objects"), device, score_threshold, max_per_object,

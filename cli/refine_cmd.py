@@ -7,12 +7,14 @@ from pathlib import Path
 import click
 
 from poserefine.errors import InputError
+from poserefine.io.files import check_output_dir
 from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
 from poserefine.io.mesh import load_mesh
 from poserefine.io.pose_file import read_pose_file
 from poserefine.losses import PerceptualLoss
 from poserefine.refine import GroundTruth, Refiner
 from poserefine.runs.initial import network_initial_pose
+from poserefine.runs.plausibility import check_inputs
 from poserefine.runs.report import summary_lines, write_refine_outputs
 
 from .common import IterationBar, handle_errors, refinement_threads
@@ -22,12 +24,12 @@ from .options import config_from_options, refine_options
 @click.command("refine")
 @click.option("--rgb", "rgb_path", type=click.Path(path_type=Path), required=True, help="RGB image (PNG/JPG).")
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), help="Depth PNG (uint16); without it the geometric term is off.")
-@click.option("--depth-scale", type=float, help="Millimetres per depth unit (BOP depth_scale); default from --camera, else 1.")
+@click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), help="Millimetres per depth unit (BOP depth_scale); default from --camera, else 1.")
 @click.option("--K", "K_text", help="Intrinsics fx,fy,cx,cy (or 9 numbers).")
 @click.option("--camera", type=click.Path(path_type=Path), help="BOP scene_camera.json (with --im-id) or a camera JSON, instead of --K.")
 @click.option("--model", type=click.Path(path_type=Path), required=True, help="Object mesh (PLY/OBJ; colours or a UV texture).")
 @click.option("--model-units", type=click.Choice(["mm", "m"]), help="Units of the mesh; guessed with a warning when not given.")
-@click.option("--decimate", type=int, help="Simplify the mesh to about this many faces first (the official models have 5000).")
+@click.option("--decimate", type=click.IntRange(min=1), help="Simplify the mesh to about this many faces first (the official models have 5000).")
 @click.option("--init", "init_path", type=click.Path(path_type=Path), help="Initial pose: BOP results CSV, or JSON with R and t_mm.")
 @click.option("--init-model", type=click.Path(path_type=Path),
               help="Instead of --init: a pose network checkpoint (poserefine train) that detects the object; its visible "
@@ -50,8 +52,12 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     curves.png and overlay.png (ground truth blue, initial red, refined green) and prints a summary.
     """
     refinement_threads()
+    # everything that needs no loading is checked first: a bad option fails at once, not after the optimisation
+    out_dir = check_output_dir(out_dir)
     if (K_text is None) == (camera is None):
         raise InputError("--K/--camera", "give exactly one of --K or --camera")
+    if (init_path is None) == (init_model is None):
+        raise InputError("--init/--init-model", "give exactly one of --init or --init-model")
     if camera is not None:
         cam = load_camera(camera, im_id)
         K, scale = cam.K, depth_scale if depth_scale is not None else (cam.depth_scale or 1.0)
@@ -59,8 +65,6 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         K, scale = parse_K(K_text), depth_scale if depth_scale is not None else 1.0
     frame = load_frame(rgb_path, K, depth_path, scale)
     mesh = load_mesh(model, units=model_units or "auto", decimate=decimate)
-    if (init_path is None) == (init_model is None):
-        raise InputError("--init/--init-model", "give exactly one of --init or --init-model")
     mask = load_mask(mask_path, shape=(frame.height, frame.width)) if mask_path is not None else None
     if init_path is not None:
         init, ids = read_pose_file(init_path, obj_id, im_id, scene_id)
@@ -73,12 +77,15 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     if gt_path is not None:
         gt_pose, _ = read_pose_file(gt_path, obj_id, im_id, scene_id)
         gt = GroundTruth(gt_pose, symmetric)
+    notes = check_inputs(mesh, init, frame.K, frame.width, frame.height, frame.depth, depth_path or "depth",
+                         list(frame.notes))
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
                                  appearance, schedule)
     perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
-    paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device)
-    for line in summary_lines(result):
+    paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device,
+                                 input_notes=notes)
+    for line in summary_lines(result, notes):
         click.echo(line)
     click.echo(f"wrote {', '.join(str(p) for p in paths.values())}")

@@ -9,13 +9,14 @@ import numpy as np
 
 from poserefine.io.bop_files import read_results_csv, select_estimate
 from poserefine.errors import InputError
-from poserefine.io.files import atomic_write
+from poserefine.io.files import atomic_write, check_output_file
 from poserefine.io.frame import load_rgb, parse_K
 from poserefine.io.mesh import load_mesh
 from poserefine.render import render_mesh
+from poserefine.runs.plausibility import check_inputs
 from poserefine.viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
-from .common import handle_errors
+from .common import DEVICE, handle_errors
 
 
 def pick_pose(path: Path, obj_id, im_id, scene_id):
@@ -28,8 +29,8 @@ def pick_pose(path: Path, obj_id, im_id, scene_id):
 @click.option("--model-units", type=click.Choice(["mm", "m"]), default=None,
               help="Units of the mesh file; guessed from its extent (with a warning) when not given.")
 @click.option("--K", "K_text", required=True, help="Intrinsics fx,fy,cx,cy (or 9 numbers, row-major).")
-@click.option("--width", type=int, required=True, help="Image width, pixels.")
-@click.option("--height", type=int, required=True, help="Image height, pixels.")
+@click.option("--width", type=click.IntRange(min=1), required=True, help="Image width, pixels.")
+@click.option("--height", type=click.IntRange(min=1), required=True, help="Image height, pixels.")
 @click.option("--pose", "pose_csv", type=click.Path(path_type=Path), required=True,
               help="BOP results CSV (R row-major, t in mm); the ids select a row when it has several.")
 @click.option("--gt", "gt_csv", type=click.Path(path_type=Path), help="Ground-truth pose CSV, drawn in blue.")
@@ -41,12 +42,15 @@ def pick_pose(path: Path, obj_id, im_id, scene_id):
 @click.option("--out", "out_path", type=click.Path(path_type=Path), required=True, help="Overlay PNG to write.")
 @click.option("--save-depth", type=click.Path(path_type=Path), help="Write the rendered depth (float32 H x W, metres, 0 = empty) as .npy.")
 @click.option("--save-mask", type=click.Path(path_type=Path), help="Write the rendered hard mask as an 8-bit PNG (255 = object).")
-@click.option("--device", default="cpu", show_default=True, help="Torch device to render on (cpu, cuda).")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device to render on (cpu, cuda).")
 @handle_errors
 def render_cmd(model, model_units, K_text, width, height, pose_csv, gt_csv, init_csv, obj_id, im_id, scene_id,
                rgb_path, out_path, save_depth, save_mask, device) -> None:
     """Render a pose of MODEL with K and draw it: rendered colours blended over the image, the silhouette contour
     and the projected 3D bounding box (pose green, --init red, --gt blue)."""
+    for path, field in ((out_path, "out_path"), (save_depth, "save_depth"), (save_mask, "save_mask")):
+        if path is not None:
+            check_output_file(path, field)
     K = parse_K(K_text)
     mesh = load_mesh(model, units=model_units or "auto")
     if rgb_path is not None:
@@ -62,14 +66,18 @@ def render_cmd(model, model_units, K_text, width, height, pose_csv, gt_csv, init
         layers.append(PoseLayer("init", pick_pose(init_csv, obj_id, im_id, scene_id)))
     pose = pick_pose(pose_csv, obj_id, im_id, scene_id)
     layers.append(PoseLayer("refined" if init_csv is not None else "pose", pose))
-    save_png(out_path, draw_pose_overlay(image, mesh, K, layers, device=device))
-    click.echo(f"wrote {out_path}")
+    check_inputs(mesh, pose, K, width, height)
+    # everything is drawn before anything is written: a failure leaves no partial set of outputs
+    overlay = draw_pose_overlay(image, mesh, K, layers, device=device)
     if save_depth is not None or save_mask is not None:
         out = render_mesh(mesh, pose.R, pose.t, K, width, height, device=device)
-        if save_depth is not None:
-            depth = out.depth[0].detach().cpu().numpy().astype(np.float32)
-            atomic_write(save_depth, lambda p: np.save(p, depth))
-            click.echo(f"wrote {save_depth}")
-        if save_mask is not None:
-            save_png(save_mask, out.hard_mask[0].cpu().numpy().astype(np.uint8) * 255)
-            click.echo(f"wrote {save_mask}")
+        depth = out.depth[0].detach().cpu().numpy().astype(np.float32)
+        mask = out.hard_mask[0].cpu().numpy().astype(np.uint8) * 255
+    save_png(out_path, overlay)
+    click.echo(f"wrote {out_path}")
+    if save_depth is not None:
+        atomic_write(save_depth, lambda p: np.save(p, depth))
+        click.echo(f"wrote {save_depth}")
+    if save_mask is not None:
+        save_png(save_mask, mask)
+        click.echo(f"wrote {save_mask}")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.runs.batch import DatasetSpec
 from poserefine.io.bop import parse_symmetric_spec
 from poserefine.errors import InputError
@@ -54,6 +55,7 @@ def study_cmd(datasets, split, init_path, perturb, n, ablate, masks, objects, sy
     ablation.md/.csv (paper Table 1 style: ADD(-S) recall per object and mean), study.json, the initial poses
     (init_<dataset>.csv) and resumable per-instance runs under OUT/runs/. Rerun the same command to go on.
     """
+    check_output_dir(out_dir)
     specs = []
     for root in datasets:
         sym_ids, _ = parse_symmetric_spec(symmetric, root)

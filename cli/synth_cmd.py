@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.errors import InputError
 from poserefine.io.frame import load_camera, parse_K
 from poserefine.data.augment import PhotometricAugment
@@ -19,7 +20,7 @@ from poserefine.synth.generate import (
     parse_preset,
 )
 
-from .common import handle_errors, parse_ids
+from .common import DEVICE, handle_errors, parse_ids
 
 
 def _range(text: str, what: str, cast=float) -> tuple:
@@ -66,7 +67,7 @@ def _range(text: str, what: str, cast=float) -> tuple:
 @click.option("--images-per-scene", type=int, default=1000, show_default=True)
 @click.option("--split", default="train_synth", show_default=True, help="Split folder name.")
 @click.option("--workers", type=int, default=1, show_default=True, help="Rendering processes.")
-@click.option("--device", default=None, help="Torch device for rendering (default cpu).")
+@click.option("--device", type=DEVICE, default=None, help="Torch device for rendering (default cpu).")
 @handle_errors
 def synth_cmd(model_paths, dataset_root, objects_text, obj_ids_text, models_info, model_units, out_root, n_images, seed,
               width, height, K_text, camera, distance, elevation, azimuth, inplane, objects_per_image, in_view,
@@ -77,6 +78,7 @@ def synth_cmd(model_paths, dataset_root, objects_text, obj_ids_text, models_info
 
     Poses are model-to-camera in the OpenCV camera; files use BOP units (mm).
     """
+    check_output_dir(out_root, "out_root")
     only = parse_ids(objects_text, "--objects")
     models: list[SynthModel] = []
     if dataset_root is not None:

@@ -6,12 +6,13 @@ from pathlib import Path
 
 import click
 
+from poserefine.io.files import check_output_dir
 from poserefine.errors import InputError
 from poserefine.model import NetworkConfig, ObjectSet
 from poserefine.train import TrainConfig, train
 from poserefine.data.loading import open_pose_dataset
 
-from .common import handle_errors, parse_ids
+from .common import DEVICE, handle_errors, parse_ids
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -36,8 +37,8 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
               help="ImageNet ResNet state dict (torchvision's); default torch hub or $POSEREFINE_RESNET_WEIGHTS, else random.")
 @click.option("--freeze-stages", type=int, default=3, show_default=True, help="Backbone stages frozen (stem, layer1, layer2).")
-@click.option("--epochs", type=int, default=8, show_default=True)
-@click.option("--batch-size", type=int, default=12, show_default=True, help="Images per step, over all processes.")
+@click.option("--epochs", type=click.IntRange(min=1), default=8, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=12, show_default=True, help="Images per step, over all processes.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
 @click.option("--image-size", help="Resize images to WxH (K scaled to match), e.g. 320x240.")
 @click.option("--roi-size", type=int, default=32, show_default=True, help="ROI-Align output side (mask resolution).")
@@ -45,7 +46,7 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--no-augment", is_flag=True, help="Switch the photometric augmentation off.")
 @click.option("--max-val-images", type=int, default=200, show_default=True, help="Held-out images per evaluation.")
 @click.option("--workers", type=int, default=0, show_default=True, help="DataLoader worker processes.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
@@ -57,6 +58,7 @@ def train_cmd(dataset_root, out_dir, split, val_split, objects, backbone, backbo
     Writes OUT/last.pt (every epoch), OUT/model.pt, iterations.csv, epochs.csv and curves.png. For several GPUs or
     machines start it with torchrun (e.g. ``torchrun --nproc_per_node 4 -m poserefine.cli.main train ...``).
     """
+    check_output_dir(out_dir)
     obj_ids = parse_ids(objects, "--objects")
     size = parse_size(image_size)
     objs = ObjectSet.from_bop(dataset_root, obj_ids, split=split)
