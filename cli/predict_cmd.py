@@ -20,7 +20,7 @@ from .common import DEVICE, handle_errors, parse_ids
 @click.option("--scenes", help="Scene ids, comma-separated (default: all).")
 @click.option("--objects", help="Object ids to report, comma-separated (default: all the network knows).")
 @click.option("--score-threshold", type=float, default=0.05, show_default=True, help="Minimum detection score.")
-@click.option("--max-per-object", type=int, default=1, show_default=True, help="Detections kept per object and image.")
+@click.option("--max-per-object", type=click.IntRange(min=1), default=1, show_default=True, help="Detections kept per object and image.")
 @click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @handle_errors
 def predict_cmd(dataset_root, model_path, out_dir, split, scenes, objects, score_threshold, max_per_object, device) -> None:

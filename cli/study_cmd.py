@@ -34,15 +34,15 @@ def parse_perturbation(text: str) -> tuple[float, float]:
 @click.option("--perturb", default="15,20", show_default=True,
               help="ROT_DEG,TRANS_MM: start from ground truth rotated by exactly ROT_DEG about a random axis and "
                    "shifted by TRANS_MM in a random direction (z weighted twice), seeded per instance.")
-@click.option("--n", "n", type=int, default=100, show_default=True,
+@click.option("--n", "n", type=click.IntRange(min=1), default=100, show_default=True,
               help="Instances (cycling over the ground-truth instances, shared among the datasets).")
 @click.option("--ablate", is_flag=True, help="Also run with each loss term removed and write the ablation table.")
 @click.option("--masks", default="mask_visib", show_default=True, help="Target masks: mask_visib, mask_pred, fallback or a folder.")
 @click.option("--objects", help="Only these object ids (comma-separated).")
 @click.option("--symmetric", default="auto", show_default=True, help="ADD-S objects (as in `eval`), per dataset for auto.")
-@click.option("--decimate", type=int, help="Simplify meshes to about this many faces first.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
-@click.option("--threads", type=int, default=1, show_default=True, help="Torch threads per worker.")
+@click.option("--decimate", type=click.IntRange(min=1), help="Simplify meshes to about this many faces first.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Worker processes.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="Torch threads per worker.")
 @refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors

@@ -45,7 +45,7 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--branch-channels", type=int, default=128, show_default=True, help="Width of the pose and mask branches.")
 @click.option("--no-augment", is_flag=True, help="Switch the photometric augmentation off.")
 @click.option("--max-val-images", type=int, default=200, show_default=True, help="Held-out images per evaluation.")
-@click.option("--workers", type=int, default=0, show_default=True, help="DataLoader worker processes.")
+@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader worker processes.")
 @click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")

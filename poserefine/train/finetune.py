@@ -273,6 +273,7 @@ def finetune(
     items (with ground truth, used only for the curves).
     """
     run = TrainingRun(cfg, log)
+    run.require_one_batch(len(train_set), "frames")
     run.out_dir.mkdir(parents=True, exist_ok=True)
     net, teacher = _student_and_teacher(cfg, read_checkpoint(stage1), run.resume_doc, meshes, run.device)
     objects = net.objects

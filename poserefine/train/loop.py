@@ -119,6 +119,7 @@ def train(
 ) -> dict:
     """Train (or resume) and return ``{"epochs": [...], "iterations": [...]}`` (rank 0's curves)."""
     run = TrainingRun(cfg, log)
+    run.require_one_batch(len(train_set), "training images")
     net, crit = _build_network(cfg, net_cfg, objects, run)
     model = run.wrap(net)
     run.prepare(net, train_set, "training images")

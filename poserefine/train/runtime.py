@@ -184,16 +184,22 @@ class TrainingRun:
         ids = [self.device.index] if self.device.type == "cuda" else None
         return torch.nn.parallel.DistributedDataParallel(net, device_ids=ids, **ddp_options)
 
+    def require_one_batch(self, n_items: int, what: str) -> None:
+        """Raise :class:`InputError` (``batch_size``) when ``n_items`` ``what`` give this process no full batch
+        (each epoch drops the incomplete last one); called before the network is built, so it fails at once."""
+        per_process = max(1, self.cfg.batch_size // self.world)
+        if (n_items // self.world) // per_process == 0:
+            raise InputError("batch_size", f"{n_items} {what} are fewer than one batch of {self.cfg.batch_size}")
+
     def prepare(self, net: nn.Module, train_set: Dataset, what: str) -> None:
         """The optimiser over ``net``'s trainable parameters and the epoch loader of ``train_set`` (whose items are
         ``what``, for the error when there are fewer than one batch); the resumed state when there is one."""
         cfg = self.cfg
         self.params = [p for p in net.parameters() if p.requires_grad]
         self.opt = make_optimizer(parameter_groups(net, cfg.lr), cfg.optimizer)
+        self.require_one_batch(len(train_set), what)
         self.sampler, self.loader = epoch_loader(train_set, cfg.batch_size, self.world, self.rank, cfg.seed, cfg.workers)
         self.steps_per_epoch = len(self.loader)
-        if self.steps_per_epoch == 0:
-            raise InputError("batch_size", f"{len(train_set)} {what} are fewer than one batch of {cfg.batch_size}")
         self.total_steps = self.steps_per_epoch * cfg.epochs
         if self.resume_doc is not None and "train" in self.resume_doc:
             st = self.resume_doc["train"]

@@ -244,8 +244,14 @@ CASES = [
     # train and the other commands taking --device / --out
     ("train-batch-size-zero", ["train", str(YCBV), "--out", "{d}/t", "--batch-size", "0"], "Invalid value for '--batch-size'"),
     ("train-epochs-zero", ["train", str(YCBV), "--out", "{d}/t", "--epochs", "0"], "Invalid value for '--epochs'"),
+    ("train-fewer-images-than-a-batch", ["train", str(YCBV), "--split", "test", "--objects", "21", "--backbone",
+                                         "resnet18", "--out", "{d}/t"], "--batch-size: 1 training images are fewer than one batch of 12"),
     ("train-out-is-a-file", ["train", str(YCBV), "--out", "{d}/a_file"], "--out: {d}/a_file is a file"),
     ("train-device-cuda", ["train", str(YCBV), "--out", "{d}/t", "--device", "cuda:7"], "Invalid value for '--device'"),
+    ("study-n-zero", ["study", str(YCBV), "--n", "0", "--out", "{d}/s"], "Invalid value for '--n'"),
+    ("study-out-is-a-file", ["study", str(YCBV), "--out", "{d}/a_file"], "--out: {d}/a_file is a file"),
+    ("predict-device-cuda", ["predict", str(YCBV), "--model", "{d}/nope.pt", "--out", "{d}/p", "--device", "cuda:7"],
+     "Invalid value for '--device'"),
     ("demo-iters-zero", ["demo", "--out", "{d}/demo", "--iters", "0"], "Invalid value for '--iters'"),
     ("demo-out-is-a-file", ["demo", "--out", "{d}/a_file"], "--out: {d}/a_file is a file"),
 ]
