@@ -8,7 +8,7 @@ import click
 
 from poserefine.io.bop import BopDataset, parse_symmetric_spec
 from poserefine.io.bop_files import read_results_csv
-from poserefine.eval.evaluation import evaluate, format_table, summarize, write_evaluation
+from poserefine.eval.evaluation import evaluate, evaluation_paths, format_table, summarize, write_evaluation
 
 from .common import handle_errors, parse_ids
 
@@ -31,6 +31,7 @@ def eval_cmd(dataset: Path, results: Path, split: str, k: float, symmetric: str,
     Prints a per-object table (objects as columns, mean last) and writes it beside RESULTS as
     <stem>_eval.csv and <stem>_eval.md, with per-instance errors in <stem>_errors.csv.
     """
+    evaluation_paths(results, check=True)  # before the evaluation, not after it
     sym_ids, sym_source = parse_symmetric_spec(symmetric, dataset)
     ds = BopDataset(dataset, split=split, symmetric_obj_ids=sym_ids)
     estimates = read_results_csv(results, check_poses=True)

@@ -18,10 +18,11 @@ import numpy as np
 
 from ..io.bop import BopDataset
 from ..io.bop_files import PoseEstimate
-from ..io.files import atomic_write_text
+from ..io.files import atomic_write_text, check_output_file
 from .metrics import add_or_adds_error, is_correct_5deg5cm, is_correct_add, rotation_error_deg, translation_error
 
-__all__ = ["InstanceResult", "score_estimate", "evaluate", "summarize", "format_table", "write_evaluation"]
+__all__ = ["InstanceResult", "score_estimate", "evaluate", "summarize", "format_table", "write_evaluation",
+           "evaluation_paths"]
 
 
 @dataclass
@@ -161,18 +162,24 @@ def format_table(summary: dict[str, dict[str, float]], markdown: bool = False, t
     return "\n".join(lines) + "\n"
 
 
+def evaluation_paths(results_csv: str | Path, check: bool = False) -> dict[str, Path]:
+    """The files :func:`write_evaluation` writes beside ``results_csv``; with ``check``, first make sure they can be
+    written (:class:`InputError` naming ``results_csv`` otherwise)."""
+    stem = Path(results_csv).with_suffix("")
+    paths = {"table_csv": Path(f"{stem}_eval.csv"), "table_md": Path(f"{stem}_eval.md"),
+             "errors_csv": Path(f"{stem}_errors.csv")}
+    if check:
+        for path in paths.values():
+            check_output_file(path, str(results_csv))
+    return paths
+
+
 def write_evaluation(
     results: Sequence[InstanceResult], results_csv: str | Path, title: str = ""
 ) -> dict[str, Path]:
     """Write ``<stem>_eval.csv``, ``<stem>_eval.md`` and ``<stem>_errors.csv`` beside the results CSV."""
-    results_csv = Path(results_csv)
-    stem = results_csv.with_suffix("")
+    paths = evaluation_paths(results_csv)
     summary = summarize(results)
-    paths = {
-        "table_csv": Path(f"{stem}_eval.csv"),
-        "table_md": Path(f"{stem}_eval.md"),
-        "errors_csv": Path(f"{stem}_errors.csv"),
-    }
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["metric"] + list(summary))

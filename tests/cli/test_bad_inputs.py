@@ -87,6 +87,8 @@ def env(tmp_path_factory, ycbv) -> Path:
     cv2.imwrite(str(d / "rgb_small.png"), np.zeros((240, 320, 3), np.uint8))
     (d / "a_file").write_text("not a folder\n")
     (d / "a_folder.png").mkdir()
+    shutil.copy(d / "gt.csv", d / "clash.csv")
+    (d / "clash_eval.csv").mkdir()  # where eval would write its table
     # earlier outputs: a refine folder, a render and a batch folder
     (d / "prev").mkdir()
     for name in ("refined.csv", "refined.json", "iterations.csv", "curves.png", "overlay.png"):
@@ -217,6 +219,7 @@ CASES = [
     ("eval-results-no-header", ["eval", str(YCBV), "{d}/no_header.csv"], "first line must be the header"),
     ("eval-dataset-missing", ["eval", "{d}/no_dataset", "{d}/gt.csv"], "dataset root not found"),
     ("eval-split-missing", ["eval", str(YCBV), "{d}/gt.csv", "--split", "train"], "split 'train' not found"),
+    ("eval-output-is-a-folder", ["eval", str(YCBV), "{d}/clash.csv"], "clash.csv: {d}/clash_eval.csv is a folder"),
     # batch
     ("batch-workers-zero", batch_args("--workers", "0"), "Invalid value for '--workers'"),
     ("batch-threads-zero", batch_args("--threads", "0"), "Invalid value for '--threads'"),
