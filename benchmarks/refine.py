@@ -5,7 +5,9 @@ Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,
 On each of the sample's three objects (the foam brick's mesh has 16k faces) from the same ``--n`` seeded starts
 (10-20 deg, 1-3 cm), one frame at a time, it times:
 
-- ``default``: ``Refiner`` at its defaults (Adam, the converge schedule; ``--iters`` is the cap);
+- ``default``: ``Refiner`` at its defaults (Adam, the converge schedule with its coarse 128 px stage; ``--iters`` is
+  the cap);
+- ``single``: the same in the full-size 256 px window throughout (no coarse stage);
 - ``fixed``: exactly ``--iters`` constant steps of RAdam + Lookahead (the loop before the schedule);
 - ``icp``: Open3D point-to-plane ICP (``poserefine.refine.icp``).
 
@@ -32,10 +34,10 @@ from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.icp import icp_refine
 
-from refine_accuracy import FIXED, LEVELS, scores  # benchmarks/refine_accuracy.py
+from refine_accuracy import FIXED, LEVELS, SINGLE, scores  # benchmarks/refine_accuracy.py
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
-CONFIGS = {"default": {}, "fixed": FIXED}
+CONFIGS = {"default": {}, "single": SINGLE, "fixed": FIXED}
 
 
 def random_alexnet() -> PerceptualLoss:
@@ -90,7 +92,8 @@ def main() -> None:
                 for stage, sec in r.timings.items():
                     stages[stage] = stages.get(stage, 0.0) + sec
             per_iter = ", ".join(f"{k} {1e3 * v / steps:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
-            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} evaluated poses; "
+            fine = sum(sum(e["stage"] == "fine" for e in r.iterations) for r in results)
+            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} evaluated poses ({fine / args.n:.0f} full-size); "
                   f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
             print(f"           ms per evaluated pose: {per_iter}", flush=True)
 

@@ -6,7 +6,8 @@ Usage: python benchmarks/refine_accuracy.py [--n 20] [--iters 200] [--levels sma
 ``full``, ``no_geom`` and ``mask_geom`` use the paper's objective, ``unbiased`` the unbiased one, ``occlusion_only`` and
 ``soft_target_only`` one of its two changes each (benchmarks/objectives.py), ``unbiased_fixed`` the unbiased one
 with RAdam + Lookahead for exactly ``--iters`` constant steps (the refiner's loop before the converge schedule; the
-others use the default Adam + converge schedule, ``--iters`` the cap); all use every term but the perceptual
+others use the default Adam + converge schedule, ``--iters`` the cap), ``unbiased_single`` the default without its
+coarse stage (the full-size window throughout); all use every term but the perceptual
 one (appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``).
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
@@ -35,12 +36,14 @@ from objectives import CANDIDATES  # benchmarks/objectives.py
 
 LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}
 FIXED = {"optimizer": "radam_lookahead", "schedule": None}  # 200 constant steps of RAdam + Lookahead (before)
+SINGLE = {"coarse_crop_size": None}  # the converge schedule in the full-size window throughout (no coarse stage)
 VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields])
     "full": (LossWeights(perceptual=0.0), "paper"),
     "unbiased": (LossWeights(perceptual=0.0), "unbiased"),
     "occlusion_only": (LossWeights(perceptual=0.0), CANDIDATES["occlusion_only"]),
     "soft_target_only": (LossWeights(perceptual=0.0), CANDIDATES["soft_target_only"]),
     "unbiased_fixed": (LossWeights(perceptual=0.0), "unbiased", FIXED),
+    "unbiased_single": (LossWeights(perceptual=0.0), "unbiased", SINGLE),
     "no_geom": (LossWeights(perceptual=0.0, geom=0.0), "paper"),
     "mask_geom": (LossWeights().only("mask", "geom"), "paper"),
 }

@@ -5,6 +5,7 @@ terms), prints how far the returned (best-loss) pose and the last pose end up fr
 A refiner whose loss has its minimum at the truth stays there.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/stay_at_truth.py --iters 200 [--only mask,full] [--objectives paper,unbiased] [--icp]
+        [--coarse-size 128]
 
 With ``--icp`` it also starts Open3D point-to-plane ICP at the truth and prints every pose's distance from where ICP
 ends: where the depth puts the object, independently of L_self (an annotation a little off shows in both).
@@ -38,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="mask,geom,full", help=f"configurations, of {','.join(CONFIGS)}")
     ap.add_argument("--objectives", default="paper,unbiased", help=f"of {','.join(CANDIDATES)}")
     ap.add_argument("--icp", action="store_true", help="ICP from the truth too, and each pose's distance from ICP's")
+    ap.add_argument("--coarse-size", type=int, default=RefineConfig.coarse_crop_size,
+                    help="the refiner's coarse first-stage window, px (0: the full-size window throughout)")
     ap.add_argument("--json", type=Path, help="write the rows here too")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -71,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             weights = LossWeights().only(*CONFIGS[name])
             # appearance="on": a single appearance term on a flat mesh is what is being measured
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=CANDIDATES[objective],
-                                           appearance="on"))
+                                           appearance="on", coarse_crop_size=args.coarse_size or None))
             for inst in instances:
                 start = time.perf_counter()
                 res = refiner.refine(frame, ds.mesh(inst.obj_id), inst.pose, mask=ds.load_mask_visib(inst),

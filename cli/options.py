@@ -9,6 +9,7 @@ import click
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
 from poserefine.losses.objective import OBJECTIVES
+from poserefine.refine.hypotheses import MAX_HYPOTHESES
 from poserefine.refine.optim import OPTIMIZERS
 from poserefine.refine.refiner import APPEARANCE_MODES, StepSchedule
 
@@ -48,6 +49,15 @@ def refine_options(fn):
         click.option("--schedule", type=click.Choice(["converge", "constant"]), default="converge", show_default=True,
                      help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops once "
                           "the step is small; constant: constant steps for exactly --iters steps."),
+        click.option("--coarse-size", type=click.IntRange(min=0), default=RefineConfig.coarse_crop_size,
+                     show_default=True,
+                     help="With --schedule converge, each hypothesis starts in the same window at this many pixels a "
+                          "side and moves to the 256 px window once its step has shrunk (about half the time, the "
+                          "same accuracy); 0: the 256 px window throughout."),
+        click.option("--hypotheses", type=click.IntRange(1, MAX_HYPOTHESES), default=1, show_default=True,
+                     help="Starts derived from the initial pose (re-centred on M^P, turned 45 deg about the camera "
+                          "axes, flipped about the object's axes), refined together, the worse half pruned every 16 "
+                          "iterations; the lowest loss wins. 4 widens the basin to 30-60 deg starts."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
         click.option("--optimizer", type=click.Choice(list(OPTIMIZERS)), default="adam",
                      show_default=True, help="adam: about half the steps of radam_lookahead (Self6D's) with the "
@@ -82,7 +92,9 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
                         geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
-                        schedule: str = "converge") -> RefineConfig:
+                        schedule: str = "converge", coarse_size: int = RefineConfig.coarse_crop_size,
+                        hypotheses: int = 1) -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
-                        appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None)
+                        appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None,
+                        coarse_crop_size=coarse_size or None, hypotheses=hypotheses)

@@ -5,8 +5,9 @@ without padding ("valid", as in the reference implementation), K1 = 0.01, K2 = 0
 level weights 0.0448, 0.2856, 0.3001, 0.2363, 0.1333: ``MS-SSIM = ssim_5^w5 * prod_{j<5} cs_j^wj`` with the maps
 averaged over each level's pixels. cs is clamped at a small positive value so the fractional powers keep finite
 gradients (the reference clamps at 0). Inputs must be at least 161 px on their short side (5 levels of an 11-tap
-window); the refiner's 256 x 256 crops are. As in Wang's reference code, the last level uses the mean of the full
-SSIM map (l * cs); as in the common PyTorch implementations, colour channels are scored separately and the final
+window); the refiner's 256 x 256 crops are. Smaller windows (the refiner's coarse stage) can use fewer levels, the
+first ``L`` of the standard weights scaled to sum 1 (:func:`level_weights`, :func:`levels_that_fit`). As in Wang's
+reference code, the last level uses the mean of the full SSIM map (l * cs); as in the common PyTorch implementations, colour channels are scored separately and the final
 values averaged over channels.
 """
 
@@ -20,13 +21,33 @@ from torch import Tensor
 
 __all__ = [
     "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss",
-    "ReferencePyramid", "reference_pyramid",
+    "ReferencePyramid", "reference_pyramid", "level_weights", "levels_that_fit",
 ]
 
 MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 WINDOW_SIZE = 11
 WINDOW_SIGMA = 1.5
 K1, K2 = 0.01, 0.03
+
+
+def level_weights(levels: int = len(MS_SSIM_WEIGHTS)) -> tuple[float, ...]:
+    """The standard weights for ``levels`` levels: all five as published, fewer as the first ``levels`` scaled to sum
+    to 1 (so identical images still score 1 and the exponents keep their proportions)."""
+    if not 1 <= levels <= len(MS_SSIM_WEIGHTS):
+        raise ValueError(f"MS-SSIM levels must be 1..{len(MS_SSIM_WEIGHTS)}, got {levels}")
+    if levels == len(MS_SSIM_WEIGHTS):
+        return MS_SSIM_WEIGHTS
+    head = MS_SSIM_WEIGHTS[:levels]
+    return tuple(w / sum(head) for w in head)
+
+
+def levels_that_fit(side: int) -> int:
+    """The most levels (at most five) whose coarsest image still holds one 11-tap window, for a short side of ``side``
+    pixels (0 when not even one level fits)."""
+    levels = 0
+    while levels < len(MS_SSIM_WEIGHTS) and side >= (WINDOW_SIZE - 1) * 2**levels + 1:
+        levels += 1
+    return levels
 
 
 def gaussian_window(size: int = WINDOW_SIZE, sigma: float = WINDOW_SIGMA, dtype=torch.float32, device=None) -> Tensor:
@@ -159,12 +180,16 @@ def ms_ssim(
 
 
 def ms_ssim_loss(
-    sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_pyramid: ReferencePyramid | None = None
+    sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_pyramid: ReferencePyramid | None = None,
+    levels: int = len(MS_SSIM_WEIGHTS),
 ) -> Tensor:
     """``1 - MS-SSIM(I^S * M^P, I^R)``, ``(B,)``; images ``(B, 3, H, W)`` in [0, 1], mask ``(B, H, W)``.
 
-    ``sensor_pyramid`` = ``reference_pyramid(I^S * M^P)`` may be passed when the sensor side is fixed.
+    ``sensor_pyramid`` = ``reference_pyramid(I^S * M^P, levels)`` may be passed when the sensor side is fixed;
+    ``levels`` below five use :func:`level_weights` (small windows).
     """
+    if sensor_pyramid is not None and len(sensor_pyramid.images) != levels:
+        raise ValueError(f"the sensor pyramid has {len(sensor_pyramid.images)} levels, expected {levels}")
     masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-    return 1.0 - ms_ssim(masked, rendered_rgb, x_pyramid=sensor_pyramid)
+    return 1.0 - ms_ssim(masked, rendered_rgb, weights=level_weights(levels), x_pyramid=sensor_pyramid)
 

@@ -18,7 +18,7 @@ from .color import ab_loss, rgb_to_ab
 from .geometric import SensorCloud, geom_loss, sensor_clouds
 from .mask import mask_loss, soft_target_mask
 from .occlusion import occluded_pixels
-from .msssim import ReferencePyramid, ms_ssim_loss, reference_pyramid
+from .msssim import ReferencePyramid, levels_that_fit, ms_ssim_loss, reference_pyramid
 from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
 from .perceptual import PerceptualLoss, sensor_features
 
@@ -154,23 +154,27 @@ class SelfLoss(nn.Module):
 
     @torch.no_grad()
     def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0,
-                geom_max_extent: float | None = None, occlusion_tolerance: float | None = None) -> SensorCache:
+                geom_max_extent: float | None = None, occlusion_tolerance: float | None = None,
+                silhouette_sigma: float | None = None) -> SensorCache:
         """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features, the
         soft target mask).
 
         ``geom_max_extent``, ``occlusion_tolerance``: for this window instead of the module's (e.g. multiples of this
-        object's diameter).
+        object's diameter). ``silhouette_sigma``: the render blur of this window (squared window pixels) for the soft
+        target, when it is not the module's (a coarse window). The MS-SSIM pyramid has as many of the five levels as
+        the window holds (:func:`~.msssim.levels_that_fit`: all five from 161 px).
         """
+        sigma = self.silhouette_sigma if silhouette_sigma is None else silhouette_sigma
         extent = self.geom_max_extent if geom_max_extent is None else geom_max_extent
         tolerance = self.occlusion_tolerance if occlusion_tolerance is None else occlusion_tolerance
         active = self.active_terms(sensor_depth is not None)
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
         return SensorCache(
             ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
-            pyramid=reference_pyramid(masked) if "ms_ssim" in active else None,
+            pyramid=reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:]))) if "ms_ssim" in active else None,
             clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed, extent) if "geom" in active else None,
             features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
-            soft_target=soft_target_mask(target_mask, self.silhouette_sigma, self.silhouette_band)
+            soft_target=soft_target_mask(target_mask, sigma, self.silhouette_band)
             if "mask" in active and self.soft_mask_target else None,
             occlusion_tolerance=tolerance if sensor_depth is not None else None,
         )
@@ -210,7 +214,8 @@ class SelfLoss(nn.Module):
             elif term == "ab":
                 terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab)
             elif term == "ms_ssim":
-                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid)
+                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid,
+                                           len(cache.pyramid.images))
             elif term == "perceptual":
                 terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features)
             elif term == "geom":

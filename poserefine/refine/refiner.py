@@ -7,6 +7,11 @@ iteration: render at (R, t) and compare (:func:`.window.compare`) -> record -> o
 is kept; NaN, an empty render or an object leaving the frame stops the run and returns the best valid pose with a
 status.
 
+Coarse to fine (``RefineConfig.coarse_crop_size``, with the converge schedule): a hypothesis first compares in the
+same window resampled to fewer pixels (128 x 128 by default), with the silhouette blur scaled so that it is the same
+in the image, and moves to the full-size window at its first plateau (``StepSchedule.coarse_plateaus``); the far
+part of the descent is then about 2-4x cheaper per step, and the pose is finished, and chosen, at full size.
+
 Parametrisation: ``R = exp([w]_x) R_0`` with the increment ``w`` (axis-angle, radians, camera frame, starting at 0) and
 ``t`` in metres. The increment is a minimal, unconstrained chart centred on the initial pose, where its gradient is
 that of SO(3) itself; a quaternion would add a fourth, gauge direction (its norm) that the optimiser must drift
@@ -34,6 +39,9 @@ from ..losses import LossWeights, PerceptualLoss, SelfLoss
 from ..losses.objective import Objective, make_self_loss, resolve_objective
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
+from ..render.silhouette import DIBR_SIGMA_PX2
+from .confidence import Confidence, assess
+from .hypotheses import MAX_HYPOTHESES, spread_hypotheses
 from .masks import fallback_mask
 from .optim import make_optimizer, scale_last_step
 from .window import Box, ComparisonWindow, compare
@@ -43,7 +51,7 @@ __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth", "StepSchedu
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 
-Status = Literal["completed", "converged", "diverged", "empty-render", "out-of-frame"]
+Status = Literal["completed", "converged", "pruned", "diverged", "empty-render", "out-of-frame"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,10 @@ class StepSchedule:
         min_improvement: relative fall of the window mean that counts as progress.
         stop: stop a converged hypothesis (status ``converged``); False runs every iteration, the last ones at
             ``min_scale`` (fixed-length runs whose curves are compared, such as the study).
+        coarse_plateaus: with a coarse window (``RefineConfig.coarse_crop_size``), a hypothesis moves to the
+            full-size window at its this-many-th plateau (its step shrunk as at any plateau), and at the latest ``2 * patience`` iterations before the
+            cap (so the returned pose is always chosen at full size; runs shorter than that use no coarse window);
+            the schedule then goes on there from a fresh window mean (the two windows' losses are not comparable).
     """
 
     patience: int = 8
@@ -75,11 +87,14 @@ class StepSchedule:
     min_scale: float = 0.03
     min_improvement: float = 1e-3
     stop: bool = True
+    # measured: leaving at the second plateau finishes too few steps at full size to stay at the truth
+    coarse_plateaus: int = 1
 
     def __post_init__(self) -> None:
-        if self.patience < 1 or self.warmup < 1 or not 0.0 < self.decay < 1.0 or not 0.0 < self.min_scale <= 1.0:
-            raise InputError("schedule",
-                             f"needs patience >= 1, warmup >= 1, 0 < decay < 1 and 0 < min_scale <= 1, got {self}")
+        if (self.patience < 1 or self.warmup < 1 or not 0.0 < self.decay < 1.0 or not 0.0 < self.min_scale <= 1.0
+                or self.coarse_plateaus < 1):
+            raise InputError("schedule", "needs patience >= 1, warmup >= 1, 0 < decay < 1, 0 < min_scale <= 1 and "
+                                         f"coarse_plateaus >= 1, got {self}")
 
     def warmup_factor(self, it: int) -> float:
         """The fraction of the full step taken at step ``it`` (counting from 0) of the warm-up ramp."""
@@ -97,6 +112,8 @@ class RefineConfig:
         lr_rot, lr_trans: learning rates of the rotation increment (radians) and the translation (metres).
         weights: the L_self weights.
         crop_size: side of the render/compare window, pixels.
+        coarse_crop_size: side of the coarse window of the first stage (module doc), pixels; None: ``crop_size``
+            throughout. Used only with a ``schedule`` (it decides when to move on).
         crop_scale: window side relative to the box of M^P and the initial silhouette (:func:`.window.window_box`).
         geom_max_points: cap on each L_geom point cloud.
         geom_max_distance: L_geom outlier threshold, metres (None: none).
@@ -116,6 +133,10 @@ class RefineConfig:
         max_grad_norm: gradient norm cap per parameter and hypothesis.
         schedule: the per-hypothesis step schedule and convergence stop (:class:`StepSchedule`; ``iters`` stays the
             cap); None: constant steps for exactly ``iters`` iterations.
+        hypotheses: starts derived from each initial pose and refined together (:mod:`.hypotheses`,
+            :meth:`Refiner.refine_multistart`); 1: the initial pose alone.
+        prune_every: with several hypotheses, every this many iterations the worse half of them (by the mean loss of
+            their last few poses, among those in the same window) stops (status ``pruned``).
     """
 
     iters: int = 200
@@ -125,6 +146,8 @@ class RefineConfig:
     lr_trans: float = 0.002
     weights: LossWeights = field(default_factory=LossWeights)
     crop_size: int = 256
+    # measured: the same recall at every level in about half the time (docs/results.md, "Speed")
+    coarse_crop_size: int | None = 128
     crop_scale: float = 1.5
     geom_max_points: int = 2000
     geom_max_distance: float | None = None
@@ -142,11 +165,34 @@ class RefineConfig:
     appearance: str = "auto"
     # stop once converged; None: constant steps for exactly ``iters`` (the loop before the schedule existed)
     schedule: StepSchedule | None = field(default_factory=StepSchedule)
+    hypotheses: int = 1
+    prune_every: int = 16
 
     def __post_init__(self) -> None:
+        if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
+            raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
+        if self.prune_every < 1:
+            raise InputError("prune_every", f"must be at least 1, got {self.prune_every}")
         resolve_objective(self.objective)
+        if self.coarse_crop_size is not None and not 11 <= self.coarse_crop_size < self.crop_size:
+            raise InputError("coarse_crop_size", f"must be at least 11 and below crop_size ({self.crop_size}) px, or "
+                                                 f"None; got {self.coarse_crop_size}")
         if self.appearance not in APPEARANCE_MODES:
             raise InputError("appearance", f"expected one of {', '.join(APPEARANCE_MODES)}, got {self.appearance!r}")
+
+    @property
+    def coarse_size_used(self) -> int | None:
+        """The coarse window's side the refiner uses: ``coarse_crop_size``, or None without a schedule (nothing
+        would tell it when to move on) or in runs too short to finish at full size (:attr:`last_coarse_iter`)."""
+        return self.coarse_crop_size if self.last_coarse_iter is not None else None
+
+    @property
+    def last_coarse_iter(self) -> int | None:
+        """With a coarse window, the iteration after which every hypothesis is in the full-size one (two schedule
+        windows before the cap), or None when there is no room for a coarse stage."""
+        if self.schedule is None or self.coarse_crop_size is None or self.iters <= 2 * self.schedule.patience:
+            return None
+        return self.iters - 2 * self.schedule.patience
 
     @property
     def silhouette_aggregate(self) -> str:
@@ -183,6 +229,11 @@ class RefineResult:
         crop_box: the crop window ``(x0, y0, w, h)`` in image coordinates.
         timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer); for hypotheses
             refined together, of the whole run (the same dict in every result).
+        confidence: agreement of the returned pose with M^P and the depth, and whether it is flagged as probably
+            wrong (:mod:`.confidence`).
+        hypotheses: with several starts (:meth:`Refiner.refine_multistart`), one dict per start: ``start`` and
+            ``end`` poses (``R`` row-major, ``t`` metres), ``loss`` (best, full-size window, or the last coarse one
+            for a start pruned there), ``status``, ``iterations``, ``stage``; the returned pose is the lowest loss's.
     """
 
     pose: Pose
@@ -199,6 +250,8 @@ class RefineResult:
     crop_box: tuple[float, float, float, float]
     target_mask: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    confidence: Confidence | None = None
+    hypotheses: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -220,6 +273,8 @@ class _Hypothesis:
     log: list[dict] = field(default_factory=list)
     step_scale: float = 1.0  # on top of the optimiser's learning rates (StepSchedule)
     window_mean: float = math.inf  # mean loss of the last full schedule window
+    stage: str = "fine"  # which comparison window: "coarse" first when the config has one
+    plateaus: int = 0  # schedule windows that ended without progress
 
     def __post_init__(self) -> None:
         if self.best_pose is None:
@@ -245,6 +300,10 @@ class _Hypothesis:
         if not math.isfinite(previous) or mean < previous - schedule.min_improvement * abs(previous):
             return
         self.step_scale *= schedule.decay
+        self.plateaus += 1
+        if self.stage == "coarse" and self.plateaus >= schedule.coarse_plateaus:
+            self.move_to_full_size()
+            return
         if self.step_scale >= schedule.min_scale:
             return
         if schedule.stop:
@@ -252,15 +311,45 @@ class _Hypothesis:
         else:
             self.step_scale = schedule.min_scale
 
-    def result(self, box: Box, active_terms: tuple[str, ...], seconds: float, timings: dict[str, float]) -> RefineResult:
+    def move_to_full_size(self) -> None:
+        """Leave the coarse window; the full-size window's loss is another function, so the schedule's window mean
+        and the best pose start afresh there."""
+        self.stage, self.window_mean, self.best_loss = "fine", math.inf, math.inf
+
+    def result(self, box: Box, active_terms: tuple[str, ...], seconds: float, timings: dict[str, float],
+               confidence: Confidence | None) -> RefineResult:
         if not self.log:
             raise InputError(self.label, self.message)
         return RefineResult(
             pose=self.best_pose, init_pose=self.init_pose, status=self.status, message=self.message,
             best_iter=self.best_iter, best_loss=self.best_loss, iterations=self.log, mask_source=self.mask_source,
             active_terms=active_terms, notes=self.notes, seconds=seconds, crop_box=box, target_mask=self.target_mask,
-            timings=timings,
+            timings=timings, confidence=confidence,
         )
+
+    def recent_loss(self, n: int = 4) -> float:
+        """Mean loss of the last ``n`` evaluated poses in the current window (fewer just after a move)."""
+        recent = [e["total"] for e in self.log[-n:] if e.get("stage", self.stage) == self.stage]
+        return sum(recent) / len(recent) if recent else math.inf
+
+
+def _prune(hyps: list[_Hypothesis], it: int) -> None:
+    """Stop the worse half of the running hypotheses by their recent loss, within each window (losses of different
+    windows do not compare)."""
+    for stage in ("coarse", "fine"):
+        group = sorted((h for h in hyps if h.running and h.stage == stage), key=lambda h: h.recent_loss())
+        for h in group[(len(group) + 1) // 2:]:
+            h.stop("pruned", f"iteration {it}: pruned, its loss {h.recent_loss():.4f} was in the worse half of "
+                             f"{len(group)} starts")
+
+
+def _start_summary(result: RefineResult, start: Pose) -> dict:
+    """One start of a multi-start refinement, for the outputs."""
+    def pose(p: Pose) -> dict:
+        return {"R": [float(v) for v in p.R.reshape(-1)], "t": [float(v) for v in p.t]}
+
+    return {"start": pose(start), "end": pose(result.pose), "loss": result.best_loss, "status": result.status,
+            "iterations": len(result.iterations) - 1, "stage": result.iterations[-1].get("stage", "fine")}
 
 
 def _running(hyps: list[_Hypothesis], device: torch.device) -> Tensor:
@@ -302,38 +391,56 @@ def _pose_errors(gt: GroundTruth, mesh: Mesh) -> Callable[[Pose], dict[str, floa
     return errors
 
 
-class _RunningComparison:
-    """Renders and compares only the hypotheses still running (stopped ones would be wasted work), and returns the
-    loss of every hypothesis in the batch order (0 for stopped ones)."""
+@dataclass
+class _Stage:
+    """A comparison window and the silhouette blur rendered into it (squared window pixels; None: the default)."""
 
-    def __init__(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, loss: SelfLoss,
+    window: ComparisonWindow
+    sigma: float | None
+
+
+class _RunningComparison:
+    """Renders and compares each hypothesis still running in the window of its stage (stopped ones would be wasted
+    work), and returns the loss of every hypothesis in the batch order (0 for stopped ones)."""
+
+    def __init__(self, hyps: list[_Hypothesis], stages: dict[str, _Stage], rmesh: RenderMesh, loss: SelfLoss,
                  cfg: RefineConfig):
-        self.hyps, self.window, self.rmesh, self.loss, self.cfg = hyps, window, rmesh, loss, cfg
-        self._rows: list[int] = list(range(len(hyps)))
-        self._sub, self._idx = window, torch.arange(len(hyps), device=window.K.device)
+        self.hyps, self.stages, self.rmesh, self.loss, self.cfg = hyps, stages, rmesh, loss, cfg
+        self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
+
+    def _window(self, stage: str, rows: list[int]) -> tuple[ComparisonWindow, Tensor]:
+        """The stage's windows of ``rows`` and their index (kept while the rows stay the same)."""
+        kept = self._selected.get(stage)
+        if kept is None or kept[0] != rows:
+            window = self.stages[stage].window
+            sub = window if len(rows) == len(self.hyps) else window.select(rows)
+            kept = rows, sub, torch.as_tensor(rows, dtype=torch.long, device=window.K.device)
+            self._selected[stage] = kept
+        return kept[1], kept[2]
 
     def compare(self, R: Tensor, t: Tensor, timings: dict[str, float]) -> tuple[Tensor, dict[str, Tensor], list[bool]]:
         """Total ``(B,)``, each term ``(B,)`` and whether each hypothesis's render covers a pixel (True if stopped)."""
-        rows = [k for k, h in enumerate(self.hyps) if h.running]
-        if rows != self._rows:
-            self._rows, self._sub = rows, self.window.select(rows)
-            self._idx = torch.as_tensor(rows, dtype=torch.long, device=R.device)
-        idx, full = self._idx, len(rows) == len(self.hyps)
-        # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
-        # normalised steps followed the noise near the optimum
-        total, terms, out = compare(self._sub, self.rmesh, R if full else R[idx], t if full else t[idx], self.loss,
-                                    self.cfg.seed, aggregate=self.cfg.silhouette_aggregate, sigma=self.cfg.sigma,
-                                    timings=timings)
-        covered = [True] * len(self.hyps)
-        for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
-            covered[k] = c
-        if full:
-            return total, terms, covered
-
-        def scatter(x: Tensor) -> Tensor:
-            return x.new_zeros(len(self.hyps)).index_copy(0, idx, x)
-
-        return scatter(total), {name: scatter(v) for name, v in terms.items()}, covered
+        B = len(self.hyps)
+        total, terms, covered = R.new_zeros(B), {}, [True] * B
+        for name, stage in self.stages.items():
+            rows = [k for k, h in enumerate(self.hyps) if h.running and h.stage == name]
+            if not rows:
+                continue
+            window, idx = self._window(name, rows)
+            full = len(rows) == B
+            # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
+            # normalised steps followed the noise near the optimum
+            part, part_terms, out = compare(window, self.rmesh, R if full else R[idx], t if full else t[idx],
+                                            self.loss, self.cfg.seed, aggregate=self.cfg.silhouette_aggregate,
+                                            sigma=stage.sigma, timings=timings)
+            for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
+                covered[k] = c
+            if full:
+                return part, part_terms, covered
+            total = total.index_copy(0, idx, part)
+            for term, v in part_terms.items():
+                terms[term] = (terms[term] if term in terms else v.new_zeros(B)).index_copy(0, idx, v)
+        return total, terms, covered
 
 
 class Refiner:
@@ -383,8 +490,49 @@ class Refiner:
         gt: GroundTruth | None = None,
         on_iteration: Callable[[int], None] | None = None,
     ) -> RefineResult:
-        """Refine ``init_pose`` of ``mesh`` in ``frame``; see :meth:`refine_hypotheses`."""
+        """Refine ``init_pose`` of ``mesh`` in ``frame``: alone (see :meth:`refine_hypotheses`), or with
+        ``config.hypotheses > 1`` together with the starts derived from it (:meth:`refine_multistart`)."""
+        if self.config.hypotheses > 1:
+            return self.refine_multistart(frame, mesh, init_pose, mask, gt, on_iteration)
         return self.refine_hypotheses(frame, mesh, [init_pose], mask, gt, on_iteration)[0]
+
+    def refine_multistart(self, frame: Frame, mesh: Mesh, init_pose: Pose, mask: np.ndarray | None = None,
+                          gt: GroundTruth | None = None, on_iteration: Callable[[int], None] | None = None,
+                          hypotheses: int | None = None) -> RefineResult:
+        """Refine ``hypotheses`` (default ``config.hypotheses``) starts derived from ``init_pose``
+        (:func:`.hypotheses.spread_hypotheses`) together, pruning the worse half every ``config.prune_every``
+        iterations, and return the result of the lowest final loss, with every start's summary in
+        ``result.hypotheses``.
+
+        All starts share M^P (given, or the fallback of the initial pose) and one comparison window (the initial
+        pose's), so their losses compare. Arguments as in :meth:`refine_hypotheses`.
+        """
+        cfg = self.config
+        k = cfg.hypotheses if hypotheses is None else hypotheses
+        if not 1 <= k <= MAX_HYPOTHESES:
+            raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {k}")
+        init_pose.check("initial pose")
+        rmesh = cached_render_mesh(mesh, torch.device(cfg.device))
+        first = self._initial_render(rmesh, [init_pose], frame, ["initial pose"])
+        _check_mask(mask, frame)
+        init_mask, init_depth = first.hard_mask[0].cpu().numpy(), first.depth[0].cpu().numpy()
+        if mask is not None:
+            target, source = mask.astype(bool), "given"
+        else:
+            target, source = fallback_mask(init_mask, init_depth, frame.depth, mesh.diameter, frame.K)
+        starts = spread_hypotheses(init_pose, k, mesh, init_mask, init_depth, target, frame.depth, frame.K)
+        results = self._refine_starts(frame, mesh, starts, target, gt, on_iteration, window_masks=[init_mask] * k,
+                                      mask_source=source, prune=k > 1)
+        ranked = [r for r in results if r.status != "pruned" and math.isfinite(r.best_loss)] or results
+        best = min(ranked, key=lambda r: r.best_loss)
+        winner = next(i for i, r in enumerate(results) if r is best)
+        best.hypotheses = [_start_summary(r, start) for r, start in zip(results, starts)]
+        best.init_pose = init_pose
+        best.seconds = sum(r.seconds for r in results)
+        if k > 1:
+            best.notes.append(f"{k} starts refined together (pruned every {cfg.prune_every} iterations); start "
+                              f"{winner} ended with the lowest loss")
+        return best
 
     def refine_hypotheses(
         self,
@@ -413,6 +561,14 @@ class Refiner:
             InputError: a NaN / behind-camera initial pose, an empty or mis-sized mask, an initial pose that renders
                 nothing.
         """
+        return self._refine_starts(frame, mesh, init_poses, mask, gt, on_iteration)
+
+    def _refine_starts(self, frame: Frame, mesh: Mesh, init_poses: list[Pose], mask: np.ndarray | None,
+                       gt: GroundTruth | None, on_iteration: Callable[[int], None] | None,
+                       window_masks: list[np.ndarray] | None = None, mask_source: str = "given",
+                       prune: bool = False) -> list[RefineResult]:
+        """:meth:`refine_hypotheses`, with the windows' boxes from ``window_masks`` instead of each start's initial
+        silhouette, ``mask_source`` naming where a given mask came from, and pruning (:meth:`refine_multistart`)."""
         cfg = self.config
         if not init_poses:
             raise ValueError("no initial pose given")
@@ -423,13 +579,14 @@ class Refiner:
         init_render = self._initial_render(rmesh, init_poses, frame, labels)
         _check_mask(mask, frame)
         init_masks = init_render.hard_mask.cpu().numpy()
-        hyps = self._hypotheses(frame, mesh, init_poses, labels, mask, init_masks, init_render.depth.cpu().numpy())
+        hyps = self._hypotheses(frame, mesh, init_poses, labels, mask, init_masks, init_render.depth.cpu().numpy(),
+                                mask_source)
         extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
         loss, notes = self._loss_for(mesh)
         tolerance = resolve_objective(cfg.objective).occlusion_tolerance(mesh.diameter)
-        window = ComparisonWindow.from_frame(
-            frame, [h.target_mask for h in hyps], init_masks, cfg.crop_size, cfg.crop_scale,
-            loss, cfg.seed, geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance)
+        stages = self._stages(frame, hyps, init_masks if window_masks is None else window_masks, loss, extent,
+                              tolerance)
+        window = stages["fine"].window
         active_terms = loss.active_terms(window.sensor_depth is not None)
         if cfg.weights.perceptual > 0 and "perceptual" not in active_terms and loss is self.loss:
             notes.append("perceptual term off: no ImageNet AlexNet weights")
@@ -439,9 +596,47 @@ class Refiner:
             h.notes.extend(notes)
         pose_errors = None if gt is None else _pose_errors(gt, mesh)
         start = time.perf_counter()
-        timings = self._optimise(hyps, window, rmesh, frame, loss, pose_errors, on_iteration)
+        timings = self._optimise(hyps, stages, rmesh, frame, loss, pose_errors, on_iteration, prune)
         seconds = (time.perf_counter() - start) / len(hyps)
-        return [h.result(box, active_terms, seconds, timings) for h, box in zip(hyps, window.boxes)]
+        confidences = self._confidences(hyps, stages["fine"], rmesh, mesh, tolerance)
+        return [h.result(box, active_terms, seconds, timings, c) for h, box, c in zip(hyps, window.boxes, confidences)]
+
+    def _confidences(self, hyps: list[_Hypothesis], stage: _Stage, rmesh: RenderMesh, mesh: Mesh,
+                     tolerance: float | None) -> list[Confidence | None]:
+        """Each hypothesis's :class:`Confidence` at its returned pose, rendered in the full-size window."""
+        if not any(h.log for h in hyps):
+            return [None] * len(hyps)
+        R, t = _pose_tensors([h.best_pose for h in hyps], rmesh.device)
+        window = stage.window
+        kw = {"aggregate": self.config.silhouette_aggregate}
+        if stage.sigma is not None:
+            kw["sigma"] = stage.sigma
+        with torch.no_grad():
+            out = render(rmesh, R, t, window.K, window.size, window.size, **kw)
+        geom = [h.log[h.best_iter].get("geom") if h.log else None for h in hyps]
+        return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
+
+    def _stages(self, frame: Frame, hyps: list[_Hypothesis], init_masks: np.ndarray, loss: SelfLoss,
+                extent: float | None, tolerance: float | None) -> dict[str, _Stage]:
+        """The full-size comparison window (``"fine"``) and, with a coarse size and a schedule, the same boxes at
+        the coarse size (``"coarse"``), where every hypothesis then starts; the coarse blur is the full-size one
+        scaled to the coarse pixels, so the silhouette is the same in the image."""
+        cfg = self.config
+
+        def stage(size: int, sigma: float | None) -> _Stage:
+            window = ComparisonWindow.from_frame(
+                frame, [h.target_mask for h in hyps], init_masks, size, cfg.crop_scale, loss, cfg.seed,
+                geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma)
+            return _Stage(window, sigma)
+
+        stages = {"fine": stage(cfg.crop_size, cfg.sigma)}
+        coarse = cfg.coarse_size_used
+        if coarse is not None:
+            base = DIBR_SIGMA_PX2 if cfg.sigma is None else cfg.sigma
+            stages["coarse"] = stage(coarse, base * (coarse / cfg.crop_size) ** 2)
+            for h in hyps:
+                h.stage = "coarse"
+        return stages
 
     def _initial_render(self, rmesh: RenderMesh, init_poses: list[Pose], frame: Frame, labels: list[str]) -> RenderOutput:
         """Full-frame render at the initial poses (the box and the fallback mask start from it); none may be empty."""
@@ -455,13 +650,16 @@ class Refiner:
         return full
 
     def _hypotheses(self, frame: Frame, mesh: Mesh, init_poses: list[Pose], labels: list[str],
-                    mask: np.ndarray | None, init_masks: np.ndarray, init_depths: np.ndarray) -> list[_Hypothesis]:
+                    mask: np.ndarray | None, init_masks: np.ndarray, init_depths: np.ndarray,
+                    mask_source: str = "given") -> list[_Hypothesis]:
         """Per initial pose: the target mask M^P (given, or the fallback from the initial render) and the notes."""
         hyps = []
         for k, pose in enumerate(init_poses):
             notes: list[str] = []
             if mask is not None:
-                target, source = mask.astype(bool), "given"
+                target, source = mask.astype(bool), mask_source
+                if source != "given":
+                    notes.append(f"no mask given: using the {source} estimate of M^P")
             else:
                 target, source = fallback_mask(init_masks[k], init_depths[k], frame.depth, mesh.diameter, frame.K)
                 notes.append(f"no mask given: using the {source} estimate of M^P")
@@ -470,8 +668,9 @@ class Refiner:
             hyps.append(_Hypothesis(labels[k], pose, target, source, notes, f"completed {self.config.iters} iterations", pose))
         return hyps
 
-    def _optimise(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, frame: Frame,
-                  loss: SelfLoss, pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None) -> dict[str, float]:
+    def _optimise(self, hyps: list[_Hypothesis], stages: dict[str, _Stage], rmesh: RenderMesh, frame: Frame,
+                  loss: SelfLoss, pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None,
+                  prune: bool = False) -> dict[str, float]:
         """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""
         cfg = self.config
         R0, t_init = _pose_tensors([h.init_pose for h in hyps], rmesh.device)
@@ -480,7 +679,7 @@ class Refiner:
         t = t_init.clone().requires_grad_(True)
         opt = make_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}], cfg.optimizer)
         timings: dict[str, float] = {}
-        running = _RunningComparison(hyps, window, rmesh, loss, cfg)
+        running = _RunningComparison(hyps, stages, rmesh, loss, cfg)
         for it in range(cfg.iters + 1):
             R = rotvec_to_matrix(w) @ R0
             self._check_poses(hyps, R, t, frame, it)
@@ -493,6 +692,12 @@ class Refiner:
             if not any(h.running for h in hyps):
                 break
             self._record(hyps, total, terms, it, pose_errors, cfg.schedule)
+            if it == cfg.last_coarse_iter:
+                for h in hyps:
+                    if h.stage == "coarse":
+                        h.move_to_full_size()
+            if prune and it and it % cfg.prune_every == 0:
+                _prune(hyps, it)
             if on_iteration is not None:
                 on_iteration(it)
             if it == cfg.iters or not any(h.running for h in hyps):
@@ -522,7 +727,8 @@ class Refiner:
             if not math.isfinite(float(values[k])):
                 h.stop("diverged", f"iteration {it}: the loss is not finite")
                 continue
-            entry = {"iter": it, "total": float(values[k]), **{name: float(v[k]) for name, v in term_values.items()}}
+            entry = {"iter": it, "stage": h.stage, "total": float(values[k]),
+                     **{name: float(v[k]) for name, v in term_values.items()}}
             if pose_errors is not None:
                 entry.update(pose_errors(h.pose))
             h.record(entry)

@@ -171,6 +171,7 @@ class ComparisonWindow:
         geom_max_extent: float | None = None,
         device: str | torch.device = "cpu",
         occlusion_tolerance: float | None = None,
+        silhouette_sigma: float | None = None,
     ) -> "ComparisonWindow":
         """Windows of one numpy frame, cropped with cv2 (``crop_image``).
 
@@ -184,6 +185,8 @@ class ComparisonWindow:
             geom_max_extent: L_geom's point extent in **metres** (None: every M^P point).
             device: where the tensors live.
             occlusion_tolerance: metres, for the loss's occlusion test (None: the loss's own setting).
+            silhouette_sigma: the render blur of these windows in squared window pixels, for the loss's soft target
+                (None: the loss's own setting).
         """
         inits = init_masks if init_masks is not None else [None] * len(target_masks)
         boxes = [window_box(mask_bbox(m), None if i is None else mask_bbox(i), crop_scale) for m, i in zip(target_masks, inits)]
@@ -196,7 +199,7 @@ class ComparisonWindow:
         if frame.depth is not None:
             depth = torch.stack([torch.as_tensor(crop_image(frame.depth, box, size, nearest=True), **f32) for box in boxes])
         cache = loss.prepare(rgb, target, depth, K_win, seed, geom_max_extent=geom_max_extent,
-                             occlusion_tolerance=occlusion_tolerance)
+                             occlusion_tolerance=occlusion_tolerance, silhouette_sigma=silhouette_sigma)
         return cls(boxes, size, K_win, rgb, target, depth, cache)
 
     @classmethod

@@ -127,7 +127,13 @@ _FINGERPRINT_V1_FIELDS = {
     LossWeights: ("mask", "ab", "ms_ssim", "perceptual", "geom"),
 }
 # Fields added after version 1 whose default is not the earlier behaviour: the value that is.
-_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None}}
+_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None,
+                                     "coarse_crop_size": None}}
+
+
+# Fields whose value has no effect in some settings: the value in effect is fingerprinted (a coarse window size
+# without a schedule is never used, so a constant-step run resumes whatever it says).
+_VALUE_IN_EFFECT = {RefineConfig: {"coarse_crop_size": lambda c: c.coarse_size_used}}
 
 
 def _field_default(f: dataclasses.Field):
@@ -143,7 +149,8 @@ def _fingerprint(settings) -> dict:
     kind = type(settings)
     doc = {}
     for f in dataclasses.fields(settings):
-        value = getattr(settings, f.name)
+        in_effect = _VALUE_IN_EFFECT.get(kind, {}).get(f.name)
+        value = in_effect(settings) if in_effect else getattr(settings, f.name)
         if f.name in _NOT_FINGERPRINTED.get(kind, ()):
             continue
         before = _VALUE_BEFORE_FIELD.get(kind, {}).get(f.name, _field_default(f))
@@ -404,6 +411,8 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
         active_terms=list(result.active_terms), notes=[*notes, *result.notes],
         gt_idx=None if gt_pose is None else item.gt_idx, errors=errors,
         iterations=result.iterations if settings.log_iterations else None, seconds=time.perf_counter() - start,
+        confidence=None if result.confidence is None else result.confidence.as_dict(),
+        hypotheses=result.hypotheses or None,
     )
 
 
@@ -443,6 +452,10 @@ class BatchSummary:
         if u.get("rgb_only"):
             keys = u["rgb_only"]
             lines.append(f"RGB-only (no depth image, geometric term off): {len(keys)} instances ("
+                         + ", ".join(keys[:5]) + (", ..." if len(keys) > 5 else "") + ")")
+        if u.get("flagged"):
+            keys = u["flagged"]
+            lines.append(f"flagged as probably wrong (confidence): {len(keys)} instances ("
                          + ", ".join(keys[:5]) + (", ..." if len(keys) > 5 else "") + ")")
         return lines + [f"note: {n}" for n in self.notes]
 
@@ -551,6 +564,7 @@ def _write_summary(paths: dict[str, Path], items: Sequence[BatchItem], records: 
           "- masks (M^P): " + ", ".join(f"{k} {v}" for k, v in sorted(usage["masks"].items())),
           "- loss terms: " + ", ".join(f"{k} {v}" for k, v in sorted(usage["terms"].items())),
           f"- RGB-only (no depth image): {len(usage['rgb_only'])}",
+          f"- flagged as probably wrong (confidence): {len(usage['flagged'])}",
           f"- mean seconds per instance: {summary['seconds_per_instance_mean']:.2f}", ""]
     md += [f"- note: {n}" for n in notes] + ([""] if notes else [])
     if summary["failures"]:

@@ -67,6 +67,9 @@ class InstanceRecord(InstanceId):
         gt_idx, errors: with ground truth, the matched instance and ``{"init" | "refined": {"rot_err_deg",
             "trans_err_mm", "add_mm"}}``.
         iterations: per-iteration losses (and errors), when the run logs them.
+        confidence: :class:`~poserefine.refine.confidence.Confidence` of the refined pose as a dict (None when
+            failed or written before it existed).
+        hypotheses: with several starts, each start's summary (``RefineResult.hypotheses``).
         version: the layout the record was read from (records are always written as :data:`RECORD_VERSION`).
     """
 
@@ -86,6 +89,8 @@ class InstanceRecord(InstanceId):
     gt_idx: int | None = None
     errors: dict[str, dict[str, float]] | None = None
     iterations: list[dict] | None = None
+    confidence: dict | None = None
+    hypotheses: list[dict] | None = None
     version: int = RECORD_VERSION
 
     @property
@@ -152,6 +157,9 @@ class InstanceRecord(InstanceId):
         row = {k: getattr(self, k, None) for k in LOG_FIELDS}
         row["active_terms"] = None if self.active_terms is None else "+".join(self.active_terms)
         row["notes"] = "; ".join(self.notes) if self.notes else None
+        if self.confidence:
+            row.update(iou=self.confidence["iou"], flagged=self.confidence["flagged"],
+                       flag_reason=self.confidence["reason"] or None)
         for stage, prefix in (("init", "init_"), ("refined", "")):
             for k, v in (self.errors or {}).get(stage, {}).items():
                 row[prefix + k] = v
@@ -159,10 +167,12 @@ class InstanceRecord(InstanceId):
 
 
 LOG_FIELDS = ("key", "scene_id", "im_id", "obj_id", "est_idx", "score", "status", "message", "seconds", "best_iter",
-              "init_loss", "best_loss", "mask_source", "mask_file", "active_terms", "notes", "init_rot_err_deg",
-              "rot_err_deg", "init_trans_err_mm", "trans_err_mm", "init_add_mm", "add_mm")
+              "init_loss", "best_loss", "mask_source", "mask_file", "active_terms", "notes", "iou", "flagged",
+              "flag_reason", "init_rot_err_deg", "rot_err_deg", "init_trans_err_mm", "trans_err_mm", "init_add_mm",
+              "add_mm")
 """Columns of ``instances.csv``: ``mask_source`` / ``mask_file`` say which M^P was used, ``active_terms`` the loss
-terms (``+``-joined) and ``notes`` why terms were off (no depth: RGB-only) and the warnings about the inputs."""
+terms (``+``-joined) and ``notes`` why terms were off (no depth: RGB-only) and the warnings about the inputs;
+``iou``, ``flagged`` and ``flag_reason`` the refined pose's confidence (:mod:`poserefine.refine.confidence`)."""
 
 
 def read_records(records_dir: str | Path) -> list[InstanceRecord]:
@@ -172,8 +182,9 @@ def read_records(records_dir: str | Path) -> list[InstanceRecord]:
 
 def count_usage(records: Sequence[InstanceRecord]) -> dict:
     """How the refined records ran: ``{"masks": {mask_source: n}, "terms": {"mask+ab+...": n}, "rgb_only": [keys
-    refined without depth]}`` (their notes say why: no depth image)."""
-    usage: dict = {"masks": {}, "terms": {}, "rgb_only": []}
+    refined without depth], "flagged": [keys whose confidence flags them as probably wrong]}`` (the notes of the
+    RGB-only ones say why: no depth image)."""
+    usage: dict = {"masks": {}, "terms": {}, "rgb_only": [], "flagged": []}
     for r in records:
         if r.failed:
             continue
@@ -181,6 +192,8 @@ def count_usage(records: Sequence[InstanceRecord]) -> dict:
             usage[kind][value] = usage[kind].get(value, 0) + 1
         if any("RGB-only" in n for n in r.notes or ()):
             usage["rgb_only"].append(r.key)
+        if r.confidence and r.confidence.get("flagged"):
+            usage["flagged"].append(r.key)
     return usage
 
 

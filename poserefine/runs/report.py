@@ -36,14 +36,25 @@ def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
+def _stage_note(first: dict, best: dict) -> str:
+    """Says so when the two losses are those of different windows (the coarse stage's and the full-size one)."""
+    a, b = first.get("stage"), best.get("stage")
+    return "" if a == b else f" (the first in the {a} window, the best in the {b} one)"
+
+
 def summary_lines(result: RefineResult, input_notes: Sequence[str] = ()) -> list[str]:
     """A short human summary of a refinement (``input_notes``: the warnings about its inputs)."""
     first, best = result.iterations[0], result.iterations[result.best_iter]
     lines = [
         f"status: {result.status} ({result.message}); best iteration {result.best_iter}, {result.seconds:.1f} s",
         f"M^P: {result.mask_source}; loss terms: {', '.join(result.active_terms)}",
-        f"L_self: {first['total']:.4f} -> {best['total']:.4f}",
+        f"L_self: {first['total']:.4f} -> {best['total']:.4f}" + _stage_note(first, best),
     ]
+    if result.confidence is not None:
+        c = result.confidence
+        geom = "" if c.geom_mm is None else f", surface distance {c.geom_mm:.1f} mm"
+        lines.append(f"confidence: silhouette IoU {c.iou:.2f}, M^P covered {c.explained:.0%}{geom}; "
+                     + (f"FLAGGED as probably wrong ({c.reason})" if c.flagged else "not flagged"))
     if "rot_err_deg" in first:
         lines.append(
             f"errors vs ground truth: rotation {first['rot_err_deg']:.2f} -> {best['rot_err_deg']:.2f} deg, "
@@ -95,8 +106,11 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
         "best_loss": result.best_loss, "iterations_run": len(result.iterations) - 1, "seconds": result.seconds,
         "mask_source": result.mask_source, "active_terms": list(result.active_terms), "notes": [*input_notes, *result.notes],
         "crop_box": list(result.crop_box), "timings_s": result.timings,
+        "confidence": None if result.confidence is None else result.confidence.as_dict(),
         "convention": "model-to-camera, OpenCV camera; R row-major; t in metres (t_m) and millimetres (t_mm)",
     }
+    if result.hypotheses:
+        doc["hypotheses"] = result.hypotheses
     if "rot_err_deg" in result.iterations[0]:
         doc["errors"] = {k: {"init": result.iterations[0][k], "refined": result.iterations[result.best_iter][k]}
                          for k in ("rot_err_deg", "trans_err_mm", "add_mm")}

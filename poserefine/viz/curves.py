@@ -43,7 +43,8 @@ def plot_refine_curves(path: str | Path, iterations: list[dict], title: str = ""
     """Loss terms (log scale) and, with ground truth, rotation / translation / ADD(-S) errors against the iteration.
 
     ``iterations`` holds one dict per evaluated pose (``iter``, ``total``, the terms and, with ground truth,
-    ``rot_err_deg``, ``trans_err_mm``, ``add_mm``); a dashed line marks ``best_iter``.
+    ``rot_err_deg``, ``trans_err_mm``, ``add_mm``); a dashed line marks ``best_iter``, and a shaded span the
+    refiner's coarse stage (entries with ``stage`` ``"coarse"``: their losses are those of the coarse window).
     """
     plt = pyplot()
     its = np.array([r["iter"] for r in iterations])
@@ -66,6 +67,10 @@ def plot_refine_curves(path: str | Path, iterations: list[dict], title: str = ""
     if best_iter is not None:
         for a in axes[0]:
             a.axvline(best_iter, color="grey", ls="--", lw=1)
+    coarse = [r["iter"] for r in iterations if r.get("stage") == "coarse"]
+    if coarse:
+        ax.axvspan(min(coarse), max(coarse), color="tab:orange", alpha=0.12, label="coarse window")
+        ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -41,7 +41,7 @@ def test_refine_writes_every_output(tmp_path, poses):
     doc = json.loads((out / "refined.json").read_text())
     assert doc["status"] == "completed" and doc["mask_source"] == "given" and "errors" in doc
     lines = (out / "iterations.csv").read_text().splitlines()
-    assert lines[0].startswith("iter,total,mask,ab,ms_ssim,geom,rot_err_deg") and len(lines) == 5
+    assert lines[0].startswith("iter,stage,total,mask,ab,ms_ssim,geom,rot_err_deg") and len(lines) == 5
     assert "status: completed" in res.output and "errors vs ground truth" in res.output
     assert cv2.imread(str(out / "overlay.png")).shape == (480, 640, 3)
 

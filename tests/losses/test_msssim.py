@@ -5,10 +5,11 @@ import pytest
 import torch
 from scipy.ndimage import correlate1d
 
-from poserefine.losses.msssim import MS_SSIM_WEIGHTS, ms_ssim, ms_ssim_loss
+from poserefine.losses.msssim import (MS_SSIM_WEIGHTS, level_weights, levels_that_fit, ms_ssim, ms_ssim_loss,
+                                      reference_pyramid)
 
 
-def reference_ms_ssim(x: np.ndarray, y: np.ndarray) -> float:
+def reference_ms_ssim(x: np.ndarray, y: np.ndarray, weights=MS_SSIM_WEIGHTS) -> float:
     """x, y: (C, H, W) float64 in [0, 1]. Per channel MS-SSIM, averaged over channels."""
     r = np.arange(11) - 5.0
     g = np.exp(-r**2 / (2 * 1.5**2))
@@ -27,11 +28,11 @@ def reference_ms_ssim(x: np.ndarray, y: np.ndarray) -> float:
     vals = []
     for a, b in zip(x, y):
         prod = 1.0
-        for level, wgt in enumerate(MS_SSIM_WEIGHTS):
+        for level, wgt in enumerate(weights):
             mx, my = filt(a), filt(b)
             sxx, syy, sxy = filt(a * a) - mx**2, filt(b * b) - my**2, filt(a * b) - mx * my
             cs = (2 * sxy + c2) / (sxx + syy + c2)
-            if level < 4:
+            if level < len(weights) - 1:
                 prod *= max(cs.mean(), 1e-6) ** wgt
                 a, b = down(a), down(b)
             else:
@@ -95,3 +96,29 @@ def test_reference_pyramid_gives_the_same_value_and_gradient():
     a.sum().backward()
     b.sum().backward()
     assert torch.allclose(a, b, rtol=1e-12) and torch.allclose(y1.grad, y2.grad, rtol=1e-9, atol=1e-15)
+
+
+def test_levels_that_fit_and_their_weights():
+    # level L needs (11 - 1) * 2**(L - 1) + 1 px on the short side
+    assert [levels_that_fit(n) for n in (10, 11, 20, 21, 80, 81, 128, 160, 161, 256)] == [0, 1, 1, 2, 3, 4, 4, 4, 5, 5]
+    assert level_weights(5) == MS_SSIM_WEIGHTS
+    w4 = level_weights(4)
+    assert sum(w4) == pytest.approx(1.0) and w4[1] / w4[0] == pytest.approx(MS_SSIM_WEIGHTS[1] / MS_SSIM_WEIGHTS[0])
+    with pytest.raises(ValueError, match="levels"):
+        level_weights(0)
+
+
+def test_a_small_window_uses_the_levels_it_holds():
+    """At 128 px (the refiner's coarse window) four levels with the first four weights scaled to sum 1, equal to the
+    independent reference with those weights, through the prepared pyramid as the loss uses it."""
+    rng = np.random.default_rng(1)
+    x = np.clip(rng.random((3, 128, 128)), 0, 1)
+    y = np.clip(0.6 * x + 0.4 * rng.random((3, 128, 128)), 0, 1)
+    xt, yt = torch.from_numpy(x)[None], torch.from_numpy(y)[None]
+    ref = reference_ms_ssim(x, y, level_weights(4))
+    assert ms_ssim(xt, yt, weights=level_weights(4)).item() == pytest.approx(ref, rel=1e-9)
+    mask = torch.ones(1, 128, 128, dtype=torch.float64)
+    loss = ms_ssim_loss(xt, yt, mask, reference_pyramid(xt, 4), levels=4)
+    assert loss.item() == pytest.approx(1.0 - ref, rel=1e-9)
+    with pytest.raises(ValueError, match="levels"):
+        ms_ssim_loss(xt, yt, mask, reference_pyramid(xt, 3), levels=4)

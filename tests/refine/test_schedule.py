@@ -1,6 +1,7 @@
 """The converge schedule: the step shrinks when the window mean of the loss stops falling, and a hypothesis stops
 once converged; a falling loss keeps full steps."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,9 +14,9 @@ from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
 from poserefine.refine.refiner import _Hypothesis
 
 
-def _feed(losses, schedule):
+def _feed(losses, schedule, stage="fine"):
     pose = Pose(np.eye(3), np.array([0.0, 0.0, 1.0]))
-    h = _Hypothesis("initial pose", pose, np.ones((2, 2), bool), "given", [], "completed", pose)
+    h = _Hypothesis("initial pose", pose, np.ones((2, 2), bool), "given", [], "completed", pose, stage=stage)
     scales = []
     for it, loss in enumerate(losses):
         if not h.running:
@@ -50,6 +51,63 @@ def test_an_early_overshoot_does_not_count_as_a_plateau():
 def test_without_stop_the_smallest_step_is_kept():
     h, scales = _feed([2.0] * 80, StepSchedule(patience=5, min_scale=0.1, stop=False))
     assert h.running and scales[-1] == 0.1 and math.isclose(min(scales), 0.1)
+
+
+def test_the_coarse_stage_moves_to_full_size_at_its_first_plateau():
+    sched = StepSchedule(patience=5, decay=0.5, min_scale=0.1)
+    h, scales = _feed([2.0] * 100, sched, stage="coarse")
+    # windows end at 5, 10, ...: the one ending at 10 is the first plateau: step 0.5, and on to the full-size window
+    assert scales[9] == 0.5 and h.stage == "fine"
+    # there the schedule starts from a fresh window mean: the window ending at 15 is its reference, 20 decays
+    # to 0.25, 25 to 0.125, 30 to 0.0625 < 0.1: converged 5 poses after the single-window run of the test above
+    assert scales[14] == 0.5 and scales[19] == 0.25 and scales[24] == 0.125
+    assert h.status == "converged" and len(h.log) == 30
+    # and the best pose is chosen among the full-size window's poses only: the first of them, iteration 10
+    assert h.best_iter == 10
+    later = StepSchedule(patience=5, decay=0.5, min_scale=0.1, coarse_plateaus=2)
+    h, scales = _feed([2.0] * 100, later, stage="coarse")
+    # the step it leaves with carries over: converged at the same 30 poses, chosen among the last 15
+    assert h.best_iter == 15 and len(h.log) == 30
+
+
+def test_the_last_two_schedule_windows_are_always_at_full_size(case):
+    """However the loss falls, every hypothesis moves to the full-size window 2 x patience iterations before the
+    cap, so the returned pose is chosen there; a run without room for that has no coarse stage."""
+    frame, mesh, inst, mask = case
+    init = perturb_pose(inst.pose, np.random.default_rng(1001), (10, 20), (0.01, 0.03))
+    cfg = RefineConfig(iters=20, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
+                       schedule=StepSchedule(patience=4))
+    assert cfg.last_coarse_iter == 12
+    res = Refiner(cfg).refine(frame, mesh, init, mask)
+    assert [e["stage"] for e in res.iterations] == ["coarse"] * 13 + ["fine"] * 8
+    assert res.best_iter > 12
+    short = dataclasses.replace(cfg, iters=8)
+    assert short.coarse_size_used is None
+    assert {e["stage"] for e in Refiner(short).refine(frame, mesh, init, mask).iterations} == {"fine"}
+
+
+def test_a_coarse_window_must_be_smaller_than_the_window():
+    with pytest.raises(InputError, match="coarse_crop_size"):
+        RefineConfig(crop_size=128, coarse_crop_size=128)
+    with pytest.raises(InputError, match="schedule"):
+        StepSchedule(coarse_plateaus=0)
+
+
+def test_hypotheses_in_different_stages_equal_separate_runs(case):
+    """A batch whose hypotheses move to the full-size window at different iterations gives each the result of its
+    own run (each stage's rows are rendered and compared in its own window)."""
+    frame, mesh, inst, mask = case
+    inits = [inst.pose, perturb_pose(inst.pose, np.random.default_rng(4), (5, 10), (0.005, 0.01))]
+    cfg = RefineConfig(iters=24, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
+                       schedule=StepSchedule(patience=3, decay=0.5, coarse_plateaus=2, min_improvement=0.02))
+    batch = Refiner(cfg).refine_hypotheses(frame, mesh, inits, mask)
+    switches = [next(e["iter"] for e in r.iterations if e["stage"] == "fine") for r in batch]
+    assert len(set(switches)) == 2, switches  # the two move on at different iterations
+    for init, res in zip(inits, batch):
+        single = Refiner(cfg).refine(frame, mesh, init, mask)
+        assert [e["stage"] for e in single.iterations] == [e["stage"] for e in res.iterations]
+        assert np.allclose(single.pose.t, res.pose.t, atol=1e-6)
+        assert single.iterations[-1]["total"] == pytest.approx(res.iterations[-1]["total"], rel=1e-4)
 
 
 def test_bad_schedule_names_the_input():

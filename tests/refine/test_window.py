@@ -10,6 +10,7 @@ from poserefine.losses import LossWeights, SelfLoss
 from poserefine.refine import ComparisonWindow, RefineConfig, Refiner, compare, crop_windows, window_box
 from poserefine.refine.window import _tensor_mask_boxes
 from poserefine.render.mesh_data import cached_render_mesh
+from poserefine.render.silhouette import DIBR_SIGMA_PX2
 
 FAST = LossWeights(perceptual=0.0)
 
@@ -109,21 +110,30 @@ def test_windows_from_tensors_match_windows_from_the_frame(case):
     assert torch.allclose(total_a, total_b, rtol=1e-3)
 
 
-def test_compare_is_the_refiners_evaluation(case):
+@pytest.mark.parametrize("coarse", [None, 88])
+def test_compare_is_the_refiners_evaluation(case, coarse):
+    """The refiner's first evaluation is compare() in its window: the full-size one, or with a coarse stage the same
+    box at the coarse size with the silhouette blur scaled to its pixels."""
     frame, mesh, inst, mask = case
-    cfg = RefineConfig(iters=0, weights=FAST, seed=5, crop_size=176, aggregate="nearest")
+    # a coarse stage needs room for two schedule windows at full size after it (17 > 2 x 8 steps)
+    cfg = RefineConfig(iters=0 if coarse is None else 17, weights=FAST, seed=5, crop_size=176,
+                       coarse_crop_size=coarse, aggregate="nearest")
     refiner = Refiner(cfg)
     res = refiner.refine(frame, mesh, inst.pose, mask)
+    size = 176 if coarse is None else coarse
+    sigma = None if coarse is None else DIBR_SIGMA_PX2 * (coarse / 176) ** 2
+    assert res.iterations[0]["stage"] == ("fine" if coarse is None else "coarse")
     rmesh = cached_render_mesh(mesh, torch.device("cpu"))
     R = torch.as_tensor(inst.pose.R, dtype=torch.float32)[None]
     t = torch.as_tensor(inst.pose.t, dtype=torch.float32)[None]
     # the refiner's window: M^P joined with the initial silhouette
-    window = ComparisonWindow.from_frame(frame, [mask], [_silhouette(rmesh, R, t, frame)], 176, cfg.crop_scale,
-                                         refiner.loss, cfg.seed)
+    window = ComparisonWindow.from_frame(frame, [mask], [_silhouette(rmesh, R, t, frame)], size, cfg.crop_scale,
+                                         refiner.loss, cfg.seed, silhouette_sigma=sigma)
     assert window.boxes == [res.crop_box]
     timings: dict[str, float] = {}
-    total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", timings=timings)
-    assert out.rgb.shape == (1, 3, 176, 176) and {"render", "loss_mask", "loss_geom"} <= set(timings)
+    total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", sigma=sigma,
+                                timings=timings)
+    assert out.rgb.shape == (1, 3, size, size) and {"render", "loss_mask", "loss_geom"} <= set(timings)
     assert float(total[0]) == res.iterations[0]["total"]
     assert {k: float(v[0]) for k, v in terms.items()} == {k: res.iterations[0][k] for k in terms}
 

@@ -98,6 +98,16 @@ def test_run_resume_failures_and_outputs(sample, tmp_path):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["statuses"] == {"completed": 3, "failed": 1}
+    # every refined instance carries its confidence, in its record and in instances.csv
+    import csv
+
+    logged = {row["key"]: row for row in csv.DictReader((out / "instances.csv").open())}
+    for r in recs:
+        if r["status"] == "completed":
+            assert 0.0 <= r["confidence"]["iou"] <= 1.0 and r["confidence"]["geom_mm"] > 0
+            assert float(logged[r["key"]]["iou"]) == pytest.approx(r["confidence"]["iou"])
+            assert logged[r["key"]]["flagged"] == str(r["confidence"]["flagged"])
+    assert len(summary["usage"]["flagged"]) == sum(r.get("confidence", {}).get("flagged", False) for r in recs)
 
     # a rerun does nothing new and writes the same results
     before = (out / "results.csv").read_text()
@@ -199,6 +209,10 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, objective="unbiased")), out, progress=False)
     with pytest.raises(InputError, match=r"config.schedule"):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, schedule=StepSchedule())), out, progress=False)
+    # the coarse window (on by default) is used only with a schedule: without one the run resumes whatever its size
+    assert config.coarse_crop_size == 128
+    assert run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, coarse_crop_size=64)), out,
+                     progress=False, evaluate=False).skipped == 2
 
 
 def test_records_read_back_as_written_and_refuse_newer_versions(sample, tmp_path):
