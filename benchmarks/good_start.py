@@ -5,6 +5,7 @@ refined together; prints the fraction of runs whose refined rotation and transla
 the start's, and the median errors before and after.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/good_start.py --n 20 --iters 200 [--objective unbiased] [--icp]
+        [--hypotheses 1]
 
 With ``--icp``, Open3D point-to-plane ICP from the same starts is scored the same way: a start closer to the truth
 than the depth can tell (or than the annotation is right) gets worse under ICP too.
@@ -35,16 +36,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--objective", default="unbiased", help=f"of {','.join(CANDIDATES)}")
     ap.add_argument("--icp", action="store_true", help="score ICP from the same starts too")
+    ap.add_argument("--hypotheses", type=int, default=1, help="starts per initial pose (the refiner's default is 4)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
-    refiner = Refiner(RefineConfig(iters=args.iters, weights=LossWeights(perceptual=0.0), objective=CANDIDATES[args.objective]))
+    refiner = Refiner(RefineConfig(iters=args.iters, weights=LossWeights(perceptual=0.0), objective=CANDIDATES[args.objective],
+                                   hypotheses=args.hypotheses))
     for inst in ds.instances(1, 1):
         gt = inst.pose
         starts = [perturb_pose(gt, np.random.default_rng(2000 + s), (0.0, 2.0), (0.0, 0.005)) for s in range(args.n)]
         mesh, mask = ds.mesh(inst.obj_id), ds.load_mask_visib(inst)
-        methods = {args.objective: [r.pose for r in refiner.refine_hypotheses(frame, mesh, starts, mask=mask)]}
+        if args.hypotheses == 1:  # independent starts, one batch
+            refined = [r.pose for r in refiner.refine_hypotheses(frame, mesh, starts, mask=mask)]
+        else:  # each start with the starts derived from it
+            refined = [refiner.refine(frame, mesh, p, mask).pose for p in starts]
+        methods = {args.objective: refined}
         if args.icp:
             methods["icp"] = [icp_refine(frame, mesh, p, mask) for p in starts]
 

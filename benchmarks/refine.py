@@ -5,9 +5,10 @@ Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,
 On each of the sample's three objects (the foam brick's mesh has 16k faces) from the same ``--n`` seeded starts
 (10-20 deg, 1-3 cm), one frame at a time, it times:
 
-- ``default``: ``Refiner`` at its defaults (Adam, the converge schedule with its coarse 128 px stage; ``--iters`` is
-  the cap);
-- ``single``: the same in the full-size 256 px window throughout (no coarse stage);
+- ``default``: ``Refiner`` at its defaults (4 starts per initial pose, Adam, the converge schedule with its coarse
+  128 px stage; ``--iters`` is the cap);
+- ``one``: the same from the initial pose alone (``hypotheses=1``);
+- ``single``: that in the full-size 256 px window throughout (no coarse stage: the default before it);
 - ``fixed``: exactly ``--iters`` constant steps of RAdam + Lookahead (the loop before the schedule);
 - ``icp``: Open3D point-to-plane ICP (``poserefine.refine.icp``).
 
@@ -34,10 +35,10 @@ from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.icp import icp_refine
 
-from refine_accuracy import FIXED, LEVELS, SINGLE, scores  # benchmarks/refine_accuracy.py
+from refine_accuracy import FIXED, LEVELS, ONE_START, SINGLE, scores  # benchmarks/refine_accuracy.py
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
-CONFIGS = {"default": {}, "single": SINGLE, "fixed": FIXED}
+CONFIGS = {"default": {}, "one": ONE_START, "single": SINGLE, "fixed": FIXED}
 
 
 def random_alexnet() -> PerceptualLoss:

@@ -35,8 +35,10 @@ from poserefine.refine import RefineConfig, Refiner
 from objectives import CANDIDATES  # benchmarks/objectives.py
 
 LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}
-FIXED = {"optimizer": "radam_lookahead", "schedule": None}  # 200 constant steps of RAdam + Lookahead (before)
-SINGLE = {"coarse_crop_size": None}  # the converge schedule in the full-size window throughout (no coarse stage)
+# 200 constant steps of RAdam + Lookahead from the initial pose alone (the loop before the schedule)
+FIXED = {"optimizer": "radam_lookahead", "schedule": None, "hypotheses": 1}
+ONE_START = {"hypotheses": 1}  # the default from the initial pose alone
+SINGLE = {"coarse_crop_size": None, "hypotheses": 1}  # that in the full-size window throughout (no coarse stage)
 VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields])
     "full": (LossWeights(perceptual=0.0), "paper"),
     "unbiased": (LossWeights(perceptual=0.0), "unbiased"),

@@ -54,10 +54,12 @@ def refine_options(fn):
                      help="With --schedule converge, each hypothesis starts in the same window at this many pixels a "
                           "side and moves to the 256 px window once its step has shrunk (about half the time, the "
                           "same accuracy); 0: the 256 px window throughout."),
-        click.option("--hypotheses", type=click.IntRange(1, MAX_HYPOTHESES), default=1, show_default=True,
+        click.option("--hypotheses", type=click.IntRange(1, MAX_HYPOTHESES), default=RefineConfig.hypotheses,
+                     show_default=True,
                      help="Starts derived from the initial pose (re-centred on M^P, turned 45 deg about the camera "
                           "axes, flipped about the object's axes), refined together, the worse half pruned every 16 "
-                          "iterations; the lowest loss wins. 4 widens the basin to 30-60 deg starts."),
+                          "iterations; the lowest loss wins. 1: the initial pose alone (1.3-1.9x faster; fails "
+                          "more often from starts 30-60 deg off; study always uses 1)."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed (point subsampling)."),
         click.option("--optimizer", type=click.Choice(list(OPTIMIZERS)), default="adam",
                      show_default=True, help="adam: about half the steps of radam_lookahead (Self6D's) with the "
@@ -93,7 +95,7 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
                         geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
                         schedule: str = "converge", coarse_size: int = RefineConfig.coarse_crop_size,
-                        hypotheses: int = 1) -> RefineConfig:
+                        hypotheses: int = RefineConfig.hypotheses) -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
                         appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None,

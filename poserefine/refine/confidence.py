@@ -25,7 +25,7 @@ __all__ = ["Confidence", "assess", "MIN_IOU", "MAX_GEOM_DIAMETERS"]
 
 MIN_IOU = 0.75
 """A result whose visible silhouette overlaps M^P less than this is flagged."""
-MAX_GEOM_DIAMETERS = 0.05
+MAX_GEOM_DIAMETERS = 0.04
 """A result whose observed and rendered surfaces lie farther apart than this many object diameters is flagged."""
 
 

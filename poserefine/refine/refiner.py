@@ -104,7 +104,7 @@ class StepSchedule:
 @dataclass
 class RefineConfig:
     """Settings of the refinement loop (defaults: the paper's loss weights, the unbiased objective, Adam with the
-    converge schedule, at most 200 iterations).
+    converge schedule and a coarse first stage, 4 starts per initial pose, at most 200 iterations).
 
     Attributes:
         iters: optimiser steps (``iters + 1`` poses are evaluated).
@@ -133,8 +133,8 @@ class RefineConfig:
         max_grad_norm: gradient norm cap per parameter and hypothesis.
         schedule: the per-hypothesis step schedule and convergence stop (:class:`StepSchedule`; ``iters`` stays the
             cap); None: constant steps for exactly ``iters`` iterations.
-        hypotheses: starts derived from each initial pose and refined together (:mod:`.hypotheses`,
-            :meth:`Refiner.refine_multistart`); 1: the initial pose alone.
+        hypotheses: starts derived from each initial pose and refined together by :meth:`Refiner.refine`
+            (:mod:`.hypotheses`, :meth:`Refiner.refine_multistart`); 1: the initial pose alone.
         prune_every: with several hypotheses, every this many iterations the worse half of them (by the mean loss of
             their last few poses, among those in the same window) stops (status ``pruned``).
     """
@@ -165,7 +165,9 @@ class RefineConfig:
     appearance: str = "auto"
     # stop once converged; None: constant steps for exactly ``iters`` (the loop before the schedule existed)
     schedule: StepSchedule | None = field(default_factory=StepSchedule)
-    hypotheses: int = 1
+    # measured at 30-60 deg / 4-8 cm: ADD(-S) recall 75-85 % -> 100 % for 1.3-1.9x the time (docs/results.md)
+    hypotheses: int = 4
+    # measured: pruning every 8 iterations lost 3 of 20 box starts that every 16 keeps
     prune_every: int = 16
 
     def __post_init__(self) -> None:
@@ -231,6 +233,8 @@ class RefineResult:
             refined together, of the whole run (the same dict in every result).
         confidence: agreement of the returned pose with M^P and the depth, and whether it is flagged as probably
             wrong (:mod:`.confidence`).
+        init_errors: with ground truth, the errors of ``init_pose`` (the start the user gave, also when another
+            start won): ``rot_err_deg``, ``trans_err_mm``, ``add_mm``.
         hypotheses: with several starts (:meth:`Refiner.refine_multistart`), one dict per start: ``start`` and
             ``end`` poses (``R`` row-major, ``t`` metres), ``loss`` (best, full-size window, or the last coarse one
             for a start pruned there), ``status``, ``iterations``, ``stage``; the returned pose is the lowest loss's.
@@ -251,6 +255,7 @@ class RefineResult:
     target_mask: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
     confidence: Confidence | None = None
+    init_errors: dict[str, float] = field(default_factory=dict)
     hypotheses: list[dict] = field(default_factory=list)
 
 
@@ -528,6 +533,8 @@ class Refiner:
         winner = next(i for i, r in enumerate(results) if r is best)
         best.hypotheses = [_start_summary(r, start) for r, start in zip(results, starts)]
         best.init_pose = init_pose
+        if gt is not None:
+            best.init_errors = _pose_errors(gt, mesh)(init_pose)
         best.seconds = sum(r.seconds for r in results)
         if k > 1:
             best.notes.append(f"{k} starts refined together (pruned every {cfg.prune_every} iterations); start "
@@ -599,7 +606,10 @@ class Refiner:
         timings = self._optimise(hyps, stages, rmesh, frame, loss, pose_errors, on_iteration, prune)
         seconds = (time.perf_counter() - start) / len(hyps)
         confidences = self._confidences(hyps, stages["fine"], rmesh, mesh, tolerance)
-        return [h.result(box, active_terms, seconds, timings, c) for h, box, c in zip(hyps, window.boxes, confidences)]
+        results = [h.result(box, active_terms, seconds, timings, c) for h, box, c in zip(hyps, window.boxes, confidences)]
+        for r in results if pose_errors is not None else ():
+            r.init_errors = pose_errors(r.init_pose)
+        return results
 
     def _confidences(self, hyps: list[_Hypothesis], stage: _Stage, rmesh: RenderMesh, mesh: Mesh,
                      tolerance: float | None) -> list[Confidence | None]:

@@ -128,7 +128,7 @@ _FINGERPRINT_V1_FIELDS = {
 }
 # Fields added after version 1 whose default is not the earlier behaviour: the value that is.
 _VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None,
-                                     "coarse_crop_size": None}}
+                                     "coarse_crop_size": None, "hypotheses": 1}}
 
 
 # Fields whose value has no effect in some settings: the value in effect is fingerprinted (a coarse window size

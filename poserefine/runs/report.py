@@ -55,11 +55,12 @@ def summary_lines(result: RefineResult, input_notes: Sequence[str] = ()) -> list
         geom = "" if c.geom_mm is None else f", surface distance {c.geom_mm:.1f} mm"
         lines.append(f"confidence: silhouette IoU {c.iou:.2f}, M^P covered {c.explained:.0%}{geom}; "
                      + (f"FLAGGED as probably wrong ({c.reason})" if c.flagged else "not flagged"))
-    if "rot_err_deg" in first:
+    init = result.init_errors
+    if init:
         lines.append(
-            f"errors vs ground truth: rotation {first['rot_err_deg']:.2f} -> {best['rot_err_deg']:.2f} deg, "
-            f"translation {first['trans_err_mm']:.1f} -> {best['trans_err_mm']:.1f} mm, "
-            f"ADD(-S) {first['add_mm']:.1f} -> {best['add_mm']:.1f} mm"
+            f"errors vs ground truth: rotation {init['rot_err_deg']:.2f} -> {best['rot_err_deg']:.2f} deg, "
+            f"translation {init['trans_err_mm']:.1f} -> {best['trans_err_mm']:.1f} mm, "
+            f"ADD(-S) {init['add_mm']:.1f} -> {best['add_mm']:.1f} mm"
         )
     lines += [f"note: {n}" for n in [*input_notes, *result.notes]]
     return lines
@@ -111,8 +112,8 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
     }
     if result.hypotheses:
         doc["hypotheses"] = result.hypotheses
-    if "rot_err_deg" in result.iterations[0]:
-        doc["errors"] = {k: {"init": result.iterations[0][k], "refined": result.iterations[result.best_iter][k]}
+    if result.init_errors:
+        doc["errors"] = {k: {"init": result.init_errors[k], "refined": result.iterations[result.best_iter][k]}
                          for k in ("rot_err_deg", "trans_err_mm", "add_mm")}
     atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
     write_iterations_csv(paths["iterations.csv"], result.iterations)

@@ -378,8 +378,9 @@ def run_study(
     if base.schedule is not None and base.schedule.stop:
         # every instance runs all iterations, so the curves average the same number of poses at every iteration
         base = dataclasses.replace(base, schedule=dataclasses.replace(base.schedule, stop=False))
-    # one window throughout: the curves compare losses of poses, which a coarse stage would measure differently
-    base = dataclasses.replace(base, coarse_crop_size=None)
+    # one window and one start throughout: the curves follow one refinement's losses and poses (Fig. 3), which a
+    # coarse stage would measure differently and a choice among starts would mix
+    base = dataclasses.replace(base, coarse_crop_size=None, hypotheses=1)
     records = _run_configs(loss_configs(base, study.ablate), plans, out, decimate, alexnet_weights,
                            workers=workers, threads=threads, progress=progress)
     diameters = {f"{p.name}/{it.key}": p.ds.object_info(it.obj_id).diameter for p in plans for it in p.items}

@@ -9,7 +9,7 @@ from poserefine.eval.metrics import add_or_adds_error, rotation_error_deg
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.io.mesh import Mesh
 from poserefine.losses import LossWeights
-from poserefine.refine import RefineConfig, Refiner
+from poserefine.refine import GroundTruth, RefineConfig, Refiner
 from poserefine.refine.hypotheses import (MAX_HYPOTHESES, axis_rotation, principal_axes, recentred_translation,
                                           spread_hypotheses)
 from poserefine.render import render
@@ -83,10 +83,13 @@ def test_four_starts_recover_a_large_error_one_refinement_cannot(ycbv):
         return add_or_adds_error(result.pose.R, result.pose.t, gt.R, gt.t, pts, False) / mesh.diameter
 
     weights = LossWeights(perceptual=0.0)
-    one = Refiner(RefineConfig(weights=weights)).refine(frame, mesh, start, mask)
-    four = Refiner(RefineConfig(weights=weights, hypotheses=4)).refine(frame, mesh, start, mask)
+    one = Refiner(RefineConfig(weights=weights, hypotheses=1)).refine(frame, mesh, start, mask)
+    four = Refiner(RefineConfig(weights=weights, hypotheses=4)).refine(frame, mesh, start, mask, GroundTruth(gt))
     assert error(one) > 0.1 and error(four) < 0.02
     assert len(four.hypotheses) == 4 and np.allclose(four.init_pose.t, start.t)
+    # the errors of the start the user gave, whichever start won
+    assert four.init_errors["trans_err_mm"] == pytest.approx(1e3 * np.linalg.norm(start.t - gt.t))
+    assert four.init_errors["rot_err_deg"] == pytest.approx(rotation_error_deg(start.R, gt.R))
     assert sorted(h["status"] for h in four.hypotheses).count("pruned") == 3
     assert four.best_loss == min(h["loss"] for h in four.hypotheses if h["status"] != "pruned")
     assert any("4 starts refined together" in n for n in four.notes)

@@ -10,12 +10,13 @@ from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, fallback_mask
 
 FAST = LossWeights(perceptual=0.0)
+# these tests are about one refinement; several starts per pose: test_hypotheses.py
 
 
 def test_short_run_lowers_loss_and_pose_error(case):
     frame, mesh, inst, mask = case
     init = perturb_pose(inst.pose, np.random.default_rng(5), (12, 12), (0.02, 0.02))
-    res = Refiner(RefineConfig(iters=40, weights=FAST)).refine(frame, mesh, init, mask, GroundTruth(inst.pose, True))
+    res = Refiner(RefineConfig(hypotheses=1, iters=40, weights=FAST)).refine(frame, mesh, init, mask, GroundTruth(inst.pose, True))
     first, best = res.iterations[0], res.iterations[res.best_iter]
     assert res.status == "completed" and len(res.iterations) == 41
     assert best["total"] < 0.8 * first["total"]
@@ -28,7 +29,7 @@ def test_short_run_lowers_loss_and_pose_error(case):
 def test_deterministic_for_a_seed(case):
     frame, mesh, inst, mask = case
     init = perturb_pose(inst.pose, np.random.default_rng(6))
-    cfg = RefineConfig(iters=8, weights=FAST, seed=3)
+    cfg = RefineConfig(hypotheses=1, iters=8, weights=FAST, seed=3)
     a = Refiner(cfg).refine(frame, mesh, init, mask)
     b = Refiner(cfg).refine(frame, mesh, init, mask)
     assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t)
@@ -38,7 +39,7 @@ def test_deterministic_for_a_seed(case):
 def test_batch_equals_separate_runs(case):
     frame, mesh, inst, mask = case
     inits = [perturb_pose(inst.pose, np.random.default_rng(s)) for s in (7, 8)]
-    cfg = RefineConfig(iters=6, weights=FAST)
+    cfg = RefineConfig(hypotheses=1, iters=6, weights=FAST)
     batch = Refiner(cfg).refine_hypotheses(frame, mesh, inits, mask)
     for init, res in zip(inits, batch):
         single = Refiner(cfg).refine(frame, mesh, init, mask)
@@ -49,7 +50,7 @@ def test_batch_equals_separate_runs(case):
 def test_rgb_only_turns_geometry_off_and_says_so(case):
     frame, mesh, inst, mask = case
     rgb_only = Frame(frame.rgb, frame.K, None, "rgb-only")
-    res = Refiner(RefineConfig(iters=2, weights=FAST)).refine(rgb_only, mesh, inst.pose, mask)
+    res = Refiner(RefineConfig(hypotheses=1, iters=2, weights=FAST)).refine(rgb_only, mesh, inst.pose, mask)
     assert "geom" not in res.active_terms
     assert any("geometric term is off" in n for n in res.notes)
 
@@ -57,7 +58,7 @@ def test_rgb_only_turns_geometry_off_and_says_so(case):
 def test_fallback_mask_from_depth_covers_the_object(case):
     frame, mesh, inst, mask = case
     init = perturb_pose(inst.pose, np.random.default_rng(9), (15, 15), (0.02, 0.02))
-    res = Refiner(RefineConfig(iters=1, weights=FAST)).refine(frame, mesh, init, None)
+    res = Refiner(RefineConfig(hypotheses=1, iters=1, weights=FAST)).refine(frame, mesh, init, None)
     assert res.mask_source == "depth-fallback" and any("depth-fallback" in n for n in res.notes)
     est = res.target_mask
     iou = (est & mask).sum() / (est | mask).sum()
@@ -69,7 +70,7 @@ def test_fallback_mask_from_depth_covers_the_object(case):
 
 def test_bad_inputs_raise(case):
     frame, mesh, inst, mask = case
-    ref = Refiner(RefineConfig(iters=1, weights=FAST))
+    ref = Refiner(RefineConfig(hypotheses=1, iters=1, weights=FAST))
     with pytest.raises(InputError, match="NaN"):
         ref.refine(frame, mesh, Pose(inst.pose.R, [np.nan, 0, 1]), mask)
     with pytest.raises(InputError, match="behind the camera"):
@@ -83,7 +84,7 @@ def test_bad_inputs_raise(case):
 def test_object_leaving_the_frame_stops_with_best_pose(case):
     frame, mesh, inst, mask = case
     # an absurd translation step size throws the object away within a few iterations
-    res = Refiner(RefineConfig(iters=50, weights=FAST, lr_trans=2.0, max_grad_norm=1e3)).refine(frame, mesh, inst.pose, mask)
+    res = Refiner(RefineConfig(hypotheses=1, iters=50, weights=FAST, lr_trans=2.0, max_grad_norm=1e3)).refine(frame, mesh, inst.pose, mask)
     assert res.status in ("out-of-frame", "empty-render"), res.status
     assert len(res.iterations) < 50
     assert res.best_iter == 0 and np.allclose(res.pose.t, inst.pose.t)
@@ -91,14 +92,14 @@ def test_object_leaving_the_frame_stops_with_best_pose(case):
 
 def test_nearest_aggregation_is_passed_to_the_renderer(case):
     frame, mesh, inst, mask = case
-    a = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), objective="paper")).refine(frame, mesh, inst.pose, mask)
-    b = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), objective="paper", aggregate="nearest")).refine(
+    a = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), objective="paper")).refine(frame, mesh, inst.pose, mask)
+    b = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), objective="paper", aggregate="nearest")).refine(
         frame, mesh, inst.pose, mask)
     # the nearest-edge band is narrower on this 16k-face mesh, so the background half of L_mask is lower
     assert b.iterations[0]["mask"] < a.iterations[0]["mask"]
     # the unbiased objective renders with the nearest edge whatever aggregate says (its soft target assumes it)
-    c = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="product")).refine(frame, mesh, inst.pose, mask)
-    d = Refiner(RefineConfig(iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
+    c = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), aggregate="product")).refine(frame, mesh, inst.pose, mask)
+    d = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
     assert c.iterations[0]["mask"] == d.iterations[0]["mask"]
 
 
@@ -112,7 +113,7 @@ def test_geom_extent_drops_mask_pixels_on_a_far_background(case):
     spilled = cv2.dilate(mask.astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
     geom = {}
     for extent in (None, 1.0):
-        res = Refiner(RefineConfig(iters=1, weights=LossWeights().only("geom"), geom_extent=extent)).refine(
+        res = Refiner(RefineConfig(hypotheses=1, iters=1, weights=LossWeights().only("geom"), geom_extent=extent)).refine(
             far, mesh, inst.pose, spilled)
         geom[extent] = res.iterations[0]["geom"]  # at the true pose
     assert geom[None] > 0.05 and geom[1.0] < 0.01, geom

@@ -76,7 +76,7 @@ def test_the_last_two_schedule_windows_are_always_at_full_size(case):
     frame, mesh, inst, mask = case
     init = perturb_pose(inst.pose, np.random.default_rng(1001), (10, 20), (0.01, 0.03))
     cfg = RefineConfig(iters=20, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
-                       schedule=StepSchedule(patience=4))
+                       schedule=StepSchedule(patience=4), hypotheses=1)
     assert cfg.last_coarse_iter == 12
     res = Refiner(cfg).refine(frame, mesh, init, mask)
     assert [e["stage"] for e in res.iterations] == ["coarse"] * 13 + ["fine"] * 8
@@ -99,7 +99,8 @@ def test_hypotheses_in_different_stages_equal_separate_runs(case):
     frame, mesh, inst, mask = case
     inits = [inst.pose, perturb_pose(inst.pose, np.random.default_rng(4), (5, 10), (0.005, 0.01))]
     cfg = RefineConfig(iters=24, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
-                       schedule=StepSchedule(patience=3, decay=0.5, coarse_plateaus=2, min_improvement=0.02))
+                       schedule=StepSchedule(patience=3, decay=0.5, coarse_plateaus=2, min_improvement=0.02),
+                       hypotheses=1)
     batch = Refiner(cfg).refine_hypotheses(frame, mesh, inits, mask)
     switches = [next(e["iter"] for e in r.iterations if e["stage"] == "fine") for r in batch]
     assert len(set(switches)) == 2, switches  # the two move on at different iterations
@@ -122,7 +123,7 @@ def test_adam_with_the_schedule_converges_early_near_the_truth(case):
     gt = GroundTruth(inst.pose, True)
     init = perturb_pose(inst.pose, np.random.default_rng(1001), (10, 20), (0.01, 0.03))
     weights = LossWeights(perceptual=0.0)
-    fast = Refiner(RefineConfig(iters=200, weights=weights, optimizer="adam", schedule=StepSchedule()))
+    fast = Refiner(RefineConfig(iters=200, weights=weights, optimizer="adam", schedule=StepSchedule(), hypotheses=1))
     res = fast.refine(frame, mesh, init, mask, gt)
     assert res.status == "converged" and len(res.iterations) < 150
     best = res.iterations[res.best_iter]

@@ -24,7 +24,8 @@ W, H = 320, 240
 K = np.array([[540.0, 0.0, 160.0], [0.0, 540.0, 120.0], [0.0, 0.0, 1.0]])
 TRUTH = Pose(np.array([[0.8660254, 0.0, 0.5], [0.25, 0.8660254, -0.4330127], [-0.4330127, 0.5, 0.75]]),
              np.array([0.0, 0.0, 0.55]))
-FAST = dict(crop_size=176, geom_max_points=500)
+# one start: these tests are about where the objective's minimum lies, not which of several minima is chosen
+FAST = dict(crop_size=176, geom_max_points=500, hypotheses=1)
 
 
 def _draw(mesh: Mesh, pose: Pose) -> tuple[np.ndarray, np.ndarray]:

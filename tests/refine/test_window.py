@@ -117,7 +117,7 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
     frame, mesh, inst, mask = case
     # a coarse stage needs room for two schedule windows at full size after it (17 > 2 x 8 steps)
     cfg = RefineConfig(iters=0 if coarse is None else 17, weights=FAST, seed=5, crop_size=176,
-                       coarse_crop_size=coarse, aggregate="nearest")
+                       coarse_crop_size=coarse, aggregate="nearest", hypotheses=1)
     refiner = Refiner(cfg)
     res = refiner.refine(frame, mesh, inst.pose, mask)
     size = 176 if coarse is None else coarse

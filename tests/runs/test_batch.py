@@ -193,7 +193,7 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
     # a version-1 run had the paper's objective, compared appearance on every mesh and ran constant steps of RAdam +
     # Lookahead (before those options and defaults)
     config = dataclasses.replace(FAST, iters=1, objective="paper", appearance="on", schedule=None,
-                                 optimizer="radam_lookahead")
+                                 optimizer="radam_lookahead", hypotheses=1)
     out = tmp_path / "old"
     run_batch(ds, items, BatchSettings(spec, config), out, progress=False, evaluate=False)
     before = {name: (out / name).read_text() for name in ("results.csv", "init.csv", "instances.csv")}
@@ -209,6 +209,8 @@ def test_a_run_started_by_version_1_resumes(sample, tmp_path):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, objective="unbiased")), out, progress=False)
     with pytest.raises(InputError, match=r"config.schedule"):
         run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, schedule=StepSchedule())), out, progress=False)
+    with pytest.raises(InputError, match=r"config.hypotheses"):
+        run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, hypotheses=4)), out, progress=False)
     # the coarse window (on by default) is used only with a schedule: without one the run resumes whatever its size
     assert config.coarse_crop_size == 128
     assert run_batch(ds, items, BatchSettings(spec, dataclasses.replace(config, coarse_crop_size=64)), out,
