@@ -88,13 +88,16 @@ def main() -> None:
             for p in starts:
                 results.append(refiner.refine(frame, mesh, p, mask))
             seconds = (time.perf_counter() - t0) / args.n
-            steps = sum(len(r.iterations) for r in results)
+            steps = sum(len(r.iterations) for r in results)  # the returned start's
+            # every start's evaluated poses (the timings are of the whole run, all starts together)
+            poses = sum(sum(h["iterations"] + 1 for h in r.hypotheses) if r.hypotheses else len(r.iterations)
+                        for r in results)
             for r in results:
                 for stage, sec in r.timings.items():
                     stages[stage] = stages.get(stage, 0.0) + sec
-            per_iter = ", ".join(f"{k} {1e3 * v / steps:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
+            per_iter = ", ".join(f"{k} {1e3 * v / poses:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
             fine = sum(sum(e["stage"] == "fine" for e in r.iterations) for r in results)
-            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} evaluated poses ({fine / args.n:.0f} full-size); "
+            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} poses of the returned start ({fine / args.n:.0f} full-size), {poses / args.n:.0f} of all starts; "
                   f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
             print(f"           ms per evaluated pose: {per_iter}", flush=True)
 
