@@ -51,9 +51,9 @@ def refine_options(fn):
                           "the step is small; constant: constant steps for exactly --iters steps."),
         click.option("--coarse-size", type=click.IntRange(min=0), default=RefineConfig.coarse_crop_size,
                      show_default=True,
-                     help="With --schedule converge, each hypothesis starts in the same window at this many pixels a "
-                          "side and moves to the 256 px window once its step has shrunk (about half the time, the "
-                          "same accuracy); 0: the 256 px window throughout."),
+                     help="With --schedule converge, each start first compares in the same window at this many pixels "
+                          "a side and moves to the 256 px window at its first plateau (1.1-1.9x faster at the same "
+                          "recall); 0: the 256 px window throughout."),
         click.option("--hypotheses", type=click.IntRange(1, MAX_HYPOTHESES), default=RefineConfig.hypotheses,
                      show_default=True,
                      help="Starts derived from the initial pose (re-centred on M^P, turned 45 deg about the camera "

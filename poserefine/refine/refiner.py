@@ -10,7 +10,7 @@ status.
 Coarse to fine (``RefineConfig.coarse_crop_size``, with the converge schedule): a hypothesis first compares in the
 same window resampled to fewer pixels (128 x 128 by default), with the silhouette blur scaled so that it is the same
 in the image, and moves to the full-size window at its first plateau (``StepSchedule.coarse_plateaus``); the far
-part of the descent is then about 2-4x cheaper per step, and the pose is finished, and chosen, at full size.
+part of the descent is then about 2x cheaper per step, and the pose is finished, and chosen, at full size.
 
 Parametrisation: ``R = exp([w]_x) R_0`` with the increment ``w`` (axis-angle, radians, camera frame, starting at 0) and
 ``t`` in metres. The increment is a minimal, unconstrained chart centred on the initial pose, where its gradient is
@@ -146,7 +146,7 @@ class RefineConfig:
     lr_trans: float = 0.002
     weights: LossWeights = field(default_factory=LossWeights)
     crop_size: int = 256
-    # measured: the same recall at every level in about half the time (docs/results.md, "Speed")
+    # measured: the same recall at every level, 1.1-1.9x faster (docs/results.md, "Coarse to fine")
     coarse_crop_size: int | None = 128
     crop_scale: float = 1.5
     geom_max_points: int = 2000
