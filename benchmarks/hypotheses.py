@@ -90,11 +90,10 @@ def main() -> None:
             t0 = time.perf_counter()
             together = refiner.refine(frame, mesh, starts[0], mask)
             t_together = time.perf_counter() - t0
-            single = Refiner(RefineConfig(weights=LossWeights(perceptual=0.0)))
+            single = Refiner(RefineConfig(hypotheses=1, weights=LossWeights(perceptual=0.0)))
             t0 = time.perf_counter()
             for h in together.hypotheses:
-                start = type(starts[0])(np.array(h["start"]["R"]).reshape(3, 3), np.array(h["start"]["t"]))
-                single.refine(frame, mesh, start, mask)
+                single.refine(frame, mesh, h.start, mask)
             print(f"  cost of K={k}: {t_together:.2f} s together (pruned), {time.perf_counter() - t0:.2f} s as {k} "
                   "separate runs", flush=True)
     if args.out:
