@@ -90,7 +90,7 @@ def main() -> None:
             seconds = (time.perf_counter() - t0) / args.n
             steps = sum(len(r.iterations) for r in results)  # the returned start's
             # every start's evaluated poses (the timings are of the whole run, all starts together)
-            poses = sum(sum(h["iterations"] + 1 for h in r.hypotheses) if r.hypotheses else len(r.iterations)
+            poses = sum(sum(h.iterations + 1 for h in r.hypotheses) if r.hypotheses else len(r.iterations)
                         for r in results)
             for r in results:
                 for stage, sec in r.timings.items():

@@ -7,8 +7,8 @@ averaged over each level's pixels. cs is clamped at a small positive value so th
 gradients (the reference clamps at 0). Inputs must be at least 161 px on their short side (5 levels of an 11-tap
 window); the refiner's 256 x 256 crops are. Smaller windows (the refiner's coarse stage) can use fewer levels, the
 first ``L`` of the standard weights scaled to sum 1 (:func:`level_weights`, :func:`levels_that_fit`). As in Wang's
-reference code, the last level uses the mean of the full SSIM map (l * cs); as in the common PyTorch implementations, colour channels are scored separately and the final
-values averaged over channels.
+reference code, the last level uses the mean of the full SSIM map (l * cs); as in the common PyTorch
+implementations, colour channels are scored separately and the final values averaged over channels.
 """
 
 from __future__ import annotations

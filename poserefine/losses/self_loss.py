@@ -171,7 +171,8 @@ class SelfLoss(nn.Module):
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
         return SensorCache(
             ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
-            pyramid=reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:]))) if "ms_ssim" in active else None,
+            pyramid=(reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:])))
+                     if "ms_ssim" in active else None),
             clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed, extent) if "geom" in active else None,
             features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
             soft_target=soft_target_mask(target_mask, sigma, self.silhouette_band)

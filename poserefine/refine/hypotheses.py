@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry.pose import Pose
 from ..io.mesh import Mesh
 
@@ -84,7 +85,7 @@ def spread_hypotheses(init: Pose, k: int, mesh: Mesh, init_mask: np.ndarray, ini
     """The first ``k`` starts of the module's list (``1 <= k <= MAX_HYPOTHESES``); see :func:`recentred_translation`
     for the arguments."""
     if not 1 <= k <= MAX_HYPOTHESES:
-        raise ValueError(f"the number of hypotheses must be 1..{MAX_HYPOTHESES}, got {k}")
+        raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {k}")
     t = recentred_translation(init, init_mask, init_depth, target_mask, sensor_depth, K)
     poses = [init, Pose(init.R, t)]
     for axis in np.eye(3):

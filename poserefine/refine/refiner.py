@@ -35,6 +35,7 @@ from ..geometry import rotvec_to_matrix
 from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
+from ..io.pose_file import pose_to_json
 from ..losses import LossWeights, PerceptualLoss, SelfLoss
 from ..losses.objective import Objective, make_self_loss, resolve_objective
 from ..render import RenderMesh, RenderOutput, render
@@ -44,9 +45,9 @@ from .confidence import Confidence, assess
 from .hypotheses import MAX_HYPOTHESES, spread_hypotheses
 from .masks import fallback_mask
 from .optim import make_optimizer, scale_last_step
-from .window import Box, ComparisonWindow, compare
+from .window import Box, ComparisonWindow, compare, render_window
 
-__all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth", "StepSchedule"]
+__all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth", "StepSchedule", "StartOutcome"]
 
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
@@ -76,8 +77,9 @@ class StepSchedule:
         stop: stop a converged hypothesis (status ``converged``); False runs every iteration, the last ones at
             ``min_scale`` (fixed-length runs whose curves are compared, such as the study).
         coarse_plateaus: with a coarse window (``RefineConfig.coarse_crop_size``), a hypothesis moves to the
-            full-size window at its this-many-th plateau (its step shrunk as at any plateau), and at the latest ``2 * patience`` iterations before the
-            cap (so the returned pose is always chosen at full size; runs shorter than that use no coarse window);
+            full-size window at its this-many-th plateau (its step shrunk as at any plateau), and at the latest
+            ``2 * patience`` iterations before the cap (so the returned pose is always chosen at full size; runs
+            shorter than that use no coarse window);
             the schedule then goes on there from a fresh window mean (the two windows' losses are not comparable).
     """
 
@@ -235,9 +237,8 @@ class RefineResult:
             wrong (:mod:`.confidence`).
         init_errors: with ground truth, the errors of ``init_pose`` (the start the user gave, also when another
             start won): ``rot_err_deg``, ``trans_err_mm``, ``add_mm``.
-        hypotheses: with several starts (:meth:`Refiner.refine_multistart`), one dict per start: ``start`` and
-            ``end`` poses (``R`` row-major, ``t`` metres), ``loss`` (best, full-size window, or the last coarse one
-            for a start pruned there), ``status``, ``iterations``, ``stage``; the returned pose is the lowest loss's.
+        hypotheses: with several starts (:meth:`Refiner.refine_multistart`), one :class:`StartOutcome` per start;
+            the returned pose is the lowest loss's.
     """
 
     pose: Pose
@@ -256,7 +257,38 @@ class RefineResult:
     timings: dict[str, float] = field(default_factory=dict)
     confidence: Confidence | None = None
     init_errors: dict[str, float] = field(default_factory=dict)
-    hypotheses: list[dict] = field(default_factory=list)
+    hypotheses: list["StartOutcome"] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class StartOutcome:
+    """One start of a multi-start refinement (model-to-camera poses, metres).
+
+    Attributes:
+        start, end: the start and its returned pose.
+        loss: its best loss in the window it ended in (the coarse one for a start pruned there; infinite for one
+            pruned as it moved to full size).
+        status: its :data:`Status` (``pruned`` for the starts stopped by pruning).
+        iterations: steps it ran.
+        stage: the window it ended in (``coarse`` or ``fine``).
+    """
+
+    start: Pose
+    end: Pose
+    loss: float
+    status: Status
+    iterations: int
+    stage: str
+
+    @classmethod
+    def of(cls, result: RefineResult, start: Pose) -> "StartOutcome":
+        return cls(start, result.pose, result.best_loss, result.status, len(result.iterations) - 1,
+                   result.iterations[-1]["stage"])
+
+    def as_json(self) -> dict:
+        """The outputs' form: poses as :func:`~poserefine.io.pose_file.pose_to_json` writes them."""
+        return {"start": pose_to_json(self.start), "end": pose_to_json(self.end), "loss": self.loss,
+                "status": self.status, "iterations": self.iterations, "stage": self.stage}
 
 
 @dataclass
@@ -334,8 +366,16 @@ class _Hypothesis:
 
     def recent_loss(self, n: int = 4) -> float:
         """Mean loss of the last ``n`` evaluated poses in the current window (fewer just after a move)."""
-        recent = [e["total"] for e in self.log[-n:] if e.get("stage", self.stage) == self.stage]
+        recent = [e["total"] for e in self.log[-n:] if e["stage"] == self.stage]
         return sum(recent) / len(recent) if recent else math.inf
+
+
+def _target_mask(mask: np.ndarray | None, init_mask: np.ndarray, init_depth: np.ndarray, frame: Frame,
+                 mesh: Mesh) -> tuple[np.ndarray, str]:
+    """M^P and where it came from: the given mask, or the fallback from the initial render and the depth."""
+    if mask is not None:
+        return mask.astype(bool), "given"
+    return fallback_mask(init_mask, init_depth, frame.depth, mesh.diameter, frame.K)
 
 
 def _prune(hyps: list[_Hypothesis], it: int) -> None:
@@ -346,15 +386,6 @@ def _prune(hyps: list[_Hypothesis], it: int) -> None:
         for h in group[(len(group) + 1) // 2:]:
             h.stop("pruned", f"iteration {it}: pruned, its loss {h.recent_loss():.4f} was in the worse half of "
                              f"{len(group)} starts")
-
-
-def _start_summary(result: RefineResult, start: Pose) -> dict:
-    """One start of a multi-start refinement, for the outputs."""
-    def pose(p: Pose) -> dict:
-        return {"R": [float(v) for v in p.R.reshape(-1)], "t": [float(v) for v in p.t]}
-
-    return {"start": pose(start), "end": pose(result.pose), "loss": result.best_loss, "status": result.status,
-            "iterations": len(result.iterations) - 1, "stage": result.iterations[-1].get("stage", "fine")}
 
 
 def _running(hyps: list[_Hypothesis], device: torch.device) -> Tensor:
@@ -396,20 +427,12 @@ def _pose_errors(gt: GroundTruth, mesh: Mesh) -> Callable[[Pose], dict[str, floa
     return errors
 
 
-@dataclass
-class _Stage:
-    """A comparison window and the silhouette blur rendered into it (squared window pixels; None: the default)."""
-
-    window: ComparisonWindow
-    sigma: float | None
-
-
 class _RunningComparison:
     """Renders and compares each hypothesis still running in the window of its stage (stopped ones would be wasted
     work), and returns the loss of every hypothesis in the batch order (0 for stopped ones)."""
 
-    def __init__(self, hyps: list[_Hypothesis], stages: dict[str, _Stage], rmesh: RenderMesh, loss: SelfLoss,
-                 cfg: RefineConfig):
+    def __init__(self, hyps: list[_Hypothesis], stages: dict[str, ComparisonWindow], rmesh: RenderMesh,
+                 loss: SelfLoss, cfg: RefineConfig):
         self.hyps, self.stages, self.rmesh, self.loss, self.cfg = hyps, stages, rmesh, loss, cfg
         self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
 
@@ -417,7 +440,7 @@ class _RunningComparison:
         """The stage's windows of ``rows`` and their index (kept while the rows stay the same)."""
         kept = self._selected.get(stage)
         if kept is None or kept[0] != rows:
-            window = self.stages[stage].window
+            window = self.stages[stage]
             sub = window if len(rows) == len(self.hyps) else window.select(rows)
             kept = rows, sub, torch.as_tensor(rows, dtype=torch.long, device=window.K.device)
             self._selected[stage] = kept
@@ -427,7 +450,7 @@ class _RunningComparison:
         """Total ``(B,)``, each term ``(B,)`` and whether each hypothesis's render covers a pixel (True if stopped)."""
         B = len(self.hyps)
         total, terms, covered = R.new_zeros(B), {}, [True] * B
-        for name, stage in self.stages.items():
+        for name in self.stages:
             rows = [k for k, h in enumerate(self.hyps) if h.running and h.stage == name]
             if not rows:
                 continue
@@ -437,7 +460,7 @@ class _RunningComparison:
             # normalised steps followed the noise near the optimum
             part, part_terms, out = compare(window, self.rmesh, R if full else R[idx], t if full else t[idx],
                                             self.loss, self.cfg.seed, aggregate=self.cfg.silhouette_aggregate,
-                                            sigma=stage.sigma, timings=timings)
+                                            timings=timings)
             for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
                 covered[k] = c
             if full:
@@ -514,24 +537,19 @@ class Refiner:
         """
         cfg = self.config
         k = cfg.hypotheses if hypotheses is None else hypotheses
-        if not 1 <= k <= MAX_HYPOTHESES:
-            raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {k}")
         init_pose.check("initial pose")
         rmesh = cached_render_mesh(mesh, torch.device(cfg.device))
         first = self._initial_render(rmesh, [init_pose], frame, ["initial pose"])
         _check_mask(mask, frame)
         init_mask, init_depth = first.hard_mask[0].cpu().numpy(), first.depth[0].cpu().numpy()
-        if mask is not None:
-            target, source = mask.astype(bool), "given"
-        else:
-            target, source = fallback_mask(init_mask, init_depth, frame.depth, mesh.diameter, frame.K)
+        target, source = _target_mask(mask, init_mask, init_depth, frame, mesh)
         starts = spread_hypotheses(init_pose, k, mesh, init_mask, init_depth, target, frame.depth, frame.K)
         results = self._refine_starts(frame, mesh, starts, target, gt, on_iteration, window_masks=[init_mask] * k,
                                       mask_source=source, prune=k > 1)
         ranked = [r for r in results if r.status != "pruned" and math.isfinite(r.best_loss)] or results
         best = min(ranked, key=lambda r: r.best_loss)
         winner = next(i for i, r in enumerate(results) if r is best)
-        best.hypotheses = [_start_summary(r, start) for r, start in zip(results, starts)]
+        best.hypotheses = [StartOutcome.of(r, start) for r, start in zip(results, starts)]
         best.init_pose = init_pose
         if gt is not None:
             best.init_errors = _pose_errors(gt, mesh)(init_pose)
@@ -593,7 +611,7 @@ class Refiner:
         tolerance = resolve_objective(cfg.objective).occlusion_tolerance(mesh.diameter)
         stages = self._stages(frame, hyps, init_masks if window_masks is None else window_masks, loss, extent,
                               tolerance)
-        window = stages["fine"].window
+        window = stages["fine"]
         active_terms = loss.active_terms(window.sensor_depth is not None)
         if cfg.weights.perceptual > 0 and "perceptual" not in active_terms and loss is self.loss:
             notes.append("perceptual term off: no ImageNet AlexNet weights")
@@ -606,38 +624,34 @@ class Refiner:
         timings = self._optimise(hyps, stages, rmesh, frame, loss, pose_errors, on_iteration, prune)
         seconds = (time.perf_counter() - start) / len(hyps)
         confidences = self._confidences(hyps, stages["fine"], rmesh, mesh, tolerance)
-        results = [h.result(box, active_terms, seconds, timings, c) for h, box, c in zip(hyps, window.boxes, confidences)]
+        results = [h.result(box, active_terms, seconds, timings, c)
+                   for h, box, c in zip(hyps, window.boxes, confidences)]
         for r in results if pose_errors is not None else ():
             r.init_errors = pose_errors(r.init_pose)
         return results
 
-    def _confidences(self, hyps: list[_Hypothesis], stage: _Stage, rmesh: RenderMesh, mesh: Mesh,
+    def _confidences(self, hyps: list[_Hypothesis], window: ComparisonWindow, rmesh: RenderMesh, mesh: Mesh,
                      tolerance: float | None) -> list[Confidence | None]:
         """Each hypothesis's :class:`Confidence` at its returned pose, rendered in the full-size window."""
         if not any(h.log for h in hyps):
             return [None] * len(hyps)
         R, t = _pose_tensors([h.best_pose for h in hyps], rmesh.device)
-        window = stage.window
-        kw = {"aggregate": self.config.silhouette_aggregate}
-        if stage.sigma is not None:
-            kw["sigma"] = stage.sigma
         with torch.no_grad():
-            out = render(rmesh, R, t, window.K, window.size, window.size, **kw)
+            out = render_window(window, rmesh, R, t, self.config.silhouette_aggregate)
         geom = [h.log[h.best_iter].get("geom") if h.log else None for h in hyps]
         return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
 
     def _stages(self, frame: Frame, hyps: list[_Hypothesis], init_masks: np.ndarray, loss: SelfLoss,
-                extent: float | None, tolerance: float | None) -> dict[str, _Stage]:
+                extent: float | None, tolerance: float | None) -> dict[str, ComparisonWindow]:
         """The full-size comparison window (``"fine"``) and, with a coarse size and a schedule, the same boxes at
         the coarse size (``"coarse"``), where every hypothesis then starts; the coarse blur is the full-size one
         scaled to the coarse pixels, so the silhouette is the same in the image."""
         cfg = self.config
 
-        def stage(size: int, sigma: float | None) -> _Stage:
-            window = ComparisonWindow.from_frame(
+        def stage(size: int, sigma: float | None) -> ComparisonWindow:
+            return ComparisonWindow.from_frame(
                 frame, [h.target_mask for h in hyps], init_masks, size, cfg.crop_scale, loss, cfg.seed,
                 geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma)
-            return _Stage(window, sigma)
 
         stages = {"fine": stage(cfg.crop_size, cfg.sigma)}
         coarse = cfg.coarse_size_used
@@ -666,19 +680,16 @@ class Refiner:
         hyps = []
         for k, pose in enumerate(init_poses):
             notes: list[str] = []
-            if mask is not None:
-                target, source = mask.astype(bool), mask_source
-                if source != "given":
-                    notes.append(f"no mask given: using the {source} estimate of M^P")
-            else:
-                target, source = fallback_mask(init_masks[k], init_depths[k], frame.depth, mesh.diameter, frame.K)
+            target, source = _target_mask(mask, init_masks[k], init_depths[k], frame, mesh)
+            source = mask_source if mask is not None else source
+            if source != "given":
                 notes.append(f"no mask given: using the {source} estimate of M^P")
             if frame.depth is None and self.config.weights.geom > 0:
                 notes.append("no depth: the geometric term is off (RGB-only refinement)")
             hyps.append(_Hypothesis(labels[k], pose, target, source, notes, f"completed {self.config.iters} iterations", pose))
         return hyps
 
-    def _optimise(self, hyps: list[_Hypothesis], stages: dict[str, _Stage], rmesh: RenderMesh, frame: Frame,
+    def _optimise(self, hyps: list[_Hypothesis], stages: dict[str, ComparisonWindow], rmesh: RenderMesh, frame: Frame,
                   loss: SelfLoss, pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None,
                   prune: bool = False) -> dict[str, float]:
         """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""

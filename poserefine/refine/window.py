@@ -34,7 +34,7 @@ from ..io.frame import Frame
 from ..losses import LossInputs, SelfLoss, SensorCache
 from ..render import RenderMesh, RenderOutput, render
 
-__all__ = ["Box", "ComparisonWindow", "compare", "crop_windows", "window_box"]
+__all__ = ["Box", "ComparisonWindow", "compare", "render_window", "crop_windows", "window_box"]
 
 Box = tuple[float, float, float, float]
 
@@ -141,6 +141,8 @@ class ComparisonWindow:
         target_mask: ``(B, S, S)`` float 0 / 1, M^P.
         sensor_depth: ``(B, S, S)`` metres (0: no measurement), or None without depth (L_geom off).
         cache: ``SelfLoss.prepare`` of the sensor side, fixed while the poses change.
+        sigma: the silhouette blur rendered into these windows, squared window pixels (None: the renderer's
+            default); the cache's soft target was made with the same blur.
     """
 
     boxes: list[Box]
@@ -150,13 +152,14 @@ class ComparisonWindow:
     target_mask: Tensor
     sensor_depth: Tensor | None
     cache: SensorCache
+    sigma: float | None = None
 
     def select(self, rows: list[int]) -> "ComparisonWindow":
         """The windows ``rows`` only (the hypotheses still running, say), with their part of the cache."""
         idx = torch.as_tensor(rows, dtype=torch.long, device=self.K.device)
         return ComparisonWindow([self.boxes[k] for k in rows], self.size, self.K[idx], self.sensor_rgb[idx],
                                 self.target_mask[idx], None if self.sensor_depth is None else self.sensor_depth[idx],
-                                self.cache.select(rows))
+                                self.cache.select(rows), self.sigma)
 
     @classmethod
     def from_frame(
@@ -185,8 +188,9 @@ class ComparisonWindow:
             geom_max_extent: L_geom's point extent in **metres** (None: every M^P point).
             device: where the tensors live.
             occlusion_tolerance: metres, for the loss's occlusion test (None: the loss's own setting).
-            silhouette_sigma: the render blur of these windows in squared window pixels, for the loss's soft target
-                (None: the loss's own setting).
+            silhouette_sigma: the render blur of these windows in squared window pixels, rendered by
+                :func:`compare` and used for the loss's soft target (None: the renderer's default and the loss's
+                own setting).
         """
         inits = init_masks if init_masks is not None else [None] * len(target_masks)
         boxes = [window_box(mask_bbox(m), None if i is None else mask_bbox(i), crop_scale) for m, i in zip(target_masks, inits)]
@@ -200,7 +204,7 @@ class ComparisonWindow:
             depth = torch.stack([torch.as_tensor(crop_image(frame.depth, box, size, nearest=True), **f32) for box in boxes])
         cache = loss.prepare(rgb, target, depth, K_win, seed, geom_max_extent=geom_max_extent,
                              occlusion_tolerance=occlusion_tolerance, silhouette_sigma=silhouette_sigma)
-        return cls(boxes, size, K_win, rgb, target, depth, cache)
+        return cls(boxes, size, K_win, rgb, target, depth, cache, silhouette_sigma)
 
     @classmethod
     @torch.no_grad()
@@ -237,7 +241,6 @@ def compare(
     seed: int = 0,
     *,
     aggregate: str = "product",
-    sigma: float | None = None,
     timings: dict[str, float] | None = None,
 ) -> tuple[Tensor, dict[str, Tensor], RenderOutput]:
     """Render the ``B`` poses in their windows and evaluate L_self against the window's sensor side.
@@ -248,15 +251,14 @@ def compare(
         R: ``(B, 3, 3)``, t: ``(B, 3)`` model-to-camera poses (differentiable).
         loss: the module that prepared ``window.cache``.
         seed: seed of this evaluation's rendered-point subsampling (L_geom).
-        aggregate, sigma: the renderer's soft-silhouette settings (sigma in squared window pixels; None: its default).
+        aggregate: the renderer's soft-silhouette aggregation (the blur is the window's ``sigma``).
         timings: if given, accumulates seconds under ``render`` and ``loss_<term>``.
 
     Returns:
         Weighted total ``(B,)``, each unweighted term ``(B,)``, and the render.
     """
     start = time.perf_counter()
-    kw = {"aggregate": aggregate} if sigma is None else {"sigma": sigma, "aggregate": aggregate}
-    out = render(render_mesh, R, t, window.K, window.size, window.size, **kw)
+    out = render_window(window, render_mesh, R, t, aggregate)
     if timings is not None:
         timings["render"] = timings.get("render", 0.0) + time.perf_counter() - start
     has_depth = window.sensor_depth is not None
@@ -264,3 +266,10 @@ def compare(
                         window.sensor_depth, out.depth if has_depth else None)
     total, terms = loss(inputs, seed=seed, timings=timings, cache=window.cache)
     return total, terms, out
+
+
+def render_window(window: ComparisonWindow, render_mesh: RenderMesh, R: Tensor, t: Tensor,
+                  aggregate: str = "product") -> RenderOutput:
+    """Render the ``B`` poses (model-to-camera, metres) into their windows with the windows' silhouette blur."""
+    kw = {} if window.sigma is None else {"sigma": window.sigma}
+    return render(render_mesh, R, t, window.K, window.size, window.size, aggregate=aggregate, **kw)

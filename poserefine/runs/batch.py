@@ -412,7 +412,7 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
         gt_idx=None if gt_pose is None else item.gt_idx, errors=errors,
         iterations=result.iterations if settings.log_iterations else None, seconds=time.perf_counter() - start,
         confidence=None if result.confidence is None else result.confidence.as_dict(),
-        hypotheses=result.hypotheses or None,
+        hypotheses=[h.as_json() for h in result.hypotheses] or None,
     )
 
 

@@ -111,7 +111,7 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
         "convention": "model-to-camera, OpenCV camera; R row-major; t in metres (t_m) and millimetres (t_mm)",
     }
     if result.hypotheses:
-        doc["hypotheses"] = result.hypotheses
+        doc["hypotheses"] = [h.as_json() for h in result.hypotheses]
     if result.init_errors:
         doc["errors"] = {k: {"init": result.init_errors[k], "refined": result.iterations[result.best_iter][k]}
                          for k in ("rot_err_deg", "trans_err_mm", "add_mm")}

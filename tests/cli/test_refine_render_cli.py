@@ -40,6 +40,11 @@ def test_refine_writes_every_output(tmp_path, poses):
     assert (row.scene_id, row.im_id, row.obj_id) == (1, 1, FOAM_BRICK) and row.time > 0
     doc = json.loads((out / "refined.json").read_text())
     assert doc["status"] == "completed" and doc["mask_source"] == "given" and "errors" in doc
+    # the default four starts, each as JSON poses like the refined one; the first is the given start
+    from poserefine.io.pose_file import pose_from_json
+
+    assert len(doc["hypotheses"]) == 4 and set(doc["hypotheses"][0]["start"]) == set(doc["pose"])
+    assert np.allclose(pose_from_json(doc["hypotheses"][0]["start"]).t, pose_from_json(doc["init_pose"]).t)
     lines = (out / "iterations.csv").read_text().splitlines()
     assert lines[0].startswith("iter,stage,total,mask,ab,ms_ssim,geom,rot_err_deg") and len(lines) == 5
     assert "status: completed" in res.output and "errors vs ground truth" in res.output

@@ -90,7 +90,8 @@ def test_four_starts_recover_a_large_error_one_refinement_cannot(ycbv):
     # the errors of the start the user gave, whichever start won
     assert four.init_errors["trans_err_mm"] == pytest.approx(1e3 * np.linalg.norm(start.t - gt.t))
     assert four.init_errors["rot_err_deg"] == pytest.approx(rotation_error_deg(start.R, gt.R))
-    assert sorted(h["status"] for h in four.hypotheses).count("pruned") == 3
-    assert four.best_loss == min(h["loss"] for h in four.hypotheses if h["status"] != "pruned")
+    assert sorted(h.status for h in four.hypotheses).count("pruned") == 3
+    assert four.best_loss == min(h.loss for h in four.hypotheses if h.status != "pruned")
+    assert four.hypotheses[0].start is start and any(h.end is four.pose for h in four.hypotheses)
     assert any("4 starts refined together" in n for n in four.notes)
     assert not four.confidence.flagged and four.confidence.iou > 0.9

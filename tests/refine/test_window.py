@@ -131,8 +131,7 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
                                          refiner.loss, cfg.seed, silhouette_sigma=sigma)
     assert window.boxes == [res.crop_box]
     timings: dict[str, float] = {}
-    total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", sigma=sigma,
-                                timings=timings)
+    total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", timings=timings)
     assert out.rgb.shape == (1, 3, size, size) and {"render", "loss_mask", "loss_geom"} <= set(timings)
     assert float(total[0]) == res.iterations[0]["total"]
     assert {k: float(v[0]) for k, v in terms.items()} == {k: res.iterations[0][k] for k in terms}
