@@ -117,7 +117,11 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
                          for k in ("rot_err_deg", "trans_err_mm", "add_mm")}
     atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
     write_iterations_csv(paths["iterations.csv"], result.iterations)
-    plot_refine_curves(paths["curves.png"], result.iterations, title=f"obj {obj_id}: {result.status}", best_iter=result.best_iter)
+    title = f"obj {obj_id}: {result.status}"
+    if result.hypotheses:  # the curves are the winning start's, which need not begin at the given pose
+        winner = next(k for k, h in enumerate(result.hypotheses) if h.end is result.pose)
+        title += f" (start {winner} of {len(result.hypotheses)}, the lowest loss)"
+    plot_refine_curves(paths["curves.png"], result.iterations, title=title, best_iter=result.best_iter)
     layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
         PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
     save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))
