@@ -5,17 +5,19 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
 1. :func:`rasterize` -- **visibility, not differentiable.** For every pixel centre ``(u + 0.5, v + 0.5)`` of the
    output window, the nearest front-facing face (z-buffer, back faces culled; faces are CCW from outside, and a face
    is front-facing when its outward normal points to the camera; in the y-down image its projection is clockwise).
-   Two backends give the same answer: Open3D/Embree ray casting against a model-frame scene built once per mesh (rays
-   moved into the model frame, so a new pose needs no rebuild; the default on CPU), and a pure-torch z-buffer
-   (per-face pixel boxes enumerated in chunks, ``scatter_reduce("amin")`` on packed ``(depth bits, face id)`` keys;
-   CPU and CUDA). ``backend="auto"`` picks Open3D on CPU when it imports, torch otherwise.
+   Three backends give the same answer: a pure-torch z-buffer (per-face pixel boxes enumerated in chunks,
+   ``scatter_reduce("amin")`` on packed ``(depth bits, face id)`` keys; CPU and CUDA), the same test as one compiled
+   loop over faces (numba, :mod:`.cpu_kernels`; CPU, the default there: 1-2 ms for 16k faces), and Open3D/Embree ray
+   casting against a model-frame scene built once per mesh (rays moved into the model frame, so a new pose needs no
+   rebuild). ``backend="auto"`` picks the compiled loop on CPU (Open3D, then torch, if numba does not import) and torch
+   on CUDA.
 2. :func:`fragments` / :func:`interpolate` -- **differentiable shading inputs.** For the covered pixels only (flat
    lists, never pixels x faces), the visible face's vertices are projected in torch, screen-space barycentrics are
    computed from edge functions at the pixel centre and made perspective-correct with the vertex depths; depth is
    the perspective-correct camera-space z. Vertex attributes (colours, UVs) are interpolated with these weights, and a
    texture is sampled bilinearly at the interpolated UV (:func:`sample_texture`; the uint8 texture is converted to a
    float tensor once and area-downsampled to at most 1024 texels a side by default). Gradients reach the projected
-   vertices, hence R, t and the vertices. The colour is flat (no lighting, as Self6D renders); ``shader=`` is the
+   vertices, hence R, t and the vertices (on CPU one compiled loop forward and one backward). The colour is flat (no lighting, as Self6D renders); ``shader=`` is the
    place for a lighting term.
 3. :func:`soft_silhouette` -- **DIB-R background aggregation.** Covered pixels are 1; a background pixel gets
    ``1 - prod_k (1 - p_k)``, ``p_k = exp(-d_k^2 / sigma) - exp(-9)`` (0 beyond ``3 sqrt(sigma)`` px: the offset makes
@@ -25,7 +27,8 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
    less dependent on the tessellation. Contour edges join a front face to a back-facing or missing neighbour, found
    on position-welded vertices (textured meshes duplicate vertices at UV seams), with the same front-facing table as
    the culling. The product is accumulated as a ``log(1 - p)`` sum with ``index_add`` over (contour edge, nearby
-   background pixel) pairs only, with a hand-written backward. The product widens with the mesh resolution (many
+   background pixel) pairs only, with a hand-written backward; on CPU compiled loops walk those pairs without storing
+   them. The product widens with the mesh resolution (many
    short outline edges); ``aggregate="nearest"`` keeps the nearest edge only, a tessellation-independent band.
 4. :func:`render` / :func:`render_mesh` / :class:`Renderer` -- the convenience layer returning
    :class:`RenderOutput` (``rgb``, ``depth``, ``soft_mask``, ``hard_mask``, ``face_index``, ``K``).

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from . import cpu_kernels
 from .raster import edge_functions, take_rows
 
 __all__ = ["Fragments", "fragments", "interpolate"]
@@ -54,7 +56,7 @@ class Fragments:
         return out.reshape(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
 
 
-def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragments:
+def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor, compiled: bool | None = None) -> Fragments:
     """Perspective-correct barycentrics and depth at the centres of the covered pixels.
 
     Screen-space barycentrics ``b_k`` (edge functions of the projected triangle at the pixel centre) are corrected
@@ -66,6 +68,8 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragm
         z: ``(B, V)`` camera-space vertex depths, metres.
         faces: ``(F, 3)`` int64.
         face_index: ``(B, H, W)`` int64 from :func:`~poserefine.render.raster.rasterize`, -1 where empty.
+        compiled: the compiled CPU loop of :mod:`.cpu_kernels` with its hand-written backward (same values; None:
+            whenever the tensors are on CPU and numba imports), or torch ops (False; any device).
 
     Returns:
         :class:`Fragments` for the pixels with ``face_index >= 0``.
@@ -86,20 +90,51 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor) -> Fragm
     py = torch.div(pix, W, rounding_mode="floor")
     px = pix - py * W
     vid = take_rows(faces, face)
+    cx, cy = px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5
+    if compiled is None:
+        compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
+    if compiled:
+        bary, depth = _CompiledFragments.apply(xy, z, b, vid, cx, cy)
+    else:
+        bary, depth = _fragments_tensors(xy, z, b, vid, cx, cy)
+    return Fragments(index=index, face=face, vertex_ids=vid, bary=bary, depth=depth, shape=(B, H, W))
+
+
+def _fragments_tensors(xy: Tensor, z: Tensor, b: Tensor, vid: Tensor, cx: Tensor, cy: Tensor) -> tuple[Tensor, Tensor]:
+    """Barycentrics ``(N, 3)`` and depth ``(N,)`` as torch ops (autograd backward)."""
+    B, V = z.shape
     g = b[:, None] * V + vid
     # per-channel gathers of 1-D tables: their backward is an index_add each, where slicing a gathered (N, 3, 3)
     # table would allocate and fill a zero tensor of that size per channel
     x, y = xy.unbind(-1)
-    cx, cy, inv_z = (take_rows(c.reshape(B * V), g) for c in (x, y, z.reciprocal()))  # (N, 3) each
-    ef = edge_functions(cx, cy, px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5)
+    tx, ty, inv_z = (take_rows(c.reshape(B * V), g) for c in (x, y, z.reciprocal()))  # (N, 3) each
+    ef = edge_functions(tx, ty, cx, cy)
     w = ef * inv_z
     s = w.sum(1, keepdim=True)
     # An edge-on face can be hit by a ray exactly on its line; keep the division finite there.
     tiny = torch.finfo(s.dtype).tiny
     s = torch.where(s.abs() < tiny, torch.full_like(s, tiny), s)
-    bary = w / s
-    depth = ef.sum(1) / s[:, 0]
-    return Fragments(index=index, face=face, vertex_ids=vid, bary=bary, depth=depth, shape=(B, H, W))
+    return w / s, ef.sum(1) / s[:, 0]
+
+
+class _CompiledFragments(torch.autograd.Function):
+    """:func:`_fragments_tensors` as the compiled loops of :mod:`.cpu_kernels` (one pass forward, one backward)."""
+
+    @staticmethod
+    def forward(ctx, xy: Tensor, z: Tensor, b: Tensor, vid: Tensor, cx: Tensor, cy: Tensor):
+        args = (xy.detach().contiguous().numpy(), z.detach().contiguous().numpy(), b.numpy(),
+                vid.contiguous().numpy(), cx.numpy(), cy.numpy())
+        ctx.args, ctx.dtype = args, xy.dtype
+        bary, depth = cpu_kernels.fragments(*args)
+        return torch.from_numpy(bary), torch.from_numpy(depth)
+
+    @staticmethod
+    def backward(ctx, g_bary: Tensor, g_depth: Tensor):
+        n = ctx.args[3].shape[0]
+        gb = np.zeros((n, 3)) if g_bary is None else g_bary.double().contiguous().numpy()
+        gd = np.zeros(n) if g_depth is None else g_depth.double().contiguous().numpy()
+        g_xy, g_z = cpu_kernels.fragments_grad(*ctx.args, gb, gd)
+        return torch.from_numpy(g_xy).to(ctx.dtype), torch.from_numpy(g_z).to(ctx.dtype), None, None, None, None
 
 
 def interpolate(attributes: Tensor, frags: Fragments) -> Tensor:

@@ -7,6 +7,9 @@ front-facing triangle hit by the ray through the centre, with ``z > near``.
   centre is tested against the face's edge functions, and the nearest face wins a ``scatter_reduce("amin")`` on a
   packed int64 key ``(float32 bits of z) << 32 | face id`` (the bits of a positive float sort like the float). Runs on
   CPU and CUDA.
+* ``"compiled"``: the torch z-buffer's test as one compiled loop over faces (numba, :mod:`.cpu_kernels`), culling
+  by the per-pose front-face table like ``"open3d"``. CPU only; the fastest there (about 1 ms for a 16k-face mesh in
+  a 256 px window, where Open3D's ray cast alone takes 2-3 ms).
 * ``"open3d"``: Embree ray casting (``open3d.t.geometry.RaycastingScene``). The scene is built once in the **model**
   frame and the rays are moved into the model frame (origin ``-R^T t``, direction ``R^T d``), so a new pose costs no
   rebuild. Rays are cast only inside the projected bounding box of the mesh. Back faces are culled by continuing the
@@ -28,6 +31,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import project_points, transform_points
+from . import cpu_kernels
 
 __all__ = [
     "rasterize",
@@ -43,7 +47,7 @@ __all__ = [
     "DEFAULT_NEAR",
 ]
 
-Backend = Literal["auto", "torch", "open3d"]
+Backend = Literal["auto", "torch", "compiled", "open3d"]
 
 DEFAULT_NEAR = 1e-3  # metres; geometry closer than 1 mm to the camera plane is dropped
 _MAX_PAIRS = 1 << 21  # face-pixel candidates per chunk of the torch rasterizer (~150 MB of temporaries at most)
@@ -59,13 +63,18 @@ def _open3d_available() -> bool:
 
 
 def resolve_backend(backend: Backend, device: torch.device) -> str:
-    """``"auto"`` means Open3D on CPU when it imports, torch otherwise; Open3D on a CUDA device is an error."""
-    if backend not in ("auto", "torch", "open3d"):
-        raise ValueError(f"unknown backend {backend!r}; use 'auto', 'torch' or 'open3d'")
+    """``"auto"`` means the compiled loop on CPU when numba imports (else Open3D, else torch), torch on CUDA;
+    ``"compiled"`` or ``"open3d"`` on a CUDA device is an error."""
+    if backend not in ("auto", "torch", "compiled", "open3d"):
+        raise ValueError(f"unknown backend {backend!r}; use 'auto', 'torch', 'compiled' or 'open3d'")
     if backend == "auto":
-        return "open3d" if device.type == "cpu" and _open3d_available() else "torch"
-    if backend == "open3d" and device.type != "cpu":
-        raise ValueError("the open3d backend runs on CPU only; use backend='torch' for CUDA tensors")
+        if device.type != "cpu":
+            return "torch"
+        return "compiled" if cpu_kernels.AVAILABLE else "open3d" if _open3d_available() else "torch"
+    if backend in ("open3d", "compiled") and device.type != "cpu":
+        raise ValueError(f"the {backend} backend runs on CPU only; use backend='torch' for CUDA tensors")
+    if backend == "compiled" and not cpu_kernels.AVAILABLE:
+        raise ValueError("the compiled backend needs numba, which does not import here")
     return backend
 
 
@@ -348,12 +357,13 @@ def rasterize(
         t: ``(B, 3)`` translations, metres.
         K: ``(B, 3, 3)`` intrinsics of the output window.
         width, height: window size in pixels.
-        backend: ``"auto"`` (Open3D on CPU when available, else torch), ``"torch"`` or ``"open3d"``.
+        backend: ``"auto"`` (on CPU the compiled loop, else Open3D, else torch; torch on CUDA), ``"torch"``,
+            ``"compiled"`` or ``"open3d"``.
         cull_backfaces: skip faces whose outward normal points away from the camera.
         near: faces (torch) or hits (open3d) closer than this camera-space z are dropped.
         raycaster: a prebuilt :class:`Raycaster` of ``(vertices, faces)`` to reuse (open3d backend).
         front: optional ``(B, F)`` bool front-facing table for this pose (:func:`front_faces_from_pose`), to share it
-            with the caller (open3d backend; the torch backend culls by the projected winding).
+            with the caller (compiled and open3d backends; the torch backend culls by the projected winding).
 
     Returns:
         ``(B, H, W)`` int64 face index, -1 where no face is seen.
@@ -373,6 +383,14 @@ def rasterize(
         verts_cam = transform_points(R, t, vertices.detach().to(R.dtype))
         if which == "torch":
             return _rasterize_torch(verts_cam, faces, K.to(R.dtype), width, height, cull_backfaces, near)
+        if which == "compiled":
+            xy = project_points(verts_cam, K.to(R.dtype)).float()
+            table = None if not cull_backfaces or front is None else front.contiguous().numpy()
+            face = cpu_kernels.zbuffer(
+                xy.numpy(), verts_cam[..., 2].float().contiguous().numpy(), faces.contiguous().numpy(), table,
+                cull_backfaces, near, width, height,
+            )
+            return torch.from_numpy(face)
         if raycaster is None:
             raycaster = Raycaster(vertices, faces)
         if not cull_backfaces:

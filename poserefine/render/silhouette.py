@@ -34,6 +34,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor
 
+from . import cpu_kernels
 from .raster import DEFAULT_NEAR, bbox_pixels, take_rows
 
 __all__ = ["DIBR_SIGMA_PX2", "DEFAULT_BAND", "Aggregate", "front_facing", "contour_edges", "soft_silhouette"]
@@ -270,6 +271,7 @@ def soft_silhouette(
     sigma: float = DIBR_SIGMA_PX2,
     band: float = DEFAULT_BAND,
     aggregate: Aggregate = "product",
+    compiled: bool | None = None,
 ) -> Tensor:
     """DIB-R soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` on background pixels (module doc).
 
@@ -282,6 +284,8 @@ def soft_silhouette(
         band: edges are evaluated up to ``band * sqrt(sigma)`` pixels away.
         aggregate: ``"product"`` (DIB-R) or ``"nearest"``: ``p`` of the nearest contour edge only, i.e.
             ``exp(-D^2 / sigma) - exp(-band^2)`` with ``D`` the distance to the outline, whatever the tessellation.
+        compiled: walk the band with the compiled CPU loops of :mod:`.cpu_kernels` (same values; None: whenever
+            the tensors are on CPU and numba imports), or as tensors of (edge, pixel) pairs (False; any device).
 
     Returns:
         ``(B, H, W)`` probabilities, differentiable (first order) w.r.t. ``xy``.
@@ -303,19 +307,58 @@ def soft_silhouette(
     corners = take_rows(faces, cf)
     ends = torch.cat([corners.gather(1, ck[:, None]), corners.gather(1, ((ck + 1) % 3)[:, None])], 1)
     seg = take_rows(xy.reshape(B * V, 2), cb[:, None] * V + ends)  # (M, 2, 2)
+    if compiled is None:
+        compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
+    elif compiled and not (cpu_kernels.AVAILABLE and xy.device.type == "cpu"):
+        raise ValueError("compiled=True needs CPU tensors and numba")
+    if compiled:
+        return _CompiledBand.apply(seg, cb, face_index, float(sigma), float(band), aggregate)
+    soft_bg = _soft_background_tensors(seg, cb, covered, float(sigma), float(band), aggregate).reshape(B, H, W)
+    return torch.where(covered, torch.ones_like(soft_bg), soft_bg)
+
+
+def _soft_background_tensors(
+    seg: Tensor, seg_batch: Tensor, covered: Tensor, sigma: float, band: float, aggregate: Aggregate
+) -> Tensor:
+    """The band as tensors of (segment, pixel) pairs (any device): ``(B * H * W,)`` soft values of the background."""
+    B, H, W = covered.shape
     radius = band * math.sqrt(sigma)
     with torch.no_grad():
         run_seg, row, u0, u1 = _band_rows(seg.detach(), radius, W, H)
-        pairs = _bg_pixels_in_runs(~covered, len(seg), cb, run_seg, row, u0, u1, xy.dtype)
+        pairs = _bg_pixels_in_runs(~covered, len(seg), seg_batch, run_seg, row, u0, u1, seg.dtype)
     if aggregate == "product":
-        log_q = _EdgeLogQ.apply(seg, pairs, float(sigma), float(band))
-        log_bg = torch.zeros(B * H * W, dtype=xy.dtype, device=xy.device).index_add(0, pairs.pixel, log_q)
-        soft_bg = -torch.expm1(log_bg)
-    else:
-        x = _EdgeDist2.apply(seg, pairs) / sigma
-        # the band edge as the initial value: pixels out of every band get exactly 0
-        x_min = torch.full((B * H * W,), band * band, dtype=xy.dtype, device=xy.device)
-        x_min = x_min.scatter_reduce(0, pairs.pixel, x, reduce="amin", include_self=True)
-        soft_bg = torch.exp(-x_min) - math.exp(-band * band)
-    soft_bg = soft_bg.reshape(B, H, W)
-    return torch.where(covered, torch.ones_like(soft_bg), soft_bg)
+        log_q = _EdgeLogQ.apply(seg, pairs, sigma, band)
+        log_bg = torch.zeros(B * H * W, dtype=seg.dtype, device=seg.device).index_add(0, pairs.pixel, log_q)
+        return -torch.expm1(log_bg)
+    x = _EdgeDist2.apply(seg, pairs) / sigma
+    # the band edge as the initial value: pixels out of every band get exactly 0
+    x_min = torch.full((B * H * W,), band * band, dtype=seg.dtype, device=seg.device)
+    x_min = x_min.scatter_reduce(0, pairs.pixel, x, reduce="amin", include_self=True)
+    return torch.exp(-x_min) - math.exp(-band * band)
+
+
+class _CompiledBand(torch.autograd.Function):
+    """The soft silhouette ``(B, H, W)`` by the compiled CPU loops of :mod:`.cpu_kernels`, with their backward."""
+
+    @staticmethod
+    def forward(ctx, seg: Tensor, seg_batch: Tensor, face_index: Tensor, sigma: float, band: float, aggregate: str):
+        seg_np = seg.detach().double().numpy()
+        batch_np, face_np = seg_batch.numpy(), face_index.contiguous().numpy()
+        dtype = torch.empty(0, dtype=seg.dtype).numpy().dtype
+        if aggregate == "product":
+            soft = cpu_kernels.product_band(seg_np, batch_np, face_np, sigma, band, dtype)
+            ctx.saved = (seg_np, batch_np, face_np)
+        else:
+            soft, ctx.saved = cpu_kernels.nearest_band(seg_np, batch_np, face_np, sigma, band, dtype)
+        ctx.soft, ctx.opts, ctx.n_seg = soft, (sigma, band, aggregate), seg.shape[0]
+        return torch.from_numpy(soft)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        sigma, band, aggregate = ctx.opts
+        g = grad.double().contiguous().numpy()
+        if aggregate == "product":
+            out = cpu_kernels.product_band_grad(*ctx.saved, sigma, band, ctx.soft, g)
+        else:
+            out = cpu_kernels.nearest_band_grad(ctx.n_seg, sigma, band, ctx.soft, ctx.saved, g)
+        return torch.from_numpy(out).to(grad.dtype), None, None, None, None, None

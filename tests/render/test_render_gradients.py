@@ -99,7 +99,7 @@ def test_vertex_gradients_are_consistent_with_pose_gradients(brick, brick_gt_pos
     assert torch.allclose(verts.grad.sum(0), R.T @ t.grad, rtol=1e-8, atol=1e-8)
 
 
-@pytest.mark.parametrize("backend", ["open3d", "torch"])
+@pytest.mark.parametrize("backend", ["open3d", "torch", "compiled"])
 def test_gradients_do_not_depend_on_backend(backend, brick, brick_gt_pose, camera_K):
     R, t0 = (torch.tensor(x) for x in brick_gt_pose)
     box = _box_around(brick, R, t0, camera_K)

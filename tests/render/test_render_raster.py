@@ -1,4 +1,4 @@
-"""Visibility: culling sign, agreement with an independent Open3D render, torch vs open3d backends."""
+"""Visibility: culling sign, agreement with an independent Open3D render, the torch / compiled / open3d backends."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from poserefine.render import front_facing
 from poserefine.render.raster import face_planes, front_faces_from_pose, signed_area
 from tests.render.conftest import pose
 
-BACKENDS = ["open3d", "torch"]
+BACKENDS = ["open3d", "torch", "compiled"]
 
 
 def _batched(R, t, K):
@@ -150,12 +150,29 @@ def test_front_faces_from_pose_matches_camera_frame_test(brick, brick_gt_pose):
     assert torch.equal(fast, ref)
 
 
+def test_compiled_backend_equals_torch_zbuffer(brick, brick_gt_pose, sphere_mesh, camera_K):
+    """The compiled loop is the torch z-buffer's test in float32: the same face at every pixel, batched or not, in
+    a full frame and in a small crop."""
+    R, t = brick_gt_pose
+    for mesh, tt in ((brick, t), (sphere_mesh, np.array([0.0, 0.0, 0.4]))):
+        rm = RenderMesh.from_mesh(mesh)
+        Rb = torch.as_tensor(np.stack([R, R.T]), dtype=torch.float32)
+        tb = torch.as_tensor(np.stack([tt, tt + [0.01, -0.02, 0.03]]), dtype=torch.float32)
+        for K, w, h in ((camera_K, 640, 480), (camera_K * np.array([[0.15], [0.15], [1.0]]), 96, 72)):
+            Kb = torch.as_tensor(K, dtype=torch.float32).expand(2, 3, 3)
+            ref = rasterize(rm.vertices, rm.faces, Rb, tb, Kb, w, h, backend="torch")
+            fast = rasterize(rm.vertices, rm.faces, Rb, tb, Kb, w, h, backend="compiled")
+            assert (ref >= 0).sum() > 100
+            assert torch.equal(fast, ref)
+
+
 def test_backend_resolution():
-    assert resolve_backend("auto", torch.device("cpu")) == "open3d"
+    assert resolve_backend("auto", torch.device("cpu")) == "compiled"
     assert resolve_backend("auto", torch.device("cuda")) == "torch"
     assert resolve_backend("torch", torch.device("cpu")) == "torch"
-    with pytest.raises(ValueError):
-        resolve_backend("open3d", torch.device("cuda"))
+    for cpu_only in ("open3d", "compiled"):
+        with pytest.raises(ValueError, match="CPU only"):
+            resolve_backend(cpu_only, torch.device("cuda"))
     with pytest.raises(ValueError):
         resolve_backend("embree", torch.device("cpu"))
 

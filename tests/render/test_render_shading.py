@@ -52,6 +52,38 @@ def test_depth_and_attributes_are_perspective_correct():
     assert np.abs(x_screen - x_exact).max() > 1e-3
 
 
+def test_compiled_fragments_equal_torch_ops_and_gradcheck(brick, brick_gt_pose, camera_K):
+    """The compiled loop's barycentrics, depth and hand-written backward against the torch ops (autograd), on a
+    batch of two brick views, and against finite differences on a small random case."""
+    from poserefine.geometry import project_points, transform_points
+    from poserefine.render import rasterize
+
+    R, t = brick_gt_pose
+    rm = RenderMesh.from_mesh(brick)
+    Rb = torch.tensor(np.stack([R, R.T]))
+    tb = torch.tensor(np.stack([t, t + [0.01, 0.0, 0.05]]))
+    K = torch.tensor(camera_K)[None].expand(2, 3, 3)
+    face_index = rasterize(rm.vertices, rm.faces, Rb.float(), tb.float(), K.float(), 640, 480)
+    gen = torch.Generator().manual_seed(0)
+    outs = []
+    for compiled in (False, True):
+        vc = transform_points(Rb, tb, rm.vertices.double()).detach().requires_grad_(True)
+        fr = fragments(project_points(vc, K), vc[..., 2], rm.faces, face_index, compiled=compiled)
+        w = torch.rand(fr.bary.shape, generator=gen.manual_seed(1), dtype=torch.float64)
+        ((fr.bary * w).sum() + (fr.depth * w[:, 0]).sum()).backward()
+        outs.append((fr.bary.detach(), fr.depth.detach(), vc.grad))
+    assert outs[0][0].shape[0] > 5000
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-9)
+
+    xy = (torch.rand(2, 5, 2, dtype=torch.float64, generator=gen) * 8).requires_grad_()
+    z = (torch.rand(2, 5, dtype=torch.float64, generator=gen) + 0.5).requires_grad_()
+    faces = torch.tensor([[0, 1, 2], [1, 3, 2], [2, 3, 4]])
+    fi = torch.randint(-1, 3, (2, 6, 6), generator=gen)
+    fn = lambda p, q: (lambda f: (f.bary, f.depth))(fragments(p, q, faces, fi, compiled=True))  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (xy, z))
+
+
 def test_texture_lookup_matches_numpy_reference(brick_textured):
     tex = texture_tensor(brick_textured.texture[:512, :512].copy(), max_size=None)
     rng = np.random.default_rng(0)

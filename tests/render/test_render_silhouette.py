@@ -1,4 +1,5 @@
-"""Soft silhouette: DIB-R values at known distances, agreement with a dense brute force, hand-written backward."""
+"""Soft silhouette: DIB-R values at known distances, agreement with a dense brute force, hand-written backward, and
+the compiled CPU loops against the tensor path."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ import torch
 
 from poserefine.geometry import project_points, transform_points
 from poserefine.io.mesh import Mesh
-from poserefine.render import DIBR_SIGMA_PX2, RenderMesh, contour_edges, front_facing, render, render_mesh
+from poserefine.render import (
+    DIBR_SIGMA_PX2, RenderMesh, contour_edges, front_facing, rasterize, render, render_mesh, soft_silhouette,
+)
 from poserefine.render.silhouette import _EdgeDist2, _EdgeLogQ, _Pairs
 
 K_SQUARE = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
@@ -134,6 +137,46 @@ def test_edge_term_backward_matches_gradcheck():
     pairs = _Pairs(seg=pair, seg_count=count, pixel=torch.arange(200), px=px, py=py)
     assert torch.autograd.gradcheck(lambda s: _EdgeLogQ.apply(s, pairs, DIBR_SIGMA_PX2, 3.0), (seg,), eps=1e-6)
     assert torch.autograd.gradcheck(lambda s: _EdgeDist2.apply(s, pairs), (seg,), eps=1e-6)
+
+
+@pytest.mark.parametrize("aggregate", ["product", "nearest"])
+def test_compiled_loops_equal_tensor_path(aggregate, brick, brick_gt_pose, camera_K):
+    """Values and gradients of the compiled band equal the tensor path's, on a batch of two poses of the brick in a
+    crop (the gradient up to ties between equidistant edges, which the tensor path splits and the loop gives to one)."""
+    R, t = brick_gt_pose
+    rm = RenderMesh.from_mesh(brick)
+    Rb = torch.tensor(np.stack([R, R @ cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]]))
+    tb = torch.tensor(np.stack([t, t + [0.005, 0.0, 0.02]]))
+    K = torch.tensor(camera_K * np.array([[0.4], [0.4], [1.0]]))[None].expand(2, 3, 3)
+    vc = transform_points(Rb, tb, rm.vertices.double())
+    face_index = rasterize(rm.vertices, rm.faces, Rb.float(), tb.float(), K.float(), 256, 192)
+    contour = contour_edges(front_facing(vc, rm.faces), rm.neighbors)
+    weights = torch.rand(2, 192, 256, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    results = []
+    for compiled in (False, True):
+        xy = project_points(vc, K).detach().requires_grad_(True)
+        soft = soft_silhouette(xy, rm.faces, contour, face_index, aggregate=aggregate, compiled=compiled)
+        (soft * weights).sum().backward()
+        results.append((soft.detach(), xy.grad))
+    (ref, ref_grad), (fast, fast_grad) = results
+    band = (ref > 0) & (ref < 1)
+    assert band.sum() > 2000
+    assert (fast - ref).abs().max() < 1e-12
+    close = torch.isclose(fast_grad, ref_grad, rtol=1e-9, atol=1e-9)
+    assert close.float().mean() > 0.999 and (fast_grad - ref_grad).abs().sum() < 1e-3 * ref_grad.abs().sum()
+
+
+@pytest.mark.parametrize("aggregate", ["product", "nearest"])
+def test_compiled_band_backward_matches_gradcheck(aggregate):
+    """Random segments around a covered square: the compiled loops' backward is the derivative of their forward."""
+    torch.manual_seed(1)
+    face_index = torch.full((1, 24, 28), -1, dtype=torch.int64)
+    face_index[0, 9:15, 10:17] = 0
+    xy = (torch.rand(1, 8, 2, dtype=torch.float64) * torch.tensor([28.0, 24.0])).requires_grad_()
+    faces = torch.tensor([[0, 1, 2], [3, 4, 5], [5, 6, 7]])
+    contour = torch.ones(1, 3, 3, dtype=torch.bool)
+    fn = lambda p: soft_silhouette(p, faces, contour, face_index, aggregate=aggregate, compiled=True)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (xy,), eps=1e-6, atol=1e-6)
 
 
 def test_soft_mask_gradient_recovers_a_shift(brick, brick_gt_pose, camera_K):

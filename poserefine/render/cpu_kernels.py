@@ -1,0 +1,367 @@
+"""Compiled CPU loops (numba) for the renderer's per-pixel work, each with the tensor path it replaces as reference.
+
+The tensor paths materialise every candidate as a tensor entry and run a dozen ops over it, which on a CPU costs far
+more than the arithmetic: a 16k-face mesh in a 256 px window has hundreds of thousands of (contour edge, band pixel)
+pairs, about 15 per band pixel. These loops visit the same candidates without storing them:
+
+* :func:`zbuffer`: the torch z-buffer of :mod:`.raster` (per-face box, edge-function test at the pixel centre,
+  perspective-correct depth, nearest wins) as one loop over faces, in float32 like it.
+* :func:`fragments` / :func:`fragments_grad`: perspective-correct barycentrics and depth at the covered pixels
+  (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and depths.
+* :func:`nearest_band` / :func:`nearest_band_grad`: the ``"nearest"`` soft silhouette (:mod:`.silhouette`): per
+  background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
+* :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
+  the edge end points; the backward walks the pairs again rather than storing them.
+
+A pixel belongs to an edge's band when its centre ``(u + 0.5, v + 0.5)`` is closer than ``radius`` to the segment,
+as in the tensor path; the band loops compute in float64. Single-threaded (the refiner batches its hypotheses into
+one call). Compiled once per machine (``cache=True``: a few seconds the first time, then loaded from
+``__pycache__``). Tests check every loop against its tensor path and its backward with ``gradcheck``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    import numba
+
+    AVAILABLE = True
+except Exception:  # a broken numba install must not break rendering: the torch path takes over
+    numba = None
+    AVAILABLE = False
+
+__all__ = ["AVAILABLE", "nearest_band", "nearest_band_grad", "product_band", "product_band_grad"]
+
+
+def _jit(fn):
+    return numba.njit(cache=True, nogil=True)(fn) if AVAILABLE else fn
+
+
+@_jit
+def _pixel_range(lo: float, hi: float, radius: float, size: int) -> tuple[int, int]:
+    """Pixels ``[p0, p1)`` whose centres ``p + 0.5`` lie within ``[lo - radius, hi + radius]``, clipped to the image."""
+    p0 = max(0, int(math.ceil(lo - radius - 0.5)))
+    p1 = min(size, int(math.floor(hi + radius - 0.5)) + 1)
+    return p0, p1
+
+
+@_jit
+def _nearest_band(seg, seg_batch, face_index, sigma, band, out, owner, s_at, dx_at, dy_at):  # pragma: no cover
+    radius = band * math.sqrt(sigma)
+    floor = math.exp(-band * band)
+    H, W = face_index.shape[1], face_index.shape[2]
+    best = np.full(face_index.shape, radius * radius)
+    for m in range(seg.shape[0]):
+        b = seg_batch[m]
+        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
+        ex, ey = bx - ax, by - ay
+        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
+        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
+        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        for v in range(v0, v1):
+            py = v + 0.5 - ay
+            for u in range(u0, u1):
+                if face_index[b, v, u] >= 0:
+                    continue
+                px = u + 0.5 - ax
+                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
+                dx, dy = px - s * ex, py - s * ey
+                d2 = dx * dx + dy * dy
+                if d2 < best[b, v, u]:  # strictly nearer: ties keep the lower segment index
+                    best[b, v, u] = d2
+                    owner[b, v, u] = m
+                    s_at[b, v, u], dx_at[b, v, u], dy_at[b, v, u] = s, dx, dy
+    for b in range(face_index.shape[0]):
+        for v in range(H):
+            for u in range(W):
+                if face_index[b, v, u] >= 0:
+                    out[b, v, u] = 1.0
+                elif owner[b, v, u] >= 0:
+                    out[b, v, u] = math.exp(-best[b, v, u] / sigma) - floor
+                else:
+                    out[b, v, u] = 0.0
+
+
+def nearest_band(
+    seg: np.ndarray, seg_batch: np.ndarray, face_index: np.ndarray, sigma: float, band: float, dtype
+) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The ``"nearest"`` soft silhouette: 1 on covered pixels, ``exp(-D^2 / sigma) - exp(-band^2)`` within the band,
+    ``D`` the distance to the nearest segment, 0 beyond.
+
+    Args:
+        seg: ``(M, 2, 2)`` float64 segment end points in window pixels; ``seg_batch`` ``(M,)`` int64 batch element.
+        face_index: ``(B, H, W)`` int64, ``>= 0`` on covered pixels (never in a band).
+        sigma, band: as in :func:`~poserefine.render.silhouette.soft_silhouette`.
+        dtype: of the returned image.
+
+    Returns:
+        ``(B, H, W)`` image and what :func:`nearest_band_grad` needs: the nearest segment per pixel (-1: none; ties
+        go to the lower index), the closest point's parameter on it and the offset from it to the pixel centre.
+    """
+    shape = face_index.shape
+    out = np.empty(shape, dtype=dtype)
+    owner = np.full(shape, -1, dtype=np.int64)
+    s_at, dx_at, dy_at = np.empty(shape), np.empty(shape), np.empty(shape)
+    _nearest_band(seg, seg_batch, face_index, float(sigma), float(band), out, owner, s_at, dx_at, dy_at)
+    return out, (owner, s_at, dx_at, dy_at)
+
+
+@_jit
+def _nearest_band_grad(sigma, gauss, owner, s_at, dx_at, dy_at, grad, out):  # pragma: no cover
+    for b in range(owner.shape[0]):
+        for v in range(owner.shape[1]):
+            for u in range(owner.shape[2]):
+                m = owner[b, v, u]
+                g = grad[b, v, u]
+                if m < 0 or g == 0.0:
+                    continue
+                # soft = exp(-d^2 / sigma) - floor: d soft / d(closest point) = (2 / sigma) exp(-d^2 / sigma) (dx, dy)
+                c = g * (2.0 / sigma) * gauss[b, v, u]
+                gx, gy = c * dx_at[b, v, u], c * dy_at[b, v, u]
+                s = s_at[b, v, u]
+                out[m, 0, 0] += (1.0 - s) * gx
+                out[m, 0, 1] += (1.0 - s) * gy
+                out[m, 1, 0] += s * gx
+                out[m, 1, 1] += s * gy
+
+
+def nearest_band_grad(
+    n_seg: int, sigma: float, band: float, soft: np.ndarray, saved: tuple[np.ndarray, ...], grad: np.ndarray
+) -> np.ndarray:
+    """``(M, 2, 2)`` float64 gradient on the segment end points of ``sum(grad * soft)`` for :func:`nearest_band`'s
+    ``soft`` and ``saved``; the closest point's parameter is stationary or clamped, so its own derivative drops out."""
+    out = np.zeros((n_seg, 2, 2))
+    # exp(-d^2 / sigma) = soft + exp(-band^2) inside the band
+    _nearest_band_grad(float(sigma), soft.astype(np.float64) + math.exp(-band * band), *saved, grad, out)
+    return out
+
+
+@_jit
+def _product_band(seg, seg_batch, face_index, sigma, band, out):  # pragma: no cover - compiled
+    radius = band * math.sqrt(sigma)
+    r2 = radius * radius
+    floor = math.exp(-band * band)
+    H, W = face_index.shape[1], face_index.shape[2]
+    log_q = np.zeros(face_index.shape)
+    for m in range(seg.shape[0]):
+        b = seg_batch[m]
+        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
+        ex, ey = bx - ax, by - ay
+        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
+        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
+        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        for v in range(v0, v1):
+            py = v + 0.5 - ay
+            for u in range(u0, u1):
+                if face_index[b, v, u] >= 0:
+                    continue
+                px = u + 0.5 - ax
+                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
+                dx, dy = px - s * ex, py - s * ey
+                d2 = dx * dx + dy * dy
+                if d2 < r2:
+                    log_q[b, v, u] += math.log(1.0 + floor - math.exp(-d2 / sigma))
+    for b in range(face_index.shape[0]):
+        for v in range(H):
+            for u in range(W):
+                out[b, v, u] = 1.0 if face_index[b, v, u] >= 0 else -math.expm1(log_q[b, v, u])
+
+
+def product_band(
+    seg: np.ndarray, seg_batch: np.ndarray, face_index: np.ndarray, sigma: float, band: float, dtype
+) -> np.ndarray:
+    """DIB-R's ``"product"`` soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` over the segments whose
+    band reaches a background pixel, ``p_k = exp(-d_k^2 / sigma) - exp(-band^2)``; arguments as :func:`nearest_band`."""
+    out = np.empty(face_index.shape, dtype=dtype)
+    _product_band(seg, seg_batch, face_index, float(sigma), float(band), out)
+    return out
+
+
+@_jit
+def _product_band_grad(seg, seg_batch, face_index, sigma, band, grad_log_q, out):  # pragma: no cover - compiled
+    radius = band * math.sqrt(sigma)
+    r2 = radius * radius
+    floor = math.exp(-band * band)
+    H, W = face_index.shape[1], face_index.shape[2]
+    for m in range(seg.shape[0]):
+        b = seg_batch[m]
+        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
+        ex, ey = bx - ax, by - ay
+        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
+        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
+        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        gax = gay = gbx = gby = 0.0
+        for v in range(v0, v1):
+            py = v + 0.5 - ay
+            for u in range(u0, u1):
+                g = grad_log_q[b, v, u]
+                if g == 0.0 or face_index[b, v, u] >= 0:
+                    continue
+                px = u + 0.5 - ax
+                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
+                dx, dy = px - s * ex, py - s * ey
+                d2 = dx * dx + dy * dy
+                if d2 < r2:
+                    gauss = math.exp(-d2 / sigma)
+                    # d log(1 - p) / d(closest point) = -(2 / sigma) gauss / (1 - p) (dx, dy)
+                    c = g * (-2.0 / sigma) * gauss / (1.0 + floor - gauss)
+                    gx, gy = c * dx, c * dy
+                    gax += (1.0 - s) * gx
+                    gay += (1.0 - s) * gy
+                    gbx += s * gx
+                    gby += s * gy
+        out[m, 0, 0] = gax
+        out[m, 0, 1] = gay
+        out[m, 1, 0] = gbx
+        out[m, 1, 1] = gby
+
+
+def product_band_grad(
+    seg: np.ndarray, seg_batch: np.ndarray, face_index: np.ndarray, sigma: float, band: float, soft: np.ndarray,
+    grad: np.ndarray,
+) -> np.ndarray:
+    """``(M, 2, 2)`` float64 gradient on the segment end points of ``sum(grad * soft)`` for :func:`product_band`'s
+    ``soft``: ``soft = 1 - exp(L)`` with ``L = sum_k log(1 - p_k)``, so ``dsoft / dL = soft - 1``."""
+    grad_log_q = grad.astype(np.float64) * (soft.astype(np.float64) - 1.0)
+    out = np.zeros(seg.shape)
+    _product_band_grad(seg, seg_batch, face_index, float(sigma), float(band), grad_log_q, out)
+    return out
+
+
+@_jit
+def _zbuffer(xy, z, faces, front, use_front, cull, near, zbuf, face_out):  # pragma: no cover - compiled
+    H, W = face_out.shape[1], face_out.shape[2]
+    half = np.float32(0.5)
+    for b in range(xy.shape[0]):
+        for f in range(faces.shape[0]):
+            if use_front and not front[b, f]:
+                continue
+            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+            z0, z1, z2 = z[b, i0], z[b, i1], z[b, i2]
+            if min(z0, min(z1, z2)) <= near:
+                continue
+            ax, ay = xy[b, i0, 0], xy[b, i0, 1]
+            bx, by = xy[b, i1, 0], xy[b, i1, 1]
+            cx, cy = xy[b, i2, 0], xy[b, i2, 1]
+            area = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+            if area == 0 or (cull and not use_front and area > 0):
+                continue
+            sgn = np.float32(1.0) if area > 0 else np.float32(-1.0)
+            u0, u1 = _pixel_range(min(ax, min(bx, cx)), max(ax, max(bx, cx)), 0.0, W)
+            v0, v1 = _pixel_range(min(ay, min(by, cy)), max(ay, max(by, cy)), 0.0, H)
+            for v in range(v0, v1):
+                py = np.float32(v) + half
+                y0, y1, y2 = ay - py, by - py, cy - py
+                for u in range(u0, u1):
+                    px = np.float32(u) + half
+                    x0, x1, x2 = ax - px, bx - px, cx - px
+                    e0 = x1 * y2 - y1 * x2
+                    e1 = x2 * y0 - y2 * x0
+                    e2 = x0 * y1 - y0 * x1
+                    if sgn * e0 < 0 or sgn * e1 < 0 or sgn * e2 < 0:
+                        continue
+                    zp = (e0 + e1 + e2) / (e0 / z0 + e1 / z1 + e2 / z2)  # perspective-correct: 1/z is affine
+                    old = zbuf[b, v, u]
+                    if zp < old or (zp == old and f < face_out[b, v, u]):
+                        zbuf[b, v, u] = zp
+                        face_out[b, v, u] = f
+
+
+def zbuffer(
+    xy: np.ndarray, z: np.ndarray, faces: np.ndarray, front: np.ndarray | None, cull: bool, near: float, width: int,
+    height: int,
+) -> np.ndarray:
+    """Nearest face at each pixel centre, the torch z-buffer of :mod:`.raster` as one loop over faces.
+
+    Args:
+        xy: ``(B, V, 2)`` float32 projected vertices in window pixels; ``z`` ``(B, V)`` float32 camera-space depth.
+        faces: ``(F, 3)`` int64.
+        front: optional ``(B, F)`` bool front-facing table (culls by it); without it ``cull`` culls by the projected
+            winding (front faces are clockwise in the y-down image).
+        near: faces with a corner at ``z <= near`` are dropped.
+
+    Returns:
+        ``(B, H, W)`` int64 face index, -1 where empty; equal depths go to the lower face index.
+    """
+    B = xy.shape[0]
+    zbuf = np.full((B, height, width), np.inf, dtype=xy.dtype)
+    face = np.full((B, height, width), -1, dtype=np.int64)
+    table = front if front is not None else np.zeros((B, 0), dtype=np.bool_)
+    _zbuffer(xy, z, faces, table, front is not None, bool(cull), xy.dtype.type(near), zbuf, face)
+    return face
+
+
+@_jit
+def _fragments(xy, z, batch, vid, px, py, bary, depth):  # pragma: no cover - compiled
+    tiny = np.finfo(bary.dtype).tiny
+    for n in range(vid.shape[0]):
+        b, i0, i1, i2 = batch[n], vid[n, 0], vid[n, 1], vid[n, 2]
+        x0, y0 = xy[b, i0, 0] - px[n], xy[b, i0, 1] - py[n]
+        x1, y1 = xy[b, i1, 0] - px[n], xy[b, i1, 1] - py[n]
+        x2, y2 = xy[b, i2, 0] - px[n], xy[b, i2, 1] - py[n]
+        e0, e1, e2 = x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
+        w0, w1, w2 = e0 / z[b, i0], e1 / z[b, i1], e2 / z[b, i2]
+        s = w0 + w1 + w2
+        if abs(s) < tiny:  # an edge-on face hit exactly on its line: keep the division finite
+            s = tiny
+        bary[n, 0], bary[n, 1], bary[n, 2] = w0 / s, w1 / s, w2 / s
+        depth[n] = (e0 + e1 + e2) / s
+
+
+def fragments(
+    xy: np.ndarray, z: np.ndarray, batch: np.ndarray, vid: np.ndarray, px: np.ndarray, py: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Perspective-correct barycentrics ``(N, 3)`` and depth ``(N,)`` at pixel centres ``(px, py)`` of the faces with
+    vertex ids ``vid`` ``(N, 3)`` in batch element ``batch`` ``(N,)``; ``xy`` ``(B, V, 2)``, ``z`` ``(B, V)``; the
+    formulas of :func:`~poserefine.render.interpolate.fragments`."""
+    bary = np.empty(vid.shape, dtype=xy.dtype)
+    depth = np.empty(vid.shape[0], dtype=xy.dtype)
+    _fragments(xy, z, batch, vid, px, py, bary, depth)
+    return bary, depth
+
+
+@_jit
+def _fragments_grad(xy, z, batch, vid, px, py, g_bary, g_depth, g_xy, g_z):  # pragma: no cover - compiled
+    tiny = np.finfo(xy.dtype).tiny
+    for n in range(vid.shape[0]):
+        b, i0, i1, i2 = batch[n], vid[n, 0], vid[n, 1], vid[n, 2]
+        x0, y0 = xy[b, i0, 0] - px[n], xy[b, i0, 1] - py[n]
+        x1, y1 = xy[b, i1, 0] - px[n], xy[b, i1, 1] - py[n]
+        x2, y2 = xy[b, i2, 0] - px[n], xy[b, i2, 1] - py[n]
+        e0, e1, e2 = x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
+        iz0, iz1, iz2 = 1.0 / z[b, i0], 1.0 / z[b, i1], 1.0 / z[b, i2]
+        w0, w1, w2 = e0 * iz0, e1 * iz1, e2 * iz2
+        s = w0 + w1 + w2
+        gb0, gb1, gb2, gd = g_bary[n, 0], g_bary[n, 1], g_bary[n, 2], g_depth[n]
+        if abs(s) < tiny:  # s was replaced by a constant: no gradient through it
+            s = tiny
+            common = 0.0
+        else:  # bary_k = w_k / s and depth = sum(e) / s, differentiated through s = sum(w)
+            common = -(gb0 * w0 + gb1 * w1 + gb2 * w2) / (s * s) - gd * (e0 + e1 + e2) / (s * s)
+        gw0, gw1, gw2 = gb0 / s + common, gb1 / s + common, gb2 / s + common
+        ge0, ge1, ge2 = gw0 * iz0 + gd / s, gw1 * iz1 + gd / s, gw2 * iz2 + gd / s
+        # w_k = e_k / z_k: d w_k / d z_k = -w_k / z_k
+        g_z[b, i0] -= gw0 * w0 * iz0
+        g_z[b, i1] -= gw1 * w1 * iz1
+        g_z[b, i2] -= gw2 * w2 * iz2
+        g_xy[b, i0, 0] += ge2 * y1 - ge1 * y2
+        g_xy[b, i1, 0] += ge0 * y2 - ge2 * y0
+        g_xy[b, i2, 0] += ge1 * y0 - ge0 * y1
+        g_xy[b, i0, 1] += ge1 * x2 - ge2 * x1
+        g_xy[b, i1, 1] += ge2 * x0 - ge0 * x2
+        g_xy[b, i2, 1] += ge0 * x1 - ge1 * x0
+
+
+def fragments_grad(
+    xy: np.ndarray, z: np.ndarray, batch: np.ndarray, vid: np.ndarray, px: np.ndarray, py: np.ndarray,
+    g_bary: np.ndarray, g_depth: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gradients ``(B, V, 2)`` and ``(B, V)`` on ``xy`` and ``z`` of ``sum(g_bary * bary) + sum(g_depth * depth)``
+    for :func:`fragments`' outputs (float64)."""
+    g_xy = np.zeros(xy.shape)
+    g_z = np.zeros(z.shape)
+    _fragments_grad(xy, z, batch, vid, px, py, g_bary, g_depth, g_xy, g_z)
+    return g_xy, g_z
