@@ -8,6 +8,7 @@ sensor pixels then both map to 0 and cancel, instead of leaving a constant offse
 from __future__ import annotations
 
 import kornia
+import torch
 from torch import Tensor
 
 __all__ = ["rgb_to_ab", "ab_loss"]
@@ -22,7 +23,23 @@ def rgb_to_ab(rgb: Tensor) -> Tensor:
     return kornia.color.rgb_to_lab(rgb.clamp(0.0, 1.0))[:, 1:] / AB_SCALE
 
 
-def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_ab: Tensor | None = None) -> Tensor:
+def _rendered_ab(rendered_rgb: Tensor, rendered_mask: Tensor | None) -> Tensor:
+    """``rgb_to_ab`` of the render, converting only the pixels of ``rendered_mask`` when it is given: black maps to
+    a = b = 0 exactly, and a render is black off its mask, so this is the same image for a third of the work."""
+    if rendered_mask is None:
+        return rgb_to_ab(rendered_rgb)
+    B, _, H, W = rendered_rgb.shape
+    index = torch.nonzero(rendered_mask.reshape(-1)).squeeze(1)
+    pixels = rendered_rgb.permute(0, 2, 3, 1).reshape(B * H * W, 3).index_select(0, index)
+    ab = rgb_to_ab(pixels.T[None, :, :, None])[0, :, :, 0].T  # (N, 2), as a 1-pixel-wide image
+    out = ab.new_zeros(B * H * W, 2).index_put((index,), ab)
+    return out.reshape(B, H, W, 2).permute(0, 3, 1, 2)
+
+
+def ab_loss(
+    sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_ab: Tensor | None = None,
+    rendered_mask: Tensor | None = None,
+) -> Tensor:
     """L1 between masked sensor a,b and rendered a,b, summed over pixels and divided by the mask's pixel count.
 
     Args:
@@ -30,6 +47,8 @@ def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, senso
         rendered_rgb: ``(B, 3, H, W)`` I^R in [0, 1], black (0) where the object is not rendered.
         target_mask: ``(B, H, W)`` M^P.
         sensor_ab: ``rgb_to_ab(sensor_rgb)`` when it is fixed over many calls.
+        rendered_mask: ``(B, H, W)`` bool pixels where the render may be non-black (its hard mask): only these are
+            converted; the render must be black elsewhere.
 
     Returns:
         ``(B,)``.
@@ -38,6 +57,6 @@ def ab_loss(sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, senso
         raise ValueError(f"sensor and rendered images differ in shape: {tuple(sensor_rgb.shape)} vs {tuple(rendered_rgb.shape)}")
     m = target_mask.to(sensor_rgb.dtype)[:, None]
     ab_s = rgb_to_ab(sensor_rgb) if sensor_ab is None else sensor_ab
-    diff = (ab_s * m - rgb_to_ab(rendered_rgb)).abs()
+    diff = (ab_s * m - _rendered_ab(rendered_rgb, rendered_mask)).abs()
     return diff.sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp(min=1.0)
 

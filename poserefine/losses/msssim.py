@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .blur import blur_valid
+
 __all__ = [
     "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss",
     "ReferencePyramid", "reference_pyramid", "level_weights", "levels_that_fit",
@@ -57,24 +59,6 @@ def gaussian_window(size: int = WINDOW_SIZE, sigma: float = WINDOW_SIGMA, dtype=
     return g / g.sum()
 
 
-def _valid_filter_matrix(n: int, g: Tensor) -> Tensor:
-    """``(n, n - k + 1)`` banded matrix M such that ``x @ M`` is the 'valid' correlation of rows of x with g."""
-    k = g.numel()
-    m = g.new_zeros(n, n - k + 1)
-    idx = torch.arange(n - k + 1, device=g.device)
-    for i in range(k):
-        m[idx + i, idx] = g[i]
-    return m
-
-
-def _blur(x: Tensor, g: Tensor) -> Tensor:
-    # Separable 'valid' Gaussian as two matrix products: grouped convolutions are two orders of magnitude slower on
-    # CPU (oneDNN), and a 256 x 246 banded matrix product is cheap.
-    mw = _valid_filter_matrix(x.shape[-1], g)
-    mh = _valid_filter_matrix(x.shape[-2], g)
-    return mh.transpose(0, 1) @ (x @ mw)
-
-
 def _downsample(x: Tensor) -> Tensor:
     """2x2 average pooling; an odd side first repeats its last row / column (no darkening zero padding)."""
     h, w = x.shape[-2:]
@@ -107,7 +91,7 @@ def reference_pyramid(x: Tensor, levels: int = len(MS_SSIM_WEIGHTS)) -> Referenc
     images, means, squares = [], [], []
     x = x.detach()
     for level in range(levels):
-        mu, sq = _blur(torch.cat([x, x * x], 1), g).chunk(2, dim=1)
+        mu, sq = blur_valid(torch.cat([x, x * x], 1), g).chunk(2, dim=1)
         images.append(x)
         means.append(mu)
         squares.append(sq)
@@ -126,9 +110,9 @@ def ssim_components(
     c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
     # one batched blur of the moments instead of separate convolutions
     if mu_x is None or xx is None:
-        mu_x, mu_y, xx, yy, xy = _blur(torch.cat([x, y, x * x, y * y, x * y], 1), g).chunk(5, dim=1)
+        mu_x, mu_y, xx, yy, xy = blur_valid(torch.cat([x, y, x * x, y * y, x * y], 1), g).chunk(5, dim=1)
     else:
-        mu_y, yy, xy = _blur(torch.cat([y, y * y, x * y], 1), g).chunk(3, dim=1)
+        mu_y, yy, xy = blur_valid(torch.cat([y, y * y, x * y], 1), g).chunk(3, dim=1)
     sxx, syy, sxy = xx - mu_x * mu_x, yy - mu_y * mu_y, xy - mu_x * mu_y
     cs = (2 * sxy + c2) / (sxx + syy + c2)
     lum = (2 * mu_x * mu_y + c1) / (mu_x * mu_x + mu_y * mu_y + c1)

@@ -213,7 +213,8 @@ class SelfLoss(nn.Module):
             if term == "mask":
                 terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask, soft_target=cache.soft_target, ignore=occluded)
             elif term == "ab":
-                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab)
+                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab,
+                                      None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
             elif term == "ms_ssim":
                 terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid,
                                            len(cache.pyramid.images))

@@ -70,3 +70,19 @@ def test_ab_loss_formula_and_lightness_invariance():
     # by hand: per-pixel L1 of (a, b) summed, divided by |N+| = 16
     d = (rgb_to_ab(sensor) * mask[:, None] - rgb_to_ab(other_hue)).abs().sum() / 16
     assert l_hue == pytest.approx(d.item(), rel=1e-6)
+
+
+def test_ab_loss_on_the_rendered_mask_only_equals_the_full_conversion():
+    """A render is black off its hard mask, and black is a = b = 0: converting only the mask's pixels changes
+    neither the loss nor its gradient."""
+    gen = torch.Generator().manual_seed(0)
+    mask = torch.rand(2, 20, 24, generator=gen) > 0.6
+    rendered = (torch.rand(2, 3, 20, 24, generator=gen, dtype=torch.float64) * mask[:, None]).requires_grad_(True)
+    sensor = torch.rand(2, 3, 20, 24, generator=gen, dtype=torch.float64)
+    target = (torch.rand(2, 20, 24, generator=gen) > 0.5).double()
+    full = ab_loss(sensor, rendered, target)
+    (g_full,) = torch.autograd.grad(full.sum(), rendered)
+    part = ab_loss(sensor, rendered, target, rendered_mask=mask)
+    (g_part,) = torch.autograd.grad(part.sum(), rendered)
+    assert torch.allclose(full, part, atol=1e-12)
+    assert torch.allclose(g_full * mask[:, None], g_part, atol=1e-12)

@@ -1,0 +1,132 @@
+"""Separable Gaussian blur, 'valid' (no padding): the local moments of SSIM.
+
+Two implementations of one linear map, differentiable:
+
+* on CPU (numba imports): compiled loops, 11 multiply-adds per output and pass, forward and adjoint. At a 256 px
+  window this is about 5x faster than the matrix form, which spends 246 multiply-adds per output on a banded matrix;
+* elsewhere (CUDA, or without numba): two matrix products with banded matrices (grouped convolutions are two
+  orders of magnitude slower on CPU with oneDNN, which is why the matrix form was chosen in the first place).
+
+Both give the same values (tests check them against each other and the backward with ``gradcheck``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+try:
+    import numba
+
+    _COMPILED = True
+except Exception:  # a broken numba install must not break the loss: the matrix form takes over
+    numba = None
+    _COMPILED = False
+
+__all__ = ["blur_valid"]
+
+
+def _jit(fn):
+    return numba.njit(cache=True, nogil=True, fastmath=True)(fn) if _COMPILED else fn
+
+
+@_jit
+def _blur_loops(x, g, out):  # pragma: no cover - compiled
+    n_img, H, W = x.shape
+    k = g.shape[0]
+    Ho, Wo = H - k + 1, W - k + 1
+    tmp = np.empty((H, Wo), dtype=x.dtype)
+    for n in range(n_img):
+        for h in range(H):  # along rows: tmp[h, j] = sum_i g[i] x[h, j + i]
+            for j in range(Wo):
+                tmp[h, j] = 0.0
+            for i in range(k):
+                gi = g[i]
+                for j in range(Wo):
+                    tmp[h, j] += gi * x[n, h, i + j]
+        for h in range(Ho):  # along columns: out[h, j] = sum_i g[i] tmp[h + i, j]
+            for j in range(Wo):
+                out[n, h, j] = 0.0
+            for i in range(k):
+                gi = g[i]
+                for j in range(Wo):
+                    out[n, h, j] += gi * tmp[h + i, j]
+
+
+@_jit
+def _blur_adjoint_loops(grad, g, out):  # pragma: no cover - compiled
+    n_img, Ho, Wo = grad.shape
+    k = g.shape[0]
+    H, W = Ho + k - 1, Wo + k - 1
+    tmp = np.empty((H, Wo), dtype=grad.dtype)
+    for n in range(n_img):
+        for h in range(H):
+            for j in range(Wo):
+                tmp[h, j] = 0.0
+        for h in range(Ho):  # adjoint of the column pass: tmp[h + i, j] += g[i] grad[h, j]
+            for i in range(k):
+                gi = g[i]
+                for j in range(Wo):
+                    tmp[h + i, j] += gi * grad[n, h, j]
+        for h in range(H):  # adjoint of the row pass: out[h, j + i] += g[i] tmp[h, j]
+            for j in range(W):
+                out[n, h, j] = 0.0
+            for i in range(k):
+                gi = g[i]
+                for j in range(Wo):
+                    out[n, h, i + j] += gi * tmp[h, j]
+
+
+class _CompiledBlur(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, g: Tensor) -> Tensor:
+        shape = x.shape
+        k = g.numel()
+        flat = x.detach().reshape(-1, shape[-2], shape[-1]).contiguous().numpy()
+        taps = g.detach().to(x.dtype).contiguous().numpy()
+        out = np.empty((flat.shape[0], shape[-2] - k + 1, shape[-1] - k + 1), dtype=flat.dtype)
+        _blur_loops(flat, taps, out)
+        ctx.taps, ctx.shape = taps, shape
+        return torch.from_numpy(out).reshape(*shape[:-2], out.shape[1], out.shape[2])
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        shape = ctx.shape
+        flat = grad.reshape(-1, grad.shape[-2], grad.shape[-1]).contiguous().numpy()
+        out = np.empty((flat.shape[0], shape[-2], shape[-1]), dtype=flat.dtype)
+        _blur_adjoint_loops(flat, ctx.taps, out)
+        return torch.from_numpy(out).reshape(shape), None
+
+
+def _valid_filter_matrix(n: int, g: Tensor) -> Tensor:
+    """``(n, n - k + 1)`` banded matrix M such that ``x @ M`` is the 'valid' correlation of rows of x with g."""
+    k = g.numel()
+    m = g.new_zeros(n, n - k + 1)
+    idx = torch.arange(n - k + 1, device=g.device)
+    for i in range(k):
+        m[idx + i, idx] = g[i]
+    return m
+
+
+def _blur_matrices(x: Tensor, g: Tensor) -> Tensor:
+    mw = _valid_filter_matrix(x.shape[-1], g)
+    mh = _valid_filter_matrix(x.shape[-2], g)
+    return mh.transpose(0, 1) @ (x @ mw)
+
+
+def blur_valid(x: Tensor, g: Tensor, compiled: bool | None = None) -> Tensor:
+    """Correlate the last two dimensions of ``x`` ``(..., H, W)`` with the 1-D window ``g`` ``(k,)`` along each,
+    keeping only the positions where the window fits: ``(..., H - k + 1, W - k + 1)``. Differentiable in ``x``.
+
+    ``compiled``: the compiled CPU loops (None: whenever ``x`` is a float CPU tensor and numba imports) or the
+    matrix form (False).
+    """
+    if x.ndim < 2 or min(x.shape[-2:]) < g.numel():
+        raise ValueError(f"need images of at least {g.numel()} px a side, got {tuple(x.shape)}")
+    usable = _COMPILED and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+    if compiled is None:
+        compiled = usable
+    elif compiled and not usable:
+        raise ValueError("compiled=True needs a float32/float64 CPU tensor and numba")
+    return _CompiledBlur.apply(x, g) if compiled else _blur_matrices(x, g)
