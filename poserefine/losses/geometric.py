@@ -1,8 +1,7 @@
 """L_geom: symmetric chamfer distance between the observed and the rendered visible surfaces (Self6D Eq. 8).
 
 P^S = backproject(D^S, M^P, K) and P^R = backproject(D^R, M^R, K) in camera space (metres). Nearest neighbours are
-found without gradient (an exact uniform-grid search on CPU, :class:`poserefine.geometry.neighbors.PointGrid`; a
-chunked ``cdist`` on other devices); the distances to them are
+found without gradient (a SciPy KD-tree on CPU, a chunked ``cdist`` on other devices); the distances to them are
 differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap with a
 seeded generator. Two optional robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor
 points farther than it from the median observed point (M^P pixels that spill onto a background lie farther from the
@@ -17,21 +16,22 @@ import torch
 from torch import Tensor
 
 from ..geometry import backproject_depth
-from ..geometry.neighbors import PointGrid
 
 __all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "SensorCloud", "sensor_clouds", "within_extent"]
 
 
-def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree: PointGrid | None = None) -> Tensor:
+def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
     """Index into ``reference`` ``(M, 3)`` of the nearest point of every ``query`` ``(N, 3)`` point, no gradient.
 
-    ``tree``: a prebuilt :class:`~poserefine.geometry.neighbors.PointGrid` of ``reference`` (CPU), for a reference
-    used many times.
+    ``tree``: a prebuilt ``scipy.spatial.cKDTree`` of ``reference`` (CPU), for a reference used many times.
     """
     q, r = query.detach(), reference.detach()
     if q.device.type == "cpu":
-        tree = tree if tree is not None else PointGrid(r.double().numpy())
-        return torch.from_numpy(tree.nearest(q.double().numpy()))
+        from scipy.spatial import cKDTree
+
+        tree = tree if tree is not None else cKDTree(r.double().numpy())
+        _, idx = tree.query(q.double().numpy(), k=1)
+        return torch.from_numpy(idx).to(torch.long)
     out = [torch.cdist(q[i : i + chunk], r).argmin(1) for i in range(0, len(q), chunk)]
     return torch.cat(out)
 
@@ -42,8 +42,7 @@ def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None, tr
     Args:
         a, b: ``(N, 3)`` and ``(M, 3)`` point clouds.
         max_distance: if given, pairs farther apart are left out of each mean (outlier rejection).
-        tree_a: a prebuilt :class:`~poserefine.geometry.neighbors.PointGrid` of ``a`` (when ``a`` is fixed over many
-            calls, on CPU).
+        tree_a: a prebuilt KD-tree of ``a`` (when ``a`` is fixed over many calls, on CPU).
     """
     if a.ndim != 2 or a.shape[1] != 3 or b.ndim != 2 or b.shape[1] != 3:
         raise ValueError(f"point clouds must be (N, 3), got {tuple(a.shape)} and {tuple(b.shape)}")
@@ -77,10 +76,10 @@ def within_extent(points: Tensor, max_extent: float | None) -> Tensor:
 
 @dataclass
 class SensorCloud:
-    """The observed visible surface of one image, subsampled once, with its search grid (CPU) for repeated queries."""
+    """The observed visible surface of one image, subsampled once, with its KD-tree (CPU) for repeated queries."""
 
     points: Tensor
-    tree: PointGrid | None = None
+    tree: object | None = None
 
 
 def sensor_clouds(
@@ -96,7 +95,11 @@ def sensor_clouds(
         gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
         observed = within_extent(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5).detach(), max_extent)
         pts = _subsample(observed, max_points, gen)
-        tree = PointGrid(pts.double().numpy()) if pts.device.type == "cpu" and len(pts) else None
+        tree = None
+        if pts.device.type == "cpu" and len(pts):
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(pts.double().numpy())
         out.append(SensorCloud(pts, tree))
     return out
 
