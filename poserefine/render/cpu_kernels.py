@@ -40,6 +40,9 @@ def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if AVAILABLE else fn
 
 
+_OUTLINE_REACH = 3  # pixels: contour edges farther than this from every background pixel cannot be the nearest
+
+
 @_jit
 def _pixel_range(lo: float, hi: float, radius: float, size: int) -> tuple[int, int]:
     """Pixels ``[p0, p1)`` whose centres ``p + 0.5`` lie within ``[lo - radius, hi + radius]``, clipped to the image."""
@@ -49,14 +52,60 @@ def _pixel_range(lo: float, hi: float, radius: float, size: int) -> tuple[int, i
 
 
 @_jit
+def _near_background(face_index, reach):  # pragma: no cover - compiled
+    """``(B, H, W)`` bool: a background pixel lies within ``reach`` pixels (Chebyshev), by two 1-D passes."""
+    B, H, W = face_index.shape
+    rows = np.zeros((B, H, W), dtype=np.bool_)
+    for b in range(B):
+        for v in range(H):
+            last = -(1 << 30)  # column of the last background pixel seen, sweeping right then left
+            for u in range(W):
+                if face_index[b, v, u] < 0:
+                    last = u
+                rows[b, v, u] = u - last <= reach
+            last = 1 << 30
+            for u in range(W - 1, -1, -1):
+                if face_index[b, v, u] < 0:
+                    last = u
+                rows[b, v, u] |= last - u <= reach
+    out = np.zeros((B, H, W), dtype=np.bool_)
+    for b in range(B):
+        for v in range(H):
+            for u in range(W):
+                if rows[b, v, u]:
+                    for w in range(max(v - reach, 0), min(v + reach, H - 1) + 1):
+                        out[b, w, u] = True
+    return out
+
+
+@_jit
+def _touches(near, b, ax, ay, bx, by):  # pragma: no cover - compiled
+    """Whether the segment passes a pixel of ``near[b]`` or leaves the window, sampled at most 1 px apart."""
+    H, W = near.shape[1], near.shape[2]
+    steps = int(math.ceil(math.sqrt((bx - ax) ** 2 + (by - ay) ** 2))) + 1
+    for i in range(steps + 1):
+        f = i / steps
+        u, v = int(math.floor(ax + f * (bx - ax))), int(math.floor(ay + f * (by - ay)))
+        if u < 0 or v < 0 or u >= W or v >= H or near[b, v, u]:
+            return True
+    return False
+
+
+@_jit
 def _nearest_band(seg, seg_batch, face_index, sigma, band, out, owner, s_at, dx_at, dy_at):  # pragma: no cover
     radius = band * math.sqrt(sigma)
     floor = math.exp(-band * band)
     H, W = face_index.shape[1], face_index.shape[2]
     best = np.full(face_index.shape, radius * radius)
+    # A background pixel's nearest contour edge lies on the outline: the straight way to an edge inside the
+    # silhouette crosses the outline first. Edges more than 3 px from every background pixel are skipped (on a
+    # 45k-face can most of its 1600 contour edges are folds inside the silhouette).
+    near = _near_background(face_index, _OUTLINE_REACH)
     for m in range(seg.shape[0]):
         b = seg_batch[m]
         ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
+        if not _touches(near, b, ax, ay, bx, by):
+            continue
         ex, ey = bx - ax, by - ay
         inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
         u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)

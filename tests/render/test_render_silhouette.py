@@ -166,6 +166,36 @@ def test_compiled_loops_equal_tensor_path(aggregate, brick, brick_gt_pose, camer
     assert close.float().mean() > 0.999 and (fast_grad - ref_grad).abs().sum() < 1e-3 * ref_grad.abs().sum()
 
 
+def test_nearest_band_skips_hidden_contour_edges_without_changing_values(sphere_mesh, camera_K):
+    """Two spheres, the back one half hidden: its outline behind the front sphere is made of contour edges inside the
+    silhouette, which the compiled loop skips (they cannot be nearest to a background pixel); the values and
+    gradients are still the tensor path's."""
+    v = np.asarray(sphere_mesh.vertices) * 0.04
+    both = Mesh(np.concatenate([v, v + [0.03, 0.01, 0.06]]),
+                np.concatenate([sphere_mesh.faces, np.asarray(sphere_mesh.faces) + len(v)]))
+    rm = RenderMesh.from_mesh(both)
+    R, t = torch.eye(3, dtype=torch.float64)[None], torch.tensor([[0.0, 0.0, 0.5]], dtype=torch.float64)
+    K = torch.tensor(camera_K)[None]
+    vc = transform_points(R, t, rm.vertices.double())
+    face_index = rasterize(rm.vertices, rm.faces, R.float(), t.float(), K.float(), 640, 480)
+    contour = contour_edges(front_facing(vc, rm.faces), rm.neighbors)
+    xy = project_points(vc, K)
+    ends = rm.faces[torch.nonzero(contour[0])[:, 0]][:, 0]
+    seen = face_index[0][xy[0, ends, 1].long().clamp(0, 479), xy[0, ends, 0].long().clamp(0, 639)]
+    n_front = len(sphere_mesh.faces)
+    hidden = (ends >= len(v)) & (seen >= 0) & (seen < n_front)
+    assert hidden.sum() > 20  # back-sphere contour edges behind the front sphere
+    weights = torch.rand(1, 480, 640, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    results = []
+    for compiled in (False, True):
+        p = xy.detach().requires_grad_(True)
+        soft = soft_silhouette(p, rm.faces, contour, face_index, aggregate="nearest", compiled=compiled)
+        (soft * weights).sum().backward()
+        results.append((soft.detach(), p.grad))
+    assert (results[0][0] - results[1][0]).abs().max() < 1e-12
+    assert torch.allclose(results[0][1], results[1][1], atol=1e-9)
+
+
 @pytest.mark.parametrize("aggregate", ["product", "nearest"])
 def test_compiled_band_backward_matches_gradcheck(aggregate):
     """Random segments around a covered square: the compiled loops' backward is the derivative of their forward."""
