@@ -170,8 +170,8 @@ def test_nearest_band_skips_hidden_contour_edges_without_changing_values(sphere_
     """Two spheres, the back one half hidden: its outline behind the front sphere is made of contour edges inside the
     silhouette, which the compiled loop skips (they cannot be nearest to a background pixel); the values and
     gradients are still the tensor path's."""
-    v = np.asarray(sphere_mesh.vertices) * 0.04
-    both = Mesh(np.concatenate([v, v + [0.03, 0.01, 0.06]]),
+    v = np.asarray(sphere_mesh.vertices)  # radius 5 cm
+    both = Mesh(np.concatenate([v, v + [0.05, 0.01, 0.08]]),
                 np.concatenate([sphere_mesh.faces, np.asarray(sphere_mesh.faces) + len(v)]))
     rm = RenderMesh.from_mesh(both)
     R, t = torch.eye(3, dtype=torch.float64)[None], torch.tensor([[0.0, 0.0, 0.5]], dtype=torch.float64)
