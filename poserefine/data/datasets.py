@@ -10,7 +10,7 @@ with ground truth. Poses are model-to-camera in the OpenCV camera (x right, y do
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -84,6 +84,9 @@ class PoseDataset(torch.utils.data.Dataset):
         scene_ids: scenes to use (None: all).
         min_visib_fract: instances seen less than this (scene_gt_info ``visib_fract``) are dropped.
         seed: base seed of the augmentation.
+        labels: the instances of each frame to use instead of the split's ground truth (then scene_gt is never
+            read), e.g. pseudo-labels: ``{FrameRef: [GtInstance, ...]}`` with pose and visible-mask file; frames not
+            in it are left out.
 
     Items (``__getitem__``) are dicts: ``image`` float32 ``(3, H, W)`` RGB in [0, 1]; ``K`` float32 ``(3, 3)`` of the
     returned image; ``depth`` float32 ``(H, W)`` metres (zeros without depth); ``obj_ids`` int64 ``(N,)``; ``boxes``
@@ -102,6 +105,7 @@ class PoseDataset(torch.utils.data.Dataset):
         *,
         min_visib_fract: float = 0.05,
         seed: int = 0,
+        labels: Mapping[FrameRef, Sequence[GtInstance]] | None = None,
     ):
         self._frames = _Frames(root, split, scene_ids, size)
         self.bop = self._frames.bop
@@ -113,7 +117,8 @@ class PoseDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self.items: list[tuple[FrameRef, list[GtInstance]]] = []
         for ref in self.bop.frames(self._frames.scene_ids):
-            insts = [i for i in self.bop.instances(ref.scene_id, ref.im_id) if self._keep(i)]
+            found = self.bop.instances(ref.scene_id, ref.im_id) if labels is None else labels.get(ref, ())
+            insts = [i for i in found if self._keep(i)]
             if insts:
                 self.items.append((ref, insts))
 

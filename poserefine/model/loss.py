@@ -132,24 +132,37 @@ class Stage1Loss(nn.Module):
             l_box = l_ctr = reg_all.sum() * 0.0
         return {"cls": l_cls, "box": l_box, "centerness": l_ctr}
 
+    @classmethod
+    def for_objects(cls, objects, weights: Stage1Weights | None = None,
+                    sizes: tuple[float, ...] = (64.0, 128.0, 256.0, 512.0), center_radius: float = 1.5) -> "Stage1Loss":
+        """The loss for the objects of an :class:`poserefine.model.checkpoint.ObjectSet` (its points and symmetries)."""
+        return cls([torch.from_numpy(np.asarray(p)) for p in objects.points],
+                   [torch.from_numpy(np.asarray(s)) for s in objects.symmetries], weights, sizes, center_radius)
+
+    def roi_terms(self, out: dict, gt: dict) -> dict[str, Tensor]:
+        """The per-ROI terms ``mask`` (BCE of the visible mask) and ``pose`` (point matching) of ``out`` (run with
+        ``rois`` = the instances' boxes in the order of ``gt``) against ``gt``'s per-image ``masks`` and concatenated
+        ``R``, ``t`` (metres); 0 (on the graph) when there is no ROI. Used alone by fine-tuning on pseudo-labels, which
+        have no complete set of boxes for the detection terms."""
+        lab = out["labels"]
+        if not len(lab):
+            zero = out["cls_logits"][0].sum() * 0.0
+            return {"mask": zero, "pose": zero}
+        # visible-mask targets resampled in the same square windows as the features
+        masks = [m.to(out["mask_logits"].dtype)[:, None] for m in gt["masks"]]
+        S = out["mask_logits"].shape[-1]
+        tgt = torch.cat([_mask_targets(m, out["rois"][out["batch_idx"] == b], S) for b, m in enumerate(masks)])
+        sym = self.sym[lab] if any(self.has_sym) else None
+        return {"mask": F.binary_cross_entropy_with_logits(out["mask_logits"], tgt),
+                "pose": point_matching_loss(out["R"], out["t"], gt["R"], gt["t"], self.points[lab], sym).mean()}
+
     def forward(self, out: dict, gt: dict, strides) -> dict[str, Tensor]:
         """Loss terms and ``total`` for the network output ``out`` (run with ``rois`` = the batch's instance boxes,
         possibly jittered, in the same order as ``gt``) and ground truth ``gt``: per-image lists ``boxes`` (xyxy px),
         ``labels`` (class indices), ``masks`` ``(N_b, H, W)`` bool, and concatenated ``R`` ``(N, 3, 3)``, ``t``
         ``(N, 3)`` metres."""
         terms = self.detection_terms(out, gt["boxes"], gt["labels"], strides)
-        lab = out["labels"]
-        if len(lab):
-            # visible-mask targets resampled in the same square windows as the features
-            masks = [m.to(out["mask_logits"].dtype)[:, None] for m in gt["masks"]]
-            S = out["mask_logits"].shape[-1]
-            tgt = torch.cat([_mask_targets(m, out["rois"][out["batch_idx"] == b], S) for b, m in enumerate(masks)])
-            terms["mask"] = F.binary_cross_entropy_with_logits(out["mask_logits"], tgt)
-            sym = self.sym[lab] if any(self.has_sym) else None
-            terms["pose"] = point_matching_loss(out["R"], out["t"], gt["R"], gt["t"], self.points[lab], sym).mean()
-        else:
-            zero = out["cls_logits"][0].sum() * 0.0
-            terms["mask"] = terms["pose"] = zero
+        terms.update(self.roi_terms(out, gt))
         w = self.weights
         terms["total"] = (w.cls * terms["cls"] + w.box * terms["box"] + w.centerness * terms["centerness"]
                           + w.mask * terms["mask"] + w.pose * terms["pose"])

@@ -13,10 +13,19 @@ on CPU, nccl on CUDA) split every epoch; gradients are averaged by DDP, rank 0 e
 (and before the first) the student is evaluated on a split with ground truth when one is given: ADD(-S) recall,
 median rotation / translation error and mask IoU, written with the mean loss terms to ``epochs.csv`` and
 ``curves.png`` (and TensorBoard when it is installed). Poses are model-to-camera, OpenCV camera, metres.
+
+``teacher="refine"`` learns from the refiner instead: the training items are the frames with pseudo-labels
+(:mod:`.pseudo_labels`: the refined poses of the teacher's detections that pass the confidence rule, with the teacher's
+M^P), and each step is stage 1's supervised ROI step on them (:func:`poserefine.train.loop.supervised_forward`: boxes of
+M^P jittered as in stage 1) with stage 1's terms ``10 L_pose (point matching) + L_mask (BCE of the visible mask)``
+(:meth:`poserefine.model.loss.Stage1Loss.roi_terms`), plus ``self_weight`` x L_self of the same poses against the
+frames and M^P (0 by default). The detection head is not trained: a frame's rejected detections leave it without a
+complete set of boxes.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -32,15 +41,21 @@ from ..io.mesh import Mesh
 from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss, make_self_loss, resolve_objective
 from ..model.checkpoint import network_from_checkpoint, read_checkpoint
 from ..model.network import Self6DNet
-from ..model.predict import predict_images
+from ..model.predict import Detection, predict_images
+from ..errors import InputError
+from ..model.loss import Stage1Loss, Stage1Weights
 from ..refine.window import ComparisonWindow, compare
 from ..render.mesh_data import cached_render_mesh
 from ..eval.network_eval import evaluate_network
+from .loop import supervised_forward
 from .runtime import RunConfig, TrainingRun, curves_figure, label_loss_axis, plot_evaluation_panels, save_curves
 
-__all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "SELF_TERMS"]
+__all__ = ["FinetuneConfig", "finetune", "self_supervised_loss", "poses_self_loss", "pseudo_label_loss", "SELF_TERMS",
+           "TEACHER_TERMS", "TEACHERS"]
 
 SELF_TERMS = ("total",) + LOSS_TERMS  # L_self and its terms, as the iterations.csv columns
+TEACHER_TERMS = ("total", "label_pose", "label_mask", "self")  # the iterations.csv columns of teacher="refine"
+TEACHERS = ("direct", "refine")
 TRAINABLE = ("all", "branches")
 _STEP_COLUMNS = ("step", "epoch", "lr", "detections")  # the iterations.csv columns that are not loss terms
 
@@ -63,6 +78,15 @@ class FinetuneConfig(RunConfig):
         trainable: ``"all"`` (the paper) or ``"branches"``: only the ROI pose branches learn, the backbone, FPN and
             detector stay as in stage 1, so the rotation branch moves only by its own gradient and not with features
             shared with the translation (which L_geom drives far harder).
+        teacher: what the student learns from (:data:`TEACHERS`): ``"direct"`` (the paper: L_self of its poses) or
+            ``"refine"`` (pseudo-labels of the refiner, module doc; the training set is then their
+            :class:`poserefine.data.datasets.PoseDataset`).
+        self_weight: ``teacher="refine"``: the weight of L_self beside the supervised terms (0: none).
+        pose_weight, mask_weight: ``teacher="refine"``: the weights of the point-matching and visible-mask terms
+            (stage 1's 10 and 1).
+        jitter_shift, jitter_scale: ``teacher="refine"``: the ROI noise of stage 1 (fractions of the box size).
+        pseudo_labels, pseudo_label_settings: ``teacher="refine"``: the pseudo-label cache folder and its fingerprint
+            (the teacher checkpoint and the refiner's settings), recorded in ``last.pt``; the loop does not read them.
     """
 
     out_dir: str = "finetune_out"
@@ -80,6 +104,14 @@ class FinetuneConfig(RunConfig):
     alexnet_weights: str | None = None
     max_eval_images: int | None = 100
     trainable: str = "all"
+    teacher: str = "direct"
+    self_weight: float = 0.0
+    pose_weight: float = Stage1Weights.pose
+    mask_weight: float = Stage1Weights.mask
+    jitter_shift: float = 0.1
+    jitter_scale: float = 0.1
+    pseudo_labels: str | None = None
+    pseudo_label_settings: dict | None = None
 
 
 Teacher = Callable[[Tensor, Tensor], list]
@@ -133,11 +165,20 @@ def self_supervised_loss(
         labels.append(net.label_of(torch.tensor([d.obj_id for d in use], dtype=torch.long, device=images.device)))
     out = student(images, K, rois=rois, labels=labels)
     zero = out["t"].sum() * 0.0 + sum(p.sum() * 0.0 for p in net.branches.parameters())  # keeps DDP's graph whole
+    return poses_self_loss(out["R"], out["t"], keep, batch, meshes, loss, cfg, seed, zero)
+
+
+def poses_self_loss(R: Tensor, t: Tensor, dets: list[tuple[int, Detection]], batch: dict, meshes: dict[int, Mesh],
+                    loss: SelfLoss, cfg: FinetuneConfig, seed: int, zero: Tensor
+                    ) -> tuple[Tensor, dict[str, float], int]:
+    """L_self of the poses ``R`` ``(N, 3, 3)``, ``t`` ``(N, 3)`` (metres, model-to-camera) of ``N`` detections
+    ``(image index in batch, detection with obj_id and mask)``: the mean over those that count, each term's mean, and
+    how many counted (``zero``, a 0 on the graph, when none does)."""
     totals, term_sums, used = [], {}, 0
-    for obj_id in sorted({d.obj_id for _, d in keep}):
-        idx = [i for i, (_, d) in enumerate(keep) if d.obj_id == obj_id]
-        total, terms, ok = _object_self_loss(out["R"][idx], out["t"][idx], [keep[i] for i in idx], batch,
-                                             meshes[obj_id], loss, cfg, seed)
+    for obj_id in sorted({d.obj_id for _, d in dets}):
+        idx = [i for i, (_, d) in enumerate(dets) if d.obj_id == obj_id]
+        total, terms, ok = _object_self_loss(R[idx], t[idx], [dets[i] for i in idx], batch, meshes[obj_id], loss, cfg,
+                                             seed)
         if ok.any():
             totals.append(total[ok])
             for k, v in terms.items():
@@ -172,6 +213,34 @@ def _object_self_loss(
     return total, terms, ok & rend.hard_mask.flatten(1).any(1) & torch.isfinite(total)
 
 
+def pseudo_label_loss(model: nn.Module, net: Self6DNet, batch: dict, crit: Stage1Loss, cfg: FinetuneConfig,
+                      device: torch.device, generator: torch.Generator | None, meshes: dict[int, Mesh] | None = None,
+                      loss: SelfLoss | None = None, seed: int = 0) -> tuple[Tensor, dict[str, float], int]:
+    """The loss of ``teacher="refine"`` on one batch of frames with pseudo-labels (``PoseDataset`` items).
+
+    ``pose_weight L_pose + mask_weight L_mask`` of the student (``model``, possibly DDP-wrapped ``net``) on the
+    labels' boxes jittered by ``cfg.jitter_shift``/``jitter_scale`` with ``generator`` (stage 1's step), plus with
+    ``cfg.self_weight`` > 0 that times L_self of the same poses against the frames and the labels' M^P (``meshes``,
+    ``loss`` and ``seed`` are its). Returns the loss, its ``iterations.csv`` columns (:data:`TEACHER_TERMS`, and
+    L_self's terms as ``self_<term>``) and the number of labels used.
+    """
+    out, gt = supervised_forward(model, net, batch, device, generator, cfg.jitter_shift, cfg.jitter_scale)
+    terms = crit.roi_terms(out, gt)
+    total = cfg.pose_weight * terms["pose"] + cfg.mask_weight * terms["mask"]
+    logged = {"label_pose": float(terms["pose"].detach()), "label_mask": float(terms["mask"].detach())}
+    n = len(out["labels"])
+    if cfg.self_weight > 0 and n:
+        dets = [(b, Detection(net.obj_ids[int(lab)], 1.0, None, None, mask))
+                for b in range(len(gt["labels"])) for lab, mask in zip(gt["labels"][b], gt["masks"][b])]
+        frames = {k: batch[k].to(device) for k in ("image", "depth", "K")}
+        self_total, self_terms, used = poses_self_loss(out["R"], out["t"], dets, frames, meshes, loss, cfg, seed,
+                                                       out["t"].sum() * 0.0)
+        total = total + cfg.self_weight * self_total
+        if used:
+            logged.update({"self": float(self_total.detach()), **{f"self_{k}": v for k, v in self_terms.items()}})
+    return total, {"total": float(total.detach()), **logged}, n
+
+
 def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over up to ``window`` finite values (NaN where a step used no detection is skipped)."""
     finite = np.isfinite(values)
@@ -183,20 +252,26 @@ def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
         return np.where(n > 0, (csum[1:] - csum[lo]) / n, np.nan)
 
 
-def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict]) -> Path:
+_CURVE_LABELS = {"direct": ("self-supervised loss", {"total": "L_self", **{k: f"L_{k}" for k in LOSS_TERMS}}),
+                 "refine": ("loss on the pseudo-labels", {"total": "total", "label_pose": "L_pose (point matching)",
+                                                          "label_mask": "L_mask (visible mask BCE)", "self": "L_self"})}
+
+
+def plot_finetune_curves(path: Path, iterations: list[dict], epochs: list[dict], teacher: str = "direct") -> Path:
     """Loss terms against the step, and the evaluation metrics against the epoch (epoch 0 = the stage-1 model)."""
     fig, axes = curves_figure()
     import matplotlib.ticker
 
+    title, labels = _CURVE_LABELS[teacher]
     steps = np.array([r["step"] for r in iterations], dtype=float)
     window = max(1, len(steps) // 25)  # batches of 3 frames are noisy: the trend is the running mean
-    for k in SELF_TERMS:
+    for k, label in labels.items():
         vals = np.array([r.get(k, math.nan) for r in iterations], dtype=float)
         if np.isfinite(vals).any():
             line, = axes[0].plot(steps, vals, lw=0.5, alpha=0.3)
             axes[0].plot(steps, _running_mean(vals, window), color=line.get_color(), lw=2 if k == "total" else 1.2,
-                         label=f"L_{k}" if k != "total" else "L_self")
-    label_loss_axis(axes[0], f"self-supervised loss (training batches; lines: mean of {window})", 7)
+                         label=label)
+    label_loss_axis(axes[0], f"{title} (training batches; lines: mean of {window})", 7)
     plot_evaluation_panels(axes[1], axes[2], epochs, "eval", "evaluation split", "ADD(-S) recall", "detection recall")
     for ax in axes[1:]:
         ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
@@ -258,6 +333,28 @@ def _finetune_step(run: TrainingRun, model: nn.Module, teacher: Self6DNet, batch
             "total": float(total.detach()) if used else math.nan, **terms}
 
 
+def _pseudo_label_step(run: TrainingRun, model: nn.Module, net: Self6DNet, batch: dict, crit: Stage1Loss,
+                       meshes: dict[int, Mesh], loss: SelfLoss | None, cfg: FinetuneConfig, epoch: int,
+                       lr: float) -> dict:
+    """One optimiser step of :func:`pseudo_label_loss` on ``batch``; its ``iterations.csv`` row (``detections``: the
+    pseudo-labels used)."""
+    total, terms, used = pseudo_label_loss(model, net, batch, crit, cfg, run.device, run.step_generator(), meshes, loss,
+                                           seed=cfg.seed + run.step)
+    run.optimizer_step(total)
+    return {"step": run.step, "epoch": epoch + 1, "lr": lr, "detections": used, **terms}
+
+
+def _check_resumed_teacher(run: TrainingRun, cfg: FinetuneConfig) -> None:
+    """Refuse to resume a run of the other teacher mode (its optimiser state and curves are another experiment's)."""
+    state = (run.resume_doc or {}).get("train")
+    if state is None:
+        return
+    old = state.get("finetune_config", {}).get("teacher", "direct")
+    if old != cfg.teacher:
+        raise InputError(run.ckpt_path, f"was trained with teacher {old!r}, not {cfg.teacher!r}; resume with the same "
+                                        "teacher, or use another output folder")
+
+
 def finetune(
     cfg: FinetuneConfig,
     stage1: str | Path,
@@ -272,15 +369,24 @@ def finetune(
     and ``curves.png`` into ``cfg.out_dir``. ``eval_set`` items are :class:`poserefine.data.datasets.PoseDataset`
     items (with ground truth, used only for the curves).
     """
+    if cfg.teacher not in TEACHERS:
+        raise ValueError(f"teacher must be one of {TEACHERS}, got {cfg.teacher!r}")
+    direct = cfg.teacher == "direct"
+    what = "frames" if direct else "frames with pseudo-labels"
     run = TrainingRun(cfg, log)
-    run.require_one_batch(len(train_set), "frames")
+    run.require_one_batch(len(train_set), what)
+    _check_resumed_teacher(run, cfg)
     run.out_dir.mkdir(parents=True, exist_ok=True)
     net, teacher = _student_and_teacher(cfg, read_checkpoint(stage1), run.resume_doc, meshes, run.device)
     objects = net.objects
-    model = run.wrap(net, find_unused_parameters=True)  # the detector head gets no gradient from L_self
-    perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
-    loss = make_self_loss(cfg.objective, cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
-    run.prepare(net, train_set, "frames")
+    model = run.wrap(net, find_unused_parameters=True)  # the detector head gets no gradient from either loss
+    loss = None
+    if direct or cfg.self_weight > 0:
+        perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
+        loss = make_self_loss(cfg.objective, cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
+    crit = None if direct else Stage1Loss.for_objects(objects).to(run.device)
+    terms_logged = SELF_TERMS if direct else TEACHER_TERMS
+    run.prepare(net, train_set, what)
     board = _Board(run.out_dir / "tensorboard", run.is_main)
 
     def evaluate_now(epoch: int, row: dict) -> dict:
@@ -298,7 +404,10 @@ def finetune(
         counted, t0 = 0, time.perf_counter()
         for it, batch in enumerate(run.loader):
             lr = run.schedule_lr()
-            rec = _finetune_step(run, model, teacher, batch, meshes, loss, cfg, epoch, lr)
+            if direct:
+                rec = _finetune_step(run, model, teacher, batch, meshes, loss, cfg, epoch, lr)
+            else:
+                rec = _pseudo_label_step(run, model, net, batch, crit, meshes, loss, cfg, epoch, lr)
             run.history["iterations"].append(rec)
             if rec["detections"]:
                 counted += 1
@@ -307,12 +416,13 @@ def finetune(
                         sums[k] = sums.get(k, 0.0) + v
             board.scalars("train", {k: v for k, v in rec.items() if k not in ("step", "epoch")}, run.step)
             run.progress(epoch, it, lr, f"detections {rec['detections']} "
-                         + " ".join(f"{k} {v:.4f}" for k, v in rec.items() if k in SELF_TERMS and isinstance(v, float)))
+                         + " ".join(f"{k} {v:.4f}" for k, v in rec.items()
+                                    if k in terms_logged and isinstance(v, float)))
         row = run.epoch_row(epoch, t0, {k: v / max(counted, 1) for k, v in sums.items()})
         if run.is_main:
             run.history["epochs"].append(evaluate_now(epoch + 1, row))
             run.save_epoch(epoch, net, objects, {"finetune_config": cfg.to_dict(), "stage1": str(stage1)},
-                           plot_finetune_curves)
+                           functools.partial(plot_finetune_curves, teacher=cfg.teacher))
         run.barrier()
     board.close()
     return run.finish(net, objects)

@@ -28,7 +28,7 @@ from ..model.loss import Stage1Loss, Stage1Weights, jitter_boxes
 from ..model.network import NetworkConfig, Self6DNet
 from .runtime import RunConfig, TrainingRun, curves_figure, label_loss_axis, plot_evaluation_panels, save_curves
 
-__all__ = ["TrainConfig", "train", "plot_stage1_curves", "STAGE1_TERMS"]
+__all__ = ["TrainConfig", "train", "plot_stage1_curves", "supervised_forward", "STAGE1_TERMS"]
 
 STAGE1_TERMS = ("total", "cls", "box", "centerness", "mask", "pose")
 
@@ -95,19 +95,27 @@ def _build_network(cfg: TrainConfig, net_cfg: NetworkConfig, objects: ObjectSet,
         net.load_state_dict(doc["state_dict"])
     net.objects = objects
     net.to(run.device).train()
-    crit = Stage1Loss([torch.from_numpy(p) for p in objects.points], [torch.from_numpy(s) for s in objects.symmetries],
-                      cfg.weights, net_cfg.fcos_sizes, net_cfg.center_radius).to(run.device)
+    crit = Stage1Loss.for_objects(objects, cfg.weights, net_cfg.fcos_sizes, net_cfg.center_radius).to(run.device)
     return net, crit
+
+
+def supervised_forward(model: nn.Module, net: Self6DNet, batch: dict, device: torch.device,
+                       generator: torch.Generator | None, jitter_shift: float, jitter_scale: float
+                       ) -> tuple[dict, dict]:
+    """The output of ``model`` (``net``, possibly DDP-wrapped) on ``batch``'s labelled instances, their boxes jittered
+    with ``generator``, and the labels (``_ground_truth``): what the stage-1 loss compares. Stage 1 and fine-tuning on
+    pseudo-labels both step with it."""
+    gt = _ground_truth(batch, net, device)
+    rois = [jitter_boxes(b, generator, jitter_shift, jitter_scale) for b in gt["boxes"]]
+    out = model(batch["image"].to(device), batch["K"].to(device), rois=rois, labels=gt["labels"])
+    return out, gt
 
 
 def _train_step(cfg: TrainConfig, run: TrainingRun, model: nn.Module, net: Self6DNet, crit: Stage1Loss,
                 batch: dict) -> dict[str, float]:
     """One optimiser step on ``batch`` (jittered ground-truth ROIs); the loss terms averaged over the processes."""
-    gt = _ground_truth(batch, net, run.device)
-    # ROI noise from a generator of (seed, step, rank): a resumed run draws exactly what a continuous one would
-    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + run.step * 131 + run.rank)
-    rois = [jitter_boxes(b, gen, cfg.jitter_shift, cfg.jitter_scale) for b in gt["boxes"]]
-    out = model(batch["image"].to(run.device), batch["K"].to(run.device), rois=rois, labels=gt["labels"])
+    out, gt = supervised_forward(model, net, batch, run.device, run.step_generator(), cfg.jitter_shift,
+                                 cfg.jitter_scale)
     terms = crit(out, gt, net.strides)
     run.optimizer_step(terms["total"])
     return run.mean_over_processes({k: float(terms[k].detach()) for k in STAGE1_TERMS})

@@ -222,6 +222,11 @@ class TrainingRun:
             g["lr"] = lr * g.get("lr_scale", 1.0)
         return lr
 
+    def step_generator(self) -> torch.Generator:
+        """The random draws of the coming step (ROI noise), from (seed, step, rank): a resumed run draws exactly what
+        a continuous one would."""
+        return torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.step * 131 + self.rank)
+
     def optimizer_step(self, loss: Tensor) -> None:
         """Backpropagate ``loss``, clip the total gradient norm to ``max_grad_norm``, step, count the step."""
         self.opt.zero_grad(set_to_none=True)
