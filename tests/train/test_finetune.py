@@ -85,39 +85,78 @@ def test_finetune_loop_writes_curves_and_resumes(tmp_path):
 
 
 def test_two_process_cpu_ddp_finetune(tmp_path):
-    """torchrun with 2 CPU processes (gloo): both ranks step, gradients are averaged, rank 0 writes."""
+    """torchrun with 2 CPU processes (gloo), in both teacher modes: both ranks step, gradients are averaged, rank 0
+    writes; with the refiner as teacher, the pseudo-label pass refines each frame of the split on exactly one rank
+    and both ranks train on the merged labels."""
+    import json
     import os
     import subprocess
     import sys
     import textwrap
     from pathlib import Path
 
+    from tests.toy import synth_brick_split, tiny_brick_checkpoint
+
     repo = Path(__file__).resolve().parents[2]
     ds = ToyPoseDataset(4, size=(96, 64), seed=6)
     net, objs = tiny(ds)
     stage1 = save_checkpoint(tmp_path / "stage1.pt", net, objs)
+    data = synth_brick_split(tmp_path / "data")
+    brick = tiny_brick_checkpoint(data, tmp_path / "brick.pt")
     script = tmp_path / "ddp_ft.py"
     script.write_text(textwrap.dedent(f"""
         import torch, torch.distributed as dist
+        import poserefine.runs.batch as batch
+        import poserefine.train.pseudo_labels as pl
+        from poserefine.data.datasets import PoseDataset
+        from poserefine.io.bop import BopDataset
         from poserefine.losses import LossWeights
+        from poserefine.refine import RefineConfig
         from poserefine.train.finetune import FinetuneConfig, finetune
-        from tests.toy import ToyPoseDataset
+        from tests.toy import GroundTruthTeacher, ToyPoseDataset
         torch.set_num_threads(1)
         ds = ToyPoseDataset(4, size=(96, 64), seed=6)
         cfg = FinetuneConfig(out_dir={str(tmp_path / 'ft')!r}, epochs=1, batch_size=2, crop_size=176, score_threshold=0.0,
                              weights=LossWeights().without("perceptual"), geom_max_points=100)
         h = finetune(cfg, {str(stage1)!r}, ds, {{1: ds.mesh}}, None, log=None)
-        open({str(tmp_path)!r} + f"/rank{{dist.get_rank()}}.txt", "w").write(f"STEPS {{len(h['iterations'])}}")
+        rank = dist.get_rank()
+        # the refiner as teacher: which rank refines which frame
+        refine_item = batch.refine_item
+        def logged(job):
+            open({str(tmp_path)!r} + f"/refined{{rank}}.txt", "a").write(job[1].key + "\\n")
+            return refine_item(job)
+        batch.refine_item = logged
+        offsets = {{0: (0.01, 0, 0.015), 1: (-0.01, 0.005, 0.01), 2: (0.005, -0.01, 0)}}
+        pl.predict_initial_poses = GroundTruthTeacher(offsets)
+        fast = RefineConfig(iters=10, hypotheses=1, coarse_crop_size=None, schedule=None, crop_size=96,
+                            weights=LossWeights().only("mask", "geom"))
+        spec = batch.DatasetSpec({str(data)!r}, "train_synth")
+        labels = pl.build_pseudo_labels(pl.PseudoLabelConfig({str(brick)!r}, spec, fast, 0.5),
+                                        {str(tmp_path / 'labels')!r}, progress=False, log=None)
+        train = PoseDataset({str(data)!r}, "train_synth", size=(160, 120), labels=labels.frame_labels())
+        cfg = FinetuneConfig(out_dir={str(tmp_path / 'ft_refine')!r}, epochs=1, batch_size=2, teacher="refine")
+        meshes = {{21: BopDataset({str(data)!r}, "train_synth").mesh(21)}}
+        h2 = finetune(cfg, {str(brick)!r}, train, meshes, None, log=None)
+        open({str(tmp_path)!r} + f"/rank{{rank}}.txt", "w").write(
+            f"STEPS {{len(h['iterations'])}} LABELS {{len(labels.labels)}} REFINE_STEPS {{len(h2['iterations'])}}")
         dist.destroy_process_group()
     """))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(repo))
     res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)],
-                         capture_output=True, text=True, env=env, timeout=180)
+                         capture_output=True, text=True, env=env, timeout=240)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
-    # 4 frames, 2 ranks x 1 per batch: 2 steps per epoch on each rank
+    # direct: 4 frames, 2 ranks x 1 per batch: 2 steps per epoch on each rank; refine: however many frames got a label
+    # (the same on both ranks, read from the merged manifest), 1 per rank per step
+    labelled = len(json.loads((tmp_path / "labels" / "pseudo_labels.json").read_text())["labels"])
+    assert labelled >= 2
     for rank in (0, 1):
-        assert (tmp_path / f"rank{rank}.txt").read_text() == "STEPS 2"
-    assert (tmp_path / "ft" / "model.pt").exists()
+        assert (tmp_path / f"rank{rank}.txt").read_text() == f"STEPS 2 LABELS {labelled} REFINE_STEPS {labelled // 2}"
+    assert (tmp_path / "ft" / "model.pt").exists() and (tmp_path / "ft_refine" / "model.pt").exists()
+    # whole images dealt round-robin: each of the 4 frames refined once, on one rank, every rank a share
+    shards = [(tmp_path / f"refined{rank}.txt").read_text().split() for rank in (0, 1)]
+    assert sorted(shards[0] + shards[1]) == [f"{j // 2:06d}_{j % 2:06d}_000021_00" for j in range(4)]
+    assert len(shards[0]) == len(shards[1]) == 2
+    assert len(list((tmp_path / "labels" / "instances").glob("*.json"))) == 4
 
 
 class _FixedPose(torch.nn.Module):
