@@ -24,14 +24,20 @@ except Exception:  # a broken numba install must not break the loss: the matrix 
     numba = None
     _COMPILED = False
 
-__all__ = ["blur_valid"]
+__all__ = ["blur_valid", "blur_arrays", "blur_adjoint_arrays", "compiled_for", "jit"]
 
 
-def _jit(fn):
+def jit(fn):
+    """numba's ``njit`` (cached, no GIL, fast math) when numba imports, else the plain Python function."""
     return numba.njit(cache=True, nogil=True, fastmath=True)(fn) if _COMPILED else fn
 
 
-@_jit
+def compiled_for(x: Tensor) -> bool:
+    """Whether the compiled loops serve ``x``: a float32/float64 CPU tensor, and numba imports."""
+    return _COMPILED and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+
+
+@jit
 def _blur_loops(x, g, out):  # pragma: no cover - compiled
     n_img, H, W = x.shape
     k = g.shape[0]
@@ -54,7 +60,7 @@ def _blur_loops(x, g, out):  # pragma: no cover - compiled
                     out[n, h, j] += gi * tmp[h + i, j]
 
 
-@_jit
+@jit
 def _blur_adjoint_loops(grad, g, out):  # pragma: no cover - compiled
     n_img, Ho, Wo = grad.shape
     k = g.shape[0]
@@ -78,15 +84,29 @@ def _blur_adjoint_loops(grad, g, out):  # pragma: no cover - compiled
                     out[n, h, i + j] += gi * tmp[h, j]
 
 
+def blur_arrays(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The blur of ``(N, H, W)`` arrays: ``(N, H - k + 1, W - k + 1)`` (``g`` of ``x``'s dtype)."""
+    k = g.shape[0]
+    out = np.empty((x.shape[0], x.shape[1] - k + 1, x.shape[2] - k + 1), dtype=x.dtype)
+    _blur_loops(np.ascontiguousarray(x), g, out)
+    return out
+
+
+def blur_adjoint_arrays(grad: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The adjoint (transpose) of :func:`blur_arrays`: ``(N, Ho, Wo)`` to ``(N, Ho + k - 1, Wo + k - 1)``."""
+    k = g.shape[0]
+    out = np.empty((grad.shape[0], grad.shape[1] + k - 1, grad.shape[2] + k - 1), dtype=grad.dtype)
+    _blur_adjoint_loops(np.ascontiguousarray(grad), g, out)
+    return out
+
+
 class _CompiledBlur(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, g: Tensor) -> Tensor:
         shape = x.shape
-        k = g.numel()
         flat = x.detach().reshape(-1, shape[-2], shape[-1]).contiguous().numpy()
         taps = g.detach().to(x.dtype).contiguous().numpy()
-        out = np.empty((flat.shape[0], shape[-2] - k + 1, shape[-1] - k + 1), dtype=flat.dtype)
-        _blur_loops(flat, taps, out)
+        out = blur_arrays(flat, taps)
         ctx.taps, ctx.shape = taps, shape
         return torch.from_numpy(out).reshape(*shape[:-2], out.shape[1], out.shape[2])
 
@@ -94,9 +114,7 @@ class _CompiledBlur(torch.autograd.Function):
     def backward(ctx, grad: Tensor):
         shape = ctx.shape
         flat = grad.reshape(-1, grad.shape[-2], grad.shape[-1]).contiguous().numpy()
-        out = np.empty((flat.shape[0], shape[-2], shape[-1]), dtype=flat.dtype)
-        _blur_adjoint_loops(flat, ctx.taps, out)
-        return torch.from_numpy(out).reshape(shape), None
+        return torch.from_numpy(blur_adjoint_arrays(flat, ctx.taps)).reshape(shape), None
 
 
 def _valid_filter_matrix(n: int, g: Tensor) -> Tensor:
@@ -124,7 +142,7 @@ def blur_valid(x: Tensor, g: Tensor, compiled: bool | None = None) -> Tensor:
     """
     if x.ndim < 2 or min(x.shape[-2:]) < g.numel():
         raise ValueError(f"need images of at least {g.numel()} px a side, got {tuple(x.shape)}")
-    usable = _COMPILED and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+    usable = compiled_for(x)
     if compiled is None:
         compiled = usable
     elif compiled and not usable:

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import blur
 from .blur import blur_valid
 
 __all__ = [
@@ -101,13 +103,24 @@ def reference_pyramid(x: Tensor, levels: int = len(MS_SSIM_WEIGHTS)) -> Referenc
 
 
 def ssim_components(
-    x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0, mu_x: Tensor | None = None, xx: Tensor | None = None
+    x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0, mu_x: Tensor | None = None, xx: Tensor | None = None,
+    compiled: bool | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Mean SSIM (l * cs) and mean contrast-structure term cs per image and channel, ``(B, C)`` each.
 
-    ``mu_x`` and ``xx`` (the blurred ``x`` and ``x * x``) may be given when ``x`` is fixed.
+    ``mu_x`` and ``xx`` (the blurred ``x`` and ``x * x``) may be given when ``x`` is fixed. Then, on CPU, compiled
+    loops replace the two dozen element-wise tensor ops and their autograd nodes (``compiled``: None = whenever they
+    can; False: tensor ops; the same values either way). The gradient flows into ``y`` only in that case.
     """
     c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
+    usable = (mu_x is not None and xx is not None and not x.requires_grad and blur.compiled_for(y) and y.ndim == 4
+              and y.dtype == x.dtype == mu_x.dtype == xx.dtype)
+    if compiled is None:
+        compiled = usable
+    elif compiled and not usable:
+        raise ValueError("compiled=True needs a fixed x with its moments, float CPU tensors and numba")
+    if compiled:
+        return _CompiledSsim.apply(y, x, mu_x, xx, g, c1, c2)
     # one batched blur of the moments instead of separate convolutions
     if mu_x is None or xx is None:
         mu_x, mu_y, xx, yy, xy = blur_valid(torch.cat([x, y, x * x, y * y, x * y], 1), g).chunk(5, dim=1)
@@ -117,6 +130,77 @@ def ssim_components(
     cs = (2 * sxy + c2) / (sxx + syy + c2)
     lum = (2 * mu_x * mu_y + c1) / (mu_x * mu_x + mu_y * mu_y + c1)
     return (lum * cs).mean((2, 3)), cs.mean((2, 3))
+
+
+@blur.jit
+def _ssim_means(mx, xx, my, yy, xy, c1, c2, ssim_mean, cs_mean):  # pragma: no cover - compiled
+    n_img, H, W = mx.shape
+    for n in range(n_img):
+        s_sum, c_sum = 0.0, 0.0
+        for h in range(H):
+            for w in range(W):
+                a, b = mx[n, h, w], my[n, h, w]
+                cs = (2.0 * (xy[n, h, w] - a * b) + c2) / (xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2)
+                lum = (2.0 * a * b + c1) / (a * a + b * b + c1)
+                s_sum += lum * cs
+                c_sum += cs
+        ssim_mean[n] = s_sum / (H * W)
+        cs_mean[n] = c_sum / (H * W)
+
+
+@blur.jit
+def _ssim_means_grad(mx, xx, my, yy, xy, c1, c2, g_ssim, g_cs, g_my, g_yy, g_xy):  # pragma: no cover - compiled
+    n_img, H, W = mx.shape
+    for n in range(n_img):
+        gs, gc = g_ssim[n] / (H * W), g_cs[n] / (H * W)
+        for h in range(H):
+            for w in range(W):
+                a, b = mx[n, h, w], my[n, h, w]
+                num1 = 2.0 * (xy[n, h, w] - a * b) + c2
+                den1 = xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2
+                num2 = 2.0 * a * b + c1
+                den2 = a * a + b * b + c1
+                cs, lum = num1 / den1, num2 / den2
+                d_cs = gs * lum + gc  # d loss / d cs at this pixel
+                d_lum = gs * cs
+                d_sxy = d_cs * 2.0 / den1  # cs = (2 sxy + c2) / (sxx + syy + c2)
+                d_syy = -d_cs * cs / den1
+                # sxy = xy - a b, syy = yy - b^2, lum = (2 a b + c1) / (a^2 + b^2 + c1)
+                g_xy[n, h, w] = d_sxy
+                g_yy[n, h, w] = d_syy
+                g_my[n, h, w] = -a * d_sxy - 2.0 * b * d_syy + d_lum * (2.0 * a - 2.0 * b * lum) / den2
+
+
+class _CompiledSsim(torch.autograd.Function):
+    """:func:`ssim_components` for a fixed ``x`` (its blurred moments given) by compiled loops; gradient in ``y``."""
+
+    @staticmethod
+    def forward(ctx, y: Tensor, x: Tensor, mu_x: Tensor, xx: Tensor, g: Tensor, c1: float, c2: float):
+        B, C, H, W = y.shape
+        yn = y.detach().reshape(B * C, H, W).contiguous().numpy()
+        xn = x.detach().reshape(B * C, H, W).contiguous().numpy()
+        moments = blur.blur_arrays(np.concatenate([yn, yn * yn, xn * yn]), g.to(y.dtype).numpy())
+        my, yy, xy = np.split(moments, 3)
+        mx = mu_x.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
+        xxn = xx.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
+        ssim_mean, cs_mean = np.empty(B * C, yn.dtype), np.empty(B * C, yn.dtype)
+        _ssim_means(mx, xxn, my, yy, xy, c1, c2, ssim_mean, cs_mean)
+        ctx.saved = (yn, xn, mx, xxn, my, yy, xy, g.to(y.dtype).numpy(), c1, c2, (B, C))
+        return torch.from_numpy(ssim_mean).reshape(B, C), torch.from_numpy(cs_mean).reshape(B, C)
+
+    @staticmethod
+    def backward(ctx, g_ssim: Tensor, g_cs: Tensor):
+        yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C) = ctx.saved
+        dtype = yn.dtype
+        gs = np.zeros(B * C, dtype) if g_ssim is None else g_ssim.reshape(-1).to(torch.float64).numpy().astype(dtype)
+        gc = np.zeros(B * C, dtype) if g_cs is None else g_cs.reshape(-1).to(torch.float64).numpy().astype(dtype)
+        g_moments = np.empty((3 * B * C,) + my.shape[1:], dtype)
+        g_my, g_yy, g_xy = np.split(g_moments, 3)
+        _ssim_means_grad(mx, xxn, my, yy, xy, c1, c2, gs, gc, g_my, g_yy, g_xy)
+        up = blur.blur_adjoint_arrays(g_moments, taps)
+        u_my, u_yy, u_xy = np.split(up, 3)
+        g_y = u_my + 2.0 * yn * u_yy + xn * u_xy  # the moments were y, y * y and x * y
+        return torch.from_numpy(g_y).reshape(B, C, *yn.shape[1:]), None, None, None, None, None, None
 
 
 def _check_size(x: Tensor, levels: int) -> None:

@@ -122,3 +122,36 @@ def test_a_small_window_uses_the_levels_it_holds():
     assert loss.item() == pytest.approx(1.0 - ref, rel=1e-9)
     with pytest.raises(ValueError, match="levels"):
         ms_ssim_loss(xt, yt, mask, reference_pyramid(xt, 3), levels=4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_level_equals_tensor_ops_with_gradients(dtype):
+    """One SSIM level against a fixed, prepared x: the compiled loops give the tensor ops' values and gradient."""
+    from poserefine.losses.msssim import gaussian_window, ssim_components
+
+    gen = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 3, 48, 40, dtype=dtype, generator=gen)
+    y0 = torch.rand(2, 3, 48, 40, dtype=dtype, generator=gen)
+    g = gaussian_window(dtype=dtype)
+    pyr = reference_pyramid(x, levels=1)
+    w_s, w_c = torch.rand(2, 3, dtype=dtype, generator=gen), torch.rand(2, 3, dtype=dtype, generator=gen)
+    outs = []
+    for compiled in (False, True):
+        y = y0.clone().requires_grad_(True)
+        s, c = ssim_components(x, y, g, 1.0, pyr.means[0], pyr.squares[0], compiled=compiled)
+        ((s * w_s).sum() + (c * w_c).sum()).backward()
+        outs.append((s.detach(), c.detach(), y.grad))
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, atol=tol, rtol=tol)
+
+
+def test_compiled_level_backward_matches_gradcheck():
+    from poserefine.losses.msssim import gaussian_window, ssim_components
+
+    x = torch.rand(1, 2, 16, 13, dtype=torch.float64)
+    g = gaussian_window(dtype=torch.float64)
+    pyr = reference_pyramid(x, levels=1)
+    y = torch.rand(1, 2, 16, 13, dtype=torch.float64, requires_grad=True)
+    fn = lambda p: ssim_components(x, p, g, 1.0, pyr.means[0], pyr.squares[0], compiled=True)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (y,))
