@@ -31,8 +31,9 @@ FLAGS = {
     "inplane": "--inplane", "objects_per_image": "--objects-per-image", "in_view": "--in-view",
     "lighting": "--light", "depth_noise": "--depth-noise", "background_depth": "--background-depth",
     "images_per_scene": "--images-per-scene",
-    # train
-    "image_size": "--image-size", "batch_size": "--batch-size",
+    # train, finetune
+    "image_size": "--image-size", "batch_size": "--batch-size", "pseudo_labels": "--pseudo-labels",
+    "loss_quantile": "--label-loss-quantile",
     # outputs and devices (checked before any work)
     "out_path": "--out", "out_csv": "--out", "save_depth": "--save-depth", "save_mask": "--save-mask",
     "device": "--device",

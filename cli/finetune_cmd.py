@@ -1,10 +1,12 @@
-"""``poserefine finetune``: self-supervised fine-tuning of a stage-1 network on unlabeled RGB-D frames (stage 2)."""
+"""``poserefine finetune``: self-supervised fine-tuning of a stage-1 network on unlabeled RGB-D frames (stage 2),
+learning from L_self directly (the paper) or from the refiner's pseudo-labels (``--teacher refine``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from poserefine.io.files import check_output_dir
 from poserefine.io.bop import BopDataset
@@ -12,10 +14,17 @@ from poserefine.errors import InputError
 from poserefine.losses import LOSS_TERMS, OBJECTIVES
 from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
+from poserefine.runs.batch import DatasetSpec
 from poserefine.train.finetune import FinetuneConfig, finetune
+from poserefine.train.pseudo_labels import PseudoLabelConfig, build_pseudo_labels
 
 from .common import DEVICE, handle_errors, parse_ids
-from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
+from .options import (GEOM_EXTENT, GEOM_EXTENT_HELP, config_from_options, prefixed_refine_options, prefixed_values,
+                      weights_from_options)
+
+REFINE_PREFIX = "refine-"
+# only --teacher refine reads these (the refiner's options are --refine-*)
+TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_weight", "overwrite_labels")
 
 
 @click.command("finetune")
@@ -44,17 +53,47 @@ from .options import GEOM_EXTENT, GEOM_EXTENT_HELP, weights_from_options
 @click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
+@click.option("--teacher", type=click.Choice(["direct", "refine"]), default="direct", show_default=True,
+              help="direct: L_self of the network's poses (the paper); refine: the refiner's poses of the teacher's "
+                   "detections that pass the confidence rule are pseudo-labels, learnt with stage 1's pose and mask "
+                   "losses (docs/network.md).")
+@click.option("--pseudo-labels", type=click.Path(path_type=Path),
+              help="--teacher refine: the pseudo-label cache (default OUT/pseudo_labels); reused when its settings "
+                   "match, resumed when a pass was cut short.")
+@click.option("--refine-workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="--teacher refine: worker processes of the pseudo-label pass (per process under torchrun).")
+@click.option("--label-loss-quantile", type=click.FloatRange(0, 1, min_open=True),
+              help="--teacher refine: also reject refined poses whose final loss is above this quantile of the "
+                   "confident ones of their object (default: no loss rule).")
+@click.option("--self-weight", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="--teacher refine: weight of L_self added to the pseudo-label losses.")
+@click.option("--overwrite-labels", is_flag=True,
+              help="--teacher refine: recompute a pseudo-label cache made with other settings instead of refusing it.")
+@prefixed_refine_options(REFINE_PREFIX, exclude=("alexnet-weights", "device"),
+                         help_prefix="Pseudo-label refiner: ")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
-                 lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights, workers, device, seed, resume) -> None:
-    """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT with L_self (Self6D stage 2).
+                 lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights,
+                 workers, device, seed, resume, teacher, pseudo_labels, refine_workers, label_loss_quantile,
+                 self_weight, overwrite_labels, **refine) -> None:
+    """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT (Self6D stage 2).
 
-    A frozen copy of the stage-1 network gives the boxes and visible masks M^P; the network's poses are rendered and
-    compared with the frames. Writes OUT/last.pt (every epoch, --resume continues), model.pt, iterations.csv,
-    epochs.csv (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1)
-    and curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
+    --teacher direct (the paper): a frozen copy of the stage-1 network gives the boxes and visible masks M^P; the
+    network's poses are rendered and compared with the frames (L_self). --teacher refine: first (or from its cache)
+    the refiner refines every teacher detection with its M^P, and the confident results are pseudo-labels the
+    network learns with stage 1's losses (OUT/pseudo_labels: the labels, pseudo_labels.csv and, with ground truth in
+    --split, quality.md). Writes OUT/last.pt (every epoch, --resume continues), model.pt, iterations.csv, epochs.csv
+    (loss terms and, with --eval-split, ADD(-S) recall, errors and mask IoU per epoch; epoch 0 = stage 1) and
+    curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
     """
+    ctx = click.get_current_context()
+    if teacher == "direct":
+        for param in ctx.command.params:
+            if (param.name in TEACHER_ONLY or param.name.startswith("refine_")) \
+                    and ctx.get_parameter_source(param.name) != ParameterSource.DEFAULT:
+                raise InputError(param.opts[0], "only with --teacher refine")
     check_output_dir(out_dir)
+    pseudo_labels = check_output_dir(pseudo_labels or Path(out_dir) / "pseudo_labels", "pseudo_labels")
     doc = read_checkpoint(stage1)
     size = doc["config"].get("input_size")
     size = tuple(size) if size else None
@@ -71,7 +110,25 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
                          resume=resume, score_threshold=score_threshold, crop_size=crop_size,
                          geom_extent=geom_extent, trainable=trainable, objective=objective,
                          weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
-                         alexnet_weights=str(alexnet_weights) if alexnet_weights else None)
-    click.echo(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; "
-               f"evaluation: {eval_split or 'none'}", err=True)
-    finetune(cfg, stage1, frames, meshes, eval_set, log=lambda s: click.echo(s, err=True))
+                         alexnet_weights=str(alexnet_weights) if alexnet_weights else None, teacher=teacher,
+                         self_weight=self_weight)
+    log = lambda s: click.echo(s, err=True)  # noqa: E731
+    train_set = frames
+    if teacher == "refine":
+        symmetric = tuple(o for o, sym in zip(obj_ids, doc["objects"]["symmetric"]) if sym)
+        labels = build_pseudo_labels(
+            PseudoLabelConfig(str(stage1), DatasetSpec(str(dataset), split, symmetric),
+                              config_from_options(**prefixed_values(REFINE_PREFIX, refine), device=device),
+                              score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
+                              alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile),
+            pseudo_labels, workers=refine_workers, overwrite=overwrite_labels, log=log)
+        train_set = PoseDataset(dataset, split=split, obj_ids=obj_ids, size=size, labels=labels.frame_labels(),
+                                scene_ids=parse_ids(scenes, "--scenes"))
+        if len(train_set) == 0:
+            raise InputError(pseudo_labels, "no pseudo-label passed the confidence rule "
+                                            f"({labels.counts['detections']} detections refined; see pseudo_labels.csv)")
+        cfg.pseudo_labels, cfg.pseudo_label_settings = str(pseudo_labels), labels.fingerprint
+    log(f"{len(frames)} unlabeled frames of {dataset}/{split}; objects {obj_ids}; teacher: {teacher}"
+        + (f" ({len(train_set)} frames with {len(labels.labels)} pseudo-labels)" if teacher == "refine" else "")
+        + f"; evaluation: {eval_split or 'none'}")
+    finetune(cfg, stage1, train_set, meshes, eval_set, log=log)

@@ -242,9 +242,18 @@ def _check_settings(cache: Path, fingerprint: dict, overwrite: bool) -> None:
     if old == fingerprint:
         return
     if not overwrite:
-        diff = _differences(old, fingerprint)
-        raise InputError(cache, f"holds pseudo-labels made with other settings ({', '.join(diff)} differ); use another "
-                                "folder, or overwrite it to recompute them")
+        diff = _differences(_flat(old), _flat(fingerprint))
+        shown = ", ".join(diff[:4]) + (f" and {len(diff) - 4} more" if len(diff) > 4 else "")
+        raise InputError(cache, f"holds pseudo-labels made with other settings ({shown} differ); use another folder, "
+                                "or overwrite it to recompute them")
+
+
+def _flat(doc: dict, prefix: str = "") -> dict:
+    """Nested settings as ``{"a.b.c": value}`` (a difference is then named down to the setting)."""
+    out = {}
+    for k, v in doc.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}": v})
+    return out
 
 
 def _clear(cache: Path) -> None:

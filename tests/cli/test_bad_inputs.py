@@ -101,6 +101,17 @@ def env(tmp_path_factory, ycbv) -> Path:
     res = CliRunner().invoke(cli, ["batch", str(YCBV), "--init", str(d / "failed_init.csv"), "--masks", "mask_visib",
                                    "--out", str(d / "failed_shard"), "--iters", "1"])
     assert res.exit_code == 1, res.output
+    # a stage-1 network, and a pseudo-label cache made with another one
+    from poserefine.model import NetworkConfig, ObjectSet, Self6DNet
+    from poserefine.model.checkpoint import save_checkpoint
+
+    objects = ObjectSet.from_bop(YCBV, [FOAM_BRICK], n_points=20)
+    net = Self6DNet(NetworkConfig(obj_ids=[FOAM_BRICK], diameters=objects.diameters, backbone=18, base_width=8,
+                                  fpn_channels=16, fused_channels=8, num_levels=3, head_convs=1, roi_size=8,
+                                  branch_channels=16, pretrained=False, fcos_sizes=(32.0, 64.0), input_size=(128, 96)))
+    save_checkpoint(d / "tiny.pt", net, objects)
+    (d / "prev_labels").mkdir()
+    (d / "prev_labels" / "pseudo_labels_settings.json").write_text(json.dumps({"fingerprint": {"teacher": {}}}))
     return d
 
 
@@ -123,6 +134,10 @@ def render_args(**over: str) -> list[str]:
             "--pose": "{d}/gt.csv", "--out": "{d}/prev.png"}
     opts.update({f"--{k.replace('_', '-')}": v for k, v in over.items()})
     return ["render"] + [x for k, v in opts.items() if v is not None for x in (k, v)]
+
+
+def finetune_args(*extra: str) -> list[str]:
+    return ["finetune", str(YCBV), "--model", "{d}/tiny.pt", "--out", "{d}/ft", *extra]
 
 
 def batch_args(*extra: str, init: str = "{d}/init.csv") -> list[str]:
@@ -251,6 +266,20 @@ CASES = [
                                          "resnet18", "--out", "{d}/t"], "--batch-size: 1 training images are fewer than one batch of 12"),
     ("train-out-is-a-file", ["train", str(YCBV), "--out", "{d}/a_file"], "--out: {d}/a_file is a file"),
     ("train-device-cuda", ["train", str(YCBV), "--out", "{d}/t", "--device", "cuda:7"], "Invalid value for '--device'"),
+    # finetune: the teacher's options
+    ("finetune-self-weight-without-teacher", finetune_args("--self-weight", "0.5"),
+     "--self-weight: only with --teacher refine"),
+    ("finetune-refine-iters-without-teacher", finetune_args("--refine-iters", "5"),
+     "--refine-iters: only with --teacher refine"),
+    ("finetune-label-loss-quantile-above-one", finetune_args("--teacher", "refine", "--label-loss-quantile", "1.5"),
+     "Invalid value for '--label-loss-quantile'"),
+    ("finetune-self-weight-negative", finetune_args("--teacher", "refine", "--self-weight", "-1"),
+     "Invalid value for '--self-weight'"),
+    ("finetune-pseudo-labels-is-a-file", finetune_args("--teacher", "refine", "--pseudo-labels", "{d}/a_file"),
+     "--pseudo-labels: {d}/a_file is a file, not a folder"),
+    ("finetune-pseudo-labels-of-other-settings",
+     finetune_args("--teacher", "refine", "--pseudo-labels", "{d}/prev_labels"),
+     "{d}/prev_labels: holds pseudo-labels made with other settings"),
     ("study-n-zero", ["study", str(YCBV), "--n", "0", "--out", "{d}/s"], "Invalid value for '--n'"),
     ("study-out-is-a-file", ["study", str(YCBV), "--out", "{d}/a_file"], "--out: {d}/a_file is a file"),
     ("predict-device-cuda", ["predict", str(YCBV), "--model", "{d}/nope.pt", "--out", "{d}/p", "--device", "cuda:7"],
