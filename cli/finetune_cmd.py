@@ -24,7 +24,8 @@ from .options import (GEOM_EXTENT, GEOM_EXTENT_HELP, config_from_options, prefix
 
 REFINE_PREFIX = "refine-"
 # only --teacher refine reads these (the refiner's options are --refine-*)
-TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_weight", "overwrite_labels")
+TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_weight", "overwrite_labels",
+                "labels_only")
 
 
 @click.command("finetune")
@@ -69,13 +70,15 @@ TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_
               help="--teacher refine: weight of L_self added to the pseudo-label losses.")
 @click.option("--overwrite-labels", is_flag=True,
               help="--teacher refine: recompute a pseudo-label cache made with other settings instead of refusing it.")
+@click.option("--labels-only", is_flag=True,
+              help="--teacher refine: make (or complete) the pseudo-labels and their quality table, then stop.")
 @prefixed_refine_options(REFINE_PREFIX, exclude=("alexnet-weights", "device"),
                          help_prefix="Pseudo-label refiner: ")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
                  lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights,
                  workers, device, seed, resume, teacher, pseudo_labels, refine_workers, label_loss_quantile,
-                 self_weight, overwrite_labels, **refine) -> None:
+                 self_weight, overwrite_labels, labels_only, **refine) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT (Self6D stage 2).
 
     --teacher direct (the paper): a frozen copy of the stage-1 network gives the boxes and visible masks M^P; the
@@ -122,6 +125,8 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
                               score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
                               alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile),
             pseudo_labels, workers=refine_workers, overwrite=overwrite_labels, log=log)
+        if labels_only:
+            return
         train_set = PoseDataset(dataset, split=split, obj_ids=obj_ids, size=size, labels=labels.frame_labels(),
                                 scene_ids=parse_ids(scenes, "--scenes"))
         if len(train_set) == 0:

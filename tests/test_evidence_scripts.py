@@ -126,3 +126,18 @@ def test_eval_stage1_writes_its_json(scripts, checkpoint):
     assert 0.0 <= out["trained/test"]["add_recall"] <= 1.0 and out["trained/test"]["det_recall"] == 1.0
     # the untrained network is a fresh one of the same config (seed 0), not the checkpoint's (seed 1)
     assert out["trained/test"]["rot_err_deg"] != out["untrained/test"]["rot_err_deg"]
+
+
+def test_the_teacher_script_parses_and_passes_only_options_that_exist():
+    """``teacher.sh`` (issue 18's evidence) is not run here: it is valid bash, and every option it passes is one of
+    ``poserefine finetune`` (or the comparison script's ``--score-threshold``)."""
+    import re
+
+    from poserefine.cli.main import cli
+
+    script = EVIDENCE / "teacher.sh"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
+    command = cli.commands["finetune"]
+    known = {opt for p in command.params for opt in p.opts if opt.startswith("--")}
+    used = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*", script.read_text()))
+    assert used and used <= known, used - known

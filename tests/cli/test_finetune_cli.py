@@ -60,9 +60,10 @@ def test_finetune_with_the_refiner_as_teacher(data, tmp_path, monkeypatch):
         raise AssertionError("the cache should have been reused")
 
     monkeypatch.setattr(batch_module, "refine_item", no_refining)
-    again = CliRunner().invoke(cli, args(root, checkpoint, tmp_path / "ft2", "--pseudo-labels", str(cache)))
+    again = CliRunner().invoke(cli, args(root, checkpoint, tmp_path / "ft2", "--pseudo-labels", str(cache),
+                                         "--labels-only"))
     assert again.exit_code == 0, again.output
-    assert "4 of 4 instances cached, 0 refined now" in again.stderr
+    assert "4 of 4 instances cached, 0 refined now" in again.stderr and not (tmp_path / "ft2").exists()
     # other refiner settings on that cache: refused with one line naming it
     other = CliRunner().invoke(cli, args(root, checkpoint, tmp_path / "ft3", "--pseudo-labels", str(cache),
                                          "--refine-iters", "11"))
