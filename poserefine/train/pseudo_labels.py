@@ -305,9 +305,12 @@ def build_pseudo_labels(cfg: PseudoLabelConfig, cache_dir: str | Path, workers: 
     """
     say = log or (lambda s: None)
     cache = check_output_dir(cache_dir, "pseudo_labels")
-    world, rank, _ = _dist_env()
+    world, rank, local_rank = _dist_env()
     say = say if rank == 0 else (lambda s: None)
     wait = _wait_for_all(world, cfg.refine.device)
+    if world > 1 and cfg.refine.device == "cuda":
+        # each rank refines on its own GPU, as it trains on it (the device is not part of the fingerprint)
+        cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, device=f"cuda:{local_rank}"))
     fingerprint = cfg.fingerprint()
     _check_settings(cache, fingerprint, overwrite)  # every rank, so that all of them refuse together
     ds = cfg.dataset.open()
