@@ -12,6 +12,8 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
   background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
 * :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
   the edge end points; the backward walks the pairs again rather than storing them.
+* :func:`contour_segments` / :func:`scatter_segment_grad`: the contour table to segments and the segments' gradient
+  back onto the projected vertices (no tensor of segments in between).
 
 A pixel belongs to an edge's band when its centre ``(u + 0.5, v + 0.5)`` is closer than ``radius`` to the segment,
 as in the tensor path; the band loops compute in float64. Single-threaded (the refiner batches its hypotheses into
@@ -414,3 +416,49 @@ def fragments_grad(
     g_z = np.zeros(z.shape)
     _fragments_grad(xy, z, batch, vid, px, py, g_bary, g_depth, g_xy, g_z)
     return g_xy, g_z
+
+
+@_jit
+def _contour_segments(contour, faces, xy, seg, seg_batch, ends):  # pragma: no cover - compiled
+    m = 0
+    for b in range(contour.shape[0]):
+        for f in range(contour.shape[1]):
+            for k in range(3):
+                if contour[b, f, k]:
+                    i, j = faces[f, k], faces[f, (k + 1) % 3]
+                    seg[m, 0, 0], seg[m, 0, 1] = xy[b, i, 0], xy[b, i, 1]
+                    seg[m, 1, 0], seg[m, 1, 1] = xy[b, j, 0], xy[b, j, 1]
+                    seg_batch[m], ends[m, 0], ends[m, 1] = b, i, j
+                    m += 1
+
+
+def contour_segments(
+    contour: np.ndarray, faces: np.ndarray, xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The contour edges as segments: ``(M, 2, 2)`` float64 end points taken from ``xy`` ``(B, V, 2)``, their batch
+    element ``(M,)`` and vertex ids ``(M, 2)``, for ``contour`` ``(B, F, 3)`` bool over ``faces`` ``(F, 3)`` (edge
+    ``k`` of face ``f`` runs from corner ``k`` to corner ``k + 1``)."""
+    n = int(np.count_nonzero(contour))
+    seg = np.empty((n, 2, 2))
+    seg_batch = np.empty(n, dtype=np.int64)
+    ends = np.empty((n, 2), dtype=np.int64)
+    _contour_segments(contour, faces, xy, seg, seg_batch, ends)
+    return seg, seg_batch, ends
+
+
+@_jit
+def _scatter_segment_grad(g_seg, seg_batch, ends, out):  # pragma: no cover - compiled
+    for m in range(g_seg.shape[0]):
+        b = seg_batch[m]
+        for e in range(2):
+            v = ends[m, e]
+            out[b, v, 0] += g_seg[m, e, 0]
+            out[b, v, 1] += g_seg[m, e, 1]
+
+
+def scatter_segment_grad(g_seg: np.ndarray, seg_batch: np.ndarray, ends: np.ndarray, shape: tuple) -> np.ndarray:
+    """The ``(B, V, 2)`` gradient on the projected vertices from the ``(M, 2, 2)`` gradient on the segments of
+    :func:`contour_segments`."""
+    out = np.zeros(shape)
+    _scatter_segment_grad(g_seg, seg_batch, ends, out)
+    return out

@@ -302,17 +302,17 @@ def soft_silhouette(
     if aggregate not in ("product", "nearest"):
         raise ValueError(f"aggregate must be 'product' or 'nearest', got {aggregate!r}")
     _, H, W = face_index.shape
-    covered = face_index >= 0
-    cb, cf, ck = torch.nonzero(contour, as_tuple=True)
-    corners = take_rows(faces, cf)
-    ends = torch.cat([corners.gather(1, ck[:, None]), corners.gather(1, ((ck + 1) % 3)[:, None])], 1)
-    seg = take_rows(xy.reshape(B * V, 2), cb[:, None] * V + ends)  # (M, 2, 2)
     if compiled is None:
         compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
     elif compiled and not (cpu_kernels.AVAILABLE and xy.device.type == "cpu"):
         raise ValueError("compiled=True needs CPU tensors and numba")
     if compiled:
-        return _CompiledBand.apply(seg, cb, face_index, float(sigma), float(band), aggregate)
+        return _CompiledBand.apply(xy, contour, faces, face_index, float(sigma), float(band), aggregate)
+    covered = face_index >= 0
+    cb, cf, ck = torch.nonzero(contour, as_tuple=True)
+    corners = take_rows(faces, cf)
+    ends = torch.cat([corners.gather(1, ck[:, None]), corners.gather(1, ((ck + 1) % 3)[:, None])], 1)
+    seg = take_rows(xy.reshape(B * V, 2), cb[:, None] * V + ends)  # (M, 2, 2)
     soft_bg = _soft_background_tensors(seg, cb, covered, float(sigma), float(band), aggregate).reshape(B, H, W)
     return torch.where(covered, torch.ones_like(soft_bg), soft_bg)
 
@@ -338,27 +338,33 @@ def _soft_background_tensors(
 
 
 class _CompiledBand(torch.autograd.Function):
-    """The soft silhouette ``(B, H, W)`` by the compiled CPU loops of :mod:`.cpu_kernels`, with their backward."""
+    """The soft silhouette ``(B, H, W)`` by the compiled CPU loops of :mod:`.cpu_kernels`, from the projected
+    vertices ``xy`` and the contour table directly (no tensor of segments), with their backward onto ``xy``."""
 
     @staticmethod
-    def forward(ctx, seg: Tensor, seg_batch: Tensor, face_index: Tensor, sigma: float, band: float, aggregate: str):
-        seg_np = seg.detach().double().numpy()
-        batch_np, face_np = seg_batch.numpy(), face_index.contiguous().numpy()
-        dtype = torch.empty(0, dtype=seg.dtype).numpy().dtype
+    def forward(ctx, xy: Tensor, contour: Tensor, faces: Tensor, face_index: Tensor, sigma: float, band: float,
+                aggregate: str):
+        seg_np, batch_np, ends = cpu_kernels.contour_segments(
+            contour.contiguous().numpy(), faces.contiguous().numpy(), xy.detach().double().contiguous().numpy()
+        )
+        face_np = face_index.contiguous().numpy()
+        dtype = torch.empty(0, dtype=xy.dtype).numpy().dtype
         if aggregate == "product":
             soft = cpu_kernels.product_band(seg_np, batch_np, face_np, sigma, band, dtype)
             ctx.saved = (seg_np, batch_np, face_np)
         else:
             soft, ctx.saved = cpu_kernels.nearest_band(seg_np, batch_np, face_np, sigma, band, dtype)
-        ctx.soft, ctx.opts, ctx.n_seg = soft, (sigma, band, aggregate), seg.shape[0]
+        ctx.soft, ctx.opts, ctx.segments, ctx.xy = soft, (sigma, band, aggregate), (batch_np, ends), xy.shape
         return torch.from_numpy(soft)
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         sigma, band, aggregate = ctx.opts
+        batch_np, ends = ctx.segments
         g = grad.double().contiguous().numpy()
         if aggregate == "product":
-            out = cpu_kernels.product_band_grad(*ctx.saved, sigma, band, ctx.soft, g)
+            g_seg = cpu_kernels.product_band_grad(*ctx.saved, sigma, band, ctx.soft, g)
         else:
-            out = cpu_kernels.nearest_band_grad(ctx.n_seg, sigma, band, ctx.soft, ctx.saved, g)
-        return torch.from_numpy(out).to(grad.dtype), None, None, None, None, None
+            g_seg = cpu_kernels.nearest_band_grad(len(batch_np), sigma, band, ctx.soft, ctx.saved, g)
+        g_xy = cpu_kernels.scatter_segment_grad(g_seg, batch_np, ends, tuple(ctx.xy))
+        return torch.from_numpy(g_xy).to(grad.dtype), None, None, None, None, None, None
