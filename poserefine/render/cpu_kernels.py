@@ -12,6 +12,7 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
   background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
 * :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
   the edge end points; the backward walks the pairs again rather than storing them.
+* :func:`contour_edges`: the contour table of :mod:`.silhouette` from the front-facing table.
 * :func:`contour_segments` / :func:`scatter_segment_grad`: the contour table to segments and the segments' gradient
   back onto the projected vertices (no tensor of segments in between).
 
@@ -461,4 +462,22 @@ def scatter_segment_grad(g_seg: np.ndarray, seg_batch: np.ndarray, ends: np.ndar
     :func:`contour_segments`."""
     out = np.zeros(shape)
     _scatter_segment_grad(g_seg, seg_batch, ends, out)
+    return out
+
+
+@_jit
+def _contour_edges(front, neighbors, out):  # pragma: no cover - compiled
+    for b in range(front.shape[0]):
+        for f in range(front.shape[1]):
+            on = front[b, f]
+            for k in range(3):
+                n = neighbors[f, k]
+                out[b, f, k] = on and (n < 0 or not front[b, n])
+
+
+def contour_edges(front: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
+    """``(B, F, 3)`` bool: edge ``k`` of a front face whose neighbour across it is not front-facing or missing (-1);
+    the loop form of :func:`poserefine.render.silhouette.contour_edges`."""
+    out = np.empty(front.shape + (3,), dtype=np.bool_)
+    _contour_edges(front, neighbors, out)
     return out

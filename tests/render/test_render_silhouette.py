@@ -166,6 +166,22 @@ def test_compiled_loops_equal_tensor_path(aggregate, brick, brick_gt_pose, camer
     assert close.float().mean() > 0.999 and (fast_grad - ref_grad).abs().sum() < 1e-3 * ref_grad.abs().sum()
 
 
+def test_compiled_contour_edges_equal_tensor_ops(brick, brick_textured, sphere_mesh):
+    """The loop and the tensor ops mark the same contour edges, for a batch of random views of closed and seamed
+    meshes."""
+    from poserefine.geometry import rotvec_to_matrix
+
+    gen = torch.Generator().manual_seed(0)
+    for mesh in (brick, brick_textured, sphere_mesh):
+        rm = RenderMesh.from_mesh(mesh)
+        R = rotvec_to_matrix(torch.randn(5, 3, generator=gen, dtype=torch.float64))
+        t = torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64).expand(5, 3)
+        front = front_facing(transform_points(R, t, rm.vertices.double()), rm.faces)
+        ref = contour_edges(front, rm.neighbors, compiled=False)
+        assert ref.sum() > 50
+        assert torch.equal(contour_edges(front, rm.neighbors, compiled=True), ref)
+
+
 def test_nearest_band_skips_hidden_contour_edges_without_changing_values(sphere_mesh, camera_K):
     """Two spheres, the back one half hidden: its outline behind the front sphere is made of contour edges inside the
     silhouette, which the compiled loop skips (they cannot be nearest to a background pixel); the values and
