@@ -151,7 +151,7 @@ def render(
         band: soft silhouette evaluated up to ``band * sqrt(sigma)`` px from the contour.
         aggregate: ``"product"`` (DIB-R: product over the nearby contour edges) or ``"nearest"`` (the nearest edge
             only, independent of the tessellation); see :func:`~poserefine.render.silhouette.soft_silhouette`.
-        backend: visibility backend, ``"auto"`` / ``"open3d"`` / ``"torch"`` (see :mod:`.raster`).
+        backend: visibility backend, ``"auto"`` / ``"compiled"`` / ``"open3d"`` / ``"torch"`` (see :mod:`.raster`).
         cull_backfaces: hide faces seen from behind.
         near: camera-space z below which geometry is dropped, metres.
         shader: optional lighting hook applied to the flat colour of the covered pixels.
