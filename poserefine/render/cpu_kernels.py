@@ -6,8 +6,9 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 
 * :func:`zbuffer`: the torch z-buffer of :mod:`.raster` (per-face box, edge-function test at the pixel centre,
   perspective-correct depth, nearest wins) as one loop over faces, in float32 like it.
-* :func:`fragments` / :func:`fragments_grad`: perspective-correct barycentrics and depth at the covered pixels
-  (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and depths.
+* :func:`covered_pixels`, :func:`fragments` / :func:`fragments_grad`: the covered pixels, perspective-correct
+  barycentrics and depth there (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and
+  depths.
 * :func:`nearest_band` / :func:`nearest_band_grad`: the ``"nearest"`` soft silhouette (:mod:`.silhouette`): per
   background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
 * :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
@@ -481,3 +482,30 @@ def contour_edges(front: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
     out = np.empty(front.shape + (3,), dtype=np.bool_)
     _contour_edges(front, neighbors, out)
     return out
+
+
+@_jit
+def _covered_pixels(face_index, faces, index, face, batch, vid, px, py):  # pragma: no cover - compiled
+    n = 0
+    B, H, W = face_index.shape
+    for b in range(B):
+        for v in range(H):
+            for u in range(W):
+                f = face_index[b, v, u]
+                if f >= 0:
+                    index[n] = (b * H + v) * W + u
+                    face[n], batch[n] = f, b
+                    vid[n, 0], vid[n, 1], vid[n, 2] = faces[f, 0], faces[f, 1], faces[f, 2]
+                    px[n], py[n] = u + 0.5, v + 0.5
+                    n += 1
+
+
+def covered_pixels(face_index: np.ndarray, faces: np.ndarray, dtype) -> tuple[np.ndarray, ...]:
+    """The covered pixels of ``face_index`` ``(B, H, W)`` in row-major order: flat index, face, batch element, the
+    face's vertex ids ``(N, 3)`` and the pixel centre ``(px, py)`` in ``dtype``."""
+    n = int(np.count_nonzero(face_index >= 0))
+    index, face, batch = (np.empty(n, dtype=np.int64) for _ in range(3))
+    vid = np.empty((n, 3), dtype=np.int64)
+    px, py = np.empty(n, dtype=dtype), np.empty(n, dtype=dtype)
+    _covered_pixels(face_index, faces, index, face, batch, vid, px, py)
+    return index, face, batch, vid, px, py

@@ -82,20 +82,23 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor, compiled
         raise ValueError(f"face_index must have shape ({xy.shape[0]}, H, W), got {tuple(face_index.shape)}")
     B, V = z.shape
     _, H, W = face_index.shape
-    flat = face_index.reshape(-1)
-    index = torch.nonzero(flat >= 0).squeeze(1)
-    face = take_rows(flat, index)
-    b = torch.div(index, H * W, rounding_mode="floor")
-    pix = index - b * (H * W)
-    py = torch.div(pix, W, rounding_mode="floor")
-    px = pix - py * W
-    vid = take_rows(faces, face)
-    cx, cy = px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5
     if compiled is None:
         compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
     if compiled:
+        dtype = torch.empty(0, dtype=xy.dtype).numpy().dtype
+        index, face, b, vid, cx, cy = (torch.from_numpy(a) for a in cpu_kernels.covered_pixels(
+            face_index.contiguous().numpy(), faces.contiguous().numpy(), dtype))
         bary, depth = _CompiledFragments.apply(xy, z, b, vid, cx, cy)
     else:
+        flat = face_index.reshape(-1)
+        index = torch.nonzero(flat >= 0).squeeze(1)
+        face = take_rows(flat, index)
+        b = torch.div(index, H * W, rounding_mode="floor")
+        pix = index - b * (H * W)
+        py = torch.div(pix, W, rounding_mode="floor")
+        px = pix - py * W
+        vid = take_rows(faces, face)
+        cx, cy = px.to(xy.dtype) + 0.5, py.to(xy.dtype) + 0.5
         bary, depth = _fragments_tensors(xy, z, b, vid, cx, cy)
     return Fragments(index=index, face=face, vertex_ids=vid, bary=bary, depth=depth, shape=(B, H, W))
 
