@@ -28,9 +28,8 @@ __all__ = ["blur_valid", "blur_arrays", "blur_adjoint_arrays", "compiled_for", "
 
 
 def jit(fn):
-    """numba's ``njit`` (cached, no GIL; no fast math, so sums keep their order) when numba imports, else the plain
-    Python function."""
-    return numba.njit(cache=True, nogil=True)(fn) if _COMPILED else fn
+    """numba's ``njit`` (cached, no GIL, fast math) when numba imports, else the plain Python function."""
+    return numba.njit(cache=True, nogil=True, fastmath=True)(fn) if _COMPILED else fn
 
 
 def compiled_for(x: Tensor) -> bool:
