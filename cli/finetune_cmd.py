@@ -24,8 +24,8 @@ from .options import (GEOM_EXTENT, GEOM_EXTENT_HELP, config_from_options, prefix
 
 REFINE_PREFIX = "refine-"
 # only --teacher refine reads these (the refiner's options are --refine-*)
-TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_weight", "overwrite_labels",
-                "labels_only")
+TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "label_keep_flagged", "self_weight",
+                "overwrite_labels", "labels_only")
 
 
 @click.command("finetune")
@@ -66,6 +66,9 @@ TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_
 @click.option("--label-loss-quantile", type=click.FloatRange(0, 1, min_open=True),
               help="--teacher refine: also reject refined poses whose final loss is above this quantile of the "
                    "confident ones of their object (default: no loss rule).")
+@click.option("--label-keep-flagged", is_flag=True,
+              help="--teacher refine: do not reject refined poses the confidence flags (its thresholds assume good "
+                   "masks; with the teacher's, use --label-loss-quantile instead: docs/network.md).")
 @click.option("--self-weight", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="--teacher refine: weight of L_self added to the pseudo-label losses.")
 @click.option("--overwrite-labels", is_flag=True,
@@ -78,7 +81,7 @@ TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "self_
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
                  lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights,
                  workers, device, seed, resume, teacher, pseudo_labels, refine_workers, label_loss_quantile,
-                 self_weight, overwrite_labels, labels_only, **refine) -> None:
+                 label_keep_flagged, self_weight, overwrite_labels, labels_only, **refine) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT (Self6D stage 2).
 
     --teacher direct (the paper): a frozen copy of the stage-1 network gives the boxes and visible masks M^P; the
@@ -123,7 +126,8 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
             PseudoLabelConfig(str(stage1), DatasetSpec(str(dataset), split, symmetric),
                               config_from_options(**prefixed_values(REFINE_PREFIX, refine), device=device),
                               score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
-                              alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile),
+                              alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile,
+                              keep_flagged=label_keep_flagged),
             pseudo_labels, workers=refine_workers, overwrite=overwrite_labels, log=log)
         if labels_only:
             return

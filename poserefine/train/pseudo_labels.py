@@ -17,6 +17,10 @@ a. it was refined (the record is not ``failed``) and the refinement ended ``comp
    ``diverged``, ``empty-render`` or ``out-of-frame``);
 b. its confidence (:mod:`poserefine.refine.confidence`) is not flagged: silhouette IoU with M^P >= 0.75 and, where
    the frame has depth, surface distance <= 0.04 object diameters;
+   ``keep_flagged`` leaves this rule out. Its thresholds were set on ground-truth visible masks; with the
+   teacher's own masks (which spill onto the background: mask IoU 0.68 on the narrow target frames) the surface
+   distance is large at correct poses too. Measured on 600 target frames (docs/results.md): rule b accepted 10 of
+   502 correct refined poses; the loss rule c at q = 0.5 alone kept 290, 96.7 % of them correct (83.7 % of all).
 c. with ``loss_quantile = q`` (off by default): its final L_self is at most the q-quantile of the final losses of
    the instances of the same object that pass a and b.
 
@@ -98,6 +102,8 @@ class PseudoLabelConfig:
         decimate: simplify meshes to about this many faces first.
         alexnet_weights: the perceptual term's weights (not fingerprinted, as in ``batch``).
         loss_quantile: rule (c) of the module doc (None: off); not fingerprinted.
+        keep_flagged: leave rule (b) out (with the teacher's masks its absolute thresholds reject most correct
+            poses: module doc); not fingerprinted.
     """
 
     checkpoint: str
@@ -108,6 +114,7 @@ class PseudoLabelConfig:
     decimate: int | None = None
     alexnet_weights: str | None = None
     loss_quantile: float | None = None
+    keep_flagged: bool = False
 
     def __post_init__(self) -> None:
         q = self.loss_quantile
@@ -128,7 +135,7 @@ class PseudoLabelConfig:
     def rule(self) -> dict:
         return {"statuses": list(ACCEPTED_STATUSES),
                 "not_flagged": {"min_iou": MIN_IOU, "max_geom_diameters": MAX_GEOM_DIAMETERS},
-                "loss_quantile": self.loss_quantile}
+                "loss_quantile": self.loss_quantile, "keep_flagged": self.keep_flagged}
 
 
 @dataclass(frozen=True)
@@ -189,8 +196,10 @@ def _sha256(path: str | Path) -> str:
 # ---------------------------------------------------------------------------------------------------------------
 # The confidence rule
 # ---------------------------------------------------------------------------------------------------------------
-def accept(records: Sequence[InstanceRecord], loss_quantile: float | None = None) -> dict[str, str]:
-    """Key -> ``""`` for each record that becomes a pseudo-label, else why it does not (the module doc's rule)."""
+def accept(records: Sequence[InstanceRecord], loss_quantile: float | None = None,
+           keep_flagged: bool = False) -> dict[str, str]:
+    """Key -> ``""`` for each record that becomes a pseudo-label, else why it does not (the module doc's rule;
+    ``keep_flagged`` leaves rule b out)."""
     reasons: dict[str, str] = {}
     for r in records:
         conf = r.confidence or {}
@@ -200,7 +209,7 @@ def accept(records: Sequence[InstanceRecord], loss_quantile: float | None = None
             reasons[r.key] = f"refinement stopped early ({r.status})"
         elif not conf:
             reasons[r.key] = "no confidence recorded"
-        elif conf.get("flagged"):
+        elif conf.get("flagged") and not keep_flagged:
             reasons[r.key] = f"flagged: {conf.get('reason', '')}"
         elif r.best_loss is None or not math.isfinite(r.best_loss):
             reasons[r.key] = "no final loss"
@@ -351,7 +360,7 @@ def _merge(cfg: PseudoLabelConfig, ds: BopDataset, items: Sequence[BatchItem], c
             records.append(InstanceRecord.read(p))
     title = f"pseudo-labels {Path(cfg.dataset.root).resolve().name}/{cfg.dataset.split}"
     write_outputs(cache, ds, items, records, wall, title, evaluate_gt=True)
-    reasons = accept(records, cfg.loss_quantile)
+    reasons = accept(records, cfg.loss_quantile, cfg.keep_flagged)
     by_key = {it.key: it for it in items}
     old = json.loads((cache / MANIFEST).read_text()) if (cache / MANIFEST).exists() else None
     if old is not None and old.get("rule") != cfg.rule:

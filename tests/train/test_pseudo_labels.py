@@ -184,6 +184,10 @@ def test_the_confidence_rule():
     reasons = pl.accept(records, loss_quantile=0.5)
     assert [k for k, why in reasons.items() if not why] == ["ok1", "ok2", "other_object"]
     assert "above the 0.5 quantile (2) of object 21" in reasons["ok3"]
+    # without rule b the flagged result competes in its object's quantile: losses 1, 2, 3 and 1, median 1.5
+    reasons = pl.accept(records, loss_quantile=0.5, keep_flagged=True)
+    assert [k for k, why in reasons.items() if not why] == ["ok1", "other_object", "bad"]
+    assert "above the 0.5 quantile (1.5)" in reasons["ok2"] and reasons["failed"].startswith("not refined")
     with pytest.raises(InputError, match="loss_quantile"):
         pl.PseudoLabelConfig("x.pt", DatasetSpec("d"), loss_quantile=1.5)
 
