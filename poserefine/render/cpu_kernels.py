@@ -6,14 +6,14 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 
 * :func:`zbuffer`: the torch z-buffer of :mod:`.raster` (per-face box, edge-function test at the pixel centre,
   perspective-correct depth, nearest wins) as one loop over faces, in float32 like it.
-* :func:`covered_pixels`, :func:`fragments` / :func:`fragments_grad`: the covered pixels, perspective-correct
-  barycentrics and depth there (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and
+* :func:`covered_pixels`, :func:`fragment_weights` / :func:`fragment_weights_grad`: the covered pixels,
+  perspective-correct barycentrics and depth there (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and
   depths.
 * :func:`nearest_band` / :func:`nearest_band_grad`: the ``"nearest"`` soft silhouette (:mod:`.silhouette`): per
   background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
 * :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
   the edge end points; the backward walks the pairs again rather than storing them.
-* :func:`contour_edges`: the contour table of :mod:`.silhouette` from the front-facing table.
+* :func:`contour_table`: the contour table of :mod:`.silhouette` from the front-facing table.
 * :func:`contour_segments` / :func:`scatter_segment_grad`: the contour table to segments and the segments' gradient
   back onto the projected vertices (no tensor of segments in between).
 
@@ -37,7 +37,10 @@ except Exception:  # a broken numba install must not break rendering: the torch 
     numba = None
     AVAILABLE = False
 
-__all__ = ["AVAILABLE", "nearest_band", "nearest_band_grad", "product_band", "product_band_grad"]
+__all__ = [
+    "AVAILABLE", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
+    "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band", "product_band_grad",
+]
 
 
 def _jit(fn):
@@ -364,7 +367,7 @@ def _fragments(xy, z, batch, vid, px, py, bary, depth):  # pragma: no cover - co
         depth[n] = (e0 + e1 + e2) / s
 
 
-def fragments(
+def fragment_weights(
     xy: np.ndarray, z: np.ndarray, batch: np.ndarray, vid: np.ndarray, px: np.ndarray, py: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Perspective-correct barycentrics ``(N, 3)`` and depth ``(N,)`` at pixel centres ``(px, py)`` of the faces with
@@ -408,12 +411,12 @@ def _fragments_grad(xy, z, batch, vid, px, py, g_bary, g_depth, g_xy, g_z):  # p
         g_xy[b, i2, 1] += ge0 * x1 - ge1 * x0
 
 
-def fragments_grad(
+def fragment_weights_grad(
     xy: np.ndarray, z: np.ndarray, batch: np.ndarray, vid: np.ndarray, px: np.ndarray, py: np.ndarray,
     g_bary: np.ndarray, g_depth: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gradients ``(B, V, 2)`` and ``(B, V)`` on ``xy`` and ``z`` of ``sum(g_bary * bary) + sum(g_depth * depth)``
-    for :func:`fragments`' outputs (float64)."""
+    for :func:`fragment_weights`' outputs (float64)."""
     g_xy = np.zeros(xy.shape)
     g_z = np.zeros(z.shape)
     _fragments_grad(xy, z, batch, vid, px, py, g_bary, g_depth, g_xy, g_z)
@@ -476,7 +479,7 @@ def _contour_edges(front, neighbors, out):  # pragma: no cover - compiled
                 out[b, f, k] = on and (n < 0 or not front[b, n])
 
 
-def contour_edges(front: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
+def contour_table(front: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
     """``(B, F, 3)`` bool: edge ``k`` of a front face whose neighbour across it is not front-facing or missing (-1);
     the loop form of :func:`poserefine.render.silhouette.contour_edges`."""
     out = np.empty(front.shape + (3,), dtype=np.bool_)

@@ -128,7 +128,7 @@ class _CompiledFragments(torch.autograd.Function):
         args = (xy.detach().contiguous().numpy(), z.detach().contiguous().numpy(), b.numpy(),
                 vid.contiguous().numpy(), cx.numpy(), cy.numpy())
         ctx.args, ctx.dtype = args, xy.dtype
-        bary, depth = cpu_kernels.fragments(*args)
+        bary, depth = cpu_kernels.fragment_weights(*args)
         return torch.from_numpy(bary), torch.from_numpy(depth)
 
     @staticmethod
@@ -136,7 +136,7 @@ class _CompiledFragments(torch.autograd.Function):
         n = ctx.args[3].shape[0]
         gb = np.zeros((n, 3)) if g_bary is None else g_bary.double().contiguous().numpy()
         gd = np.zeros(n) if g_depth is None else g_depth.double().contiguous().numpy()
-        g_xy, g_z = cpu_kernels.fragments_grad(*ctx.args, gb, gd)
+        g_xy, g_z = cpu_kernels.fragment_weights_grad(*ctx.args, gb, gd)
         return torch.from_numpy(g_xy).to(ctx.dtype), torch.from_numpy(g_z).to(ctx.dtype), None, None, None, None
 
 

@@ -84,7 +84,7 @@ def contour_edges(front: Tensor, neighbors: Tensor, compiled: bool | None = None
     if compiled is None:
         compiled = cpu_kernels.AVAILABLE and front.device.type == "cpu"
     if compiled:  # one loop instead of a (B, F, 3) gather and two boolean passes: 3x faster for a 45k-face batch of 4
-        return torch.from_numpy(cpu_kernels.contour_edges(front.contiguous().numpy(), neighbors.contiguous().numpy()))
+        return torch.from_numpy(cpu_kernels.contour_table(front.contiguous().numpy(), neighbors.contiguous().numpy()))
     padded = torch.cat([front, torch.zeros_like(front[:, :1])], 1)  # neighbour -1 reads the appended False column
     nb_front = padded[:, neighbors]
     return front[..., None] & ~nb_front
