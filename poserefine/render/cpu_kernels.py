@@ -7,8 +7,8 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 * :func:`zbuffer`: the torch z-buffer of :mod:`.raster` (per-face box, edge-function test at the pixel centre,
   perspective-correct depth, nearest wins) as one loop over faces, in float32 like it.
 * :func:`covered_pixels`, :func:`fragment_weights` / :func:`fragment_weights_grad`: the covered pixels,
-  perspective-correct barycentrics and depth there (:mod:`.interpolate`) and their hand-written backward onto the projected vertices and
-  depths.
+  perspective-correct barycentrics and depth there (:mod:`.interpolate`) and their hand-written backward onto the
+  projected vertices and depths.
 * :func:`nearest_band` / :func:`nearest_band_grad`: the ``"nearest"`` soft silhouette (:mod:`.silhouette`): per
   background pixel the nearest contour edge within the band; each pixel's gradient goes to that edge only.
 * :func:`product_band` / :func:`product_band_grad`: DIB-R's product ``1 - prod_k (1 - p_k)`` and its gradient on
@@ -39,7 +39,8 @@ except Exception:  # a broken numba install must not break rendering: the torch 
 
 __all__ = [
     "AVAILABLE", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
-    "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band", "product_band_grad",
+    "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
+    "product_band_grad",
 ]
 
 
