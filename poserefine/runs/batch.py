@@ -45,6 +45,7 @@ from ..refine import GroundTruth, RefineConfig, Refiner
 __all__ = [
     "DatasetSpec", "BatchItem", "BatchSettings", "BatchPlan", "plan_batch", "shard_items", "parse_shard", "default_masks",
     "refine_item", "failure_record", "run_batch", "BatchSummary", "merge_results", "MASK_MODES",
+    "settings_differences",
 ]
 
 MASK_MODES = ("mask_visib", "mask_pred", "fallback")
@@ -464,13 +465,13 @@ class BatchSummary:
         return sum(v for k, v in self.statuses.items() if k != "failed")
 
 
-def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+def settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
     """Dotted names of the settings that differ, with old and new values."""
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k), new.get(k)
         if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, f"{prefix}{k}.")
+            out += settings_differences(a, b, f"{prefix}{k}.")
         elif a != b:
             out.append(f"{prefix}{k}: {a} -> {b}")
     return out
@@ -482,7 +483,7 @@ def _check_run_settings(out_dir: Path, doc: dict, overwrite: bool) -> None:
     if path.exists() and not overwrite:
         old = json.loads(path.read_text())
         if old.get("fingerprint") != doc["fingerprint"]:
-            diff = _differences(old.get("fingerprint", {}), doc["fingerprint"])
+            diff = settings_differences(old.get("fingerprint", {}), doc["fingerprint"])
             raise InputError("out_dir", f"{out_dir} holds a run with other settings ({', '.join(diff)} differ); use "
                                         "another output folder, or overwrite it to start over")
     atomic_write_text(path, json.dumps(doc, indent=2, default=str) + "\n")

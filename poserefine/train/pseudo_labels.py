@@ -72,11 +72,11 @@ from ..io.files import atomic_write_text, check_output_dir
 from ..io.pose_file import pose_from_json, pose_to_json
 from ..refine import RefineConfig
 from ..refine.confidence import MAX_GEOM_DIAMETERS, MIN_IOU
-from ..runs.batch import (BatchItem, BatchSettings, DatasetSpec, _differences, plan_batch, run_batch, shard_items,
-                          write_outputs)
+from ..runs.batch import (BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch, settings_differences,
+                          shard_items, write_outputs)
 from ..runs.initial import predict_initial_poses
 from ..runs.records import InstanceRecord
-from .runtime import _dist_env, setup_distributed
+from .runtime import setup_distributed, torchrun_env
 
 __all__ = ["PseudoLabelConfig", "PseudoLabel", "PseudoLabelSet", "ACCEPTED_STATUSES", "accept", "build_pseudo_labels",
            "read_pseudo_labels", "quality_table", "MANIFEST", "SETTINGS"]
@@ -251,7 +251,7 @@ def _check_settings(cache: Path, fingerprint: dict, overwrite: bool) -> None:
     if old == fingerprint:
         return
     if not overwrite:
-        diff = _differences(_flat(old), _flat(fingerprint))
+        diff = settings_differences(_flat(old), _flat(fingerprint))
         shown = ", ".join(diff[:4]) + (f" and {len(diff) - 4} more" if len(diff) > 4 else "")
         raise InputError(cache, f"holds pseudo-labels made with other settings ({shown} differ); use another folder, "
                                 "or overwrite it to recompute them")
@@ -314,7 +314,7 @@ def build_pseudo_labels(cfg: PseudoLabelConfig, cache_dir: str | Path, workers: 
     """
     say = log or (lambda s: None)
     cache = check_output_dir(cache_dir, "pseudo_labels")
-    world, rank, local_rank = _dist_env()
+    world, rank, local_rank = torchrun_env()
     say = say if rank == 0 else (lambda s: None)
     wait = _wait_for_all(world, cfg.refine.device)
     if world > 1 and cfg.refine.device == "cuda":
@@ -364,7 +364,7 @@ def _merge(cfg: PseudoLabelConfig, ds: BopDataset, items: Sequence[BatchItem], c
     by_key = {it.key: it for it in items}
     old = json.loads((cache / MANIFEST).read_text()) if (cache / MANIFEST).exists() else None
     if old is not None and old.get("rule") != cfg.rule:
-        say(f"pseudo-labels: the rule changed ({', '.join(_differences(old.get('rule', {}), cfg.rule))}); "
+        say(f"pseudo-labels: the rule changed ({', '.join(settings_differences(old.get('rule', {}), cfg.rule))}); "
             "decided again from the cached refinements")
     rows, labels = [], []
     for r in records:

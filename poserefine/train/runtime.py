@@ -30,8 +30,8 @@ from ..model.checkpoint import ObjectSet, read_checkpoint, save_checkpoint
 from ..refine.optim import make_optimizer
 from ..viz.curves import pyplot, save_figure
 
-__all__ = ["RunConfig", "TrainingRun", "lr_at", "parameter_groups", "setup_distributed", "epoch_loader", "to_device",
-           "write_rows_csv", "curves_figure", "label_loss_axis", "plot_evaluation_panels", "save_curves"]
+__all__ = ["RunConfig", "TrainingRun", "lr_at", "parameter_groups", "setup_distributed", "torchrun_env", "epoch_loader",
+           "to_device", "write_rows_csv", "curves_figure", "label_loss_axis", "plot_evaluation_panels", "save_curves"]
 
 FC_REFERENCE_FAN_IN = 1024
 
@@ -96,7 +96,7 @@ def parameter_groups(net: nn.Module, lr: float) -> list[dict]:
     return [{"params": ps, "lr": lr * scale, "lr_scale": scale} for scale, ps in sorted(groups.items())]
 
 
-def _dist_env() -> tuple[int, int, int]:
+def torchrun_env() -> tuple[int, int, int]:
     """(world size, rank, local rank) from torchrun's environment; (1, 0, 0) otherwise."""
     ws = int(os.environ.get("WORLD_SIZE", "1"))
     return ws, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
@@ -105,7 +105,7 @@ def _dist_env() -> tuple[int, int, int]:
 def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
     """``(world size, rank, device)``; under torchrun, joins the process group (nccl on CUDA, gloo on CPU) and
     gives each process its local GPU."""
-    world, rank, local_rank = _dist_env()
+    world, rank, local_rank = torchrun_env()
     device = torch.device(device_name)
     if world > 1:
         if device.type == "cuda":
