@@ -60,6 +60,26 @@ def _pixel_range(lo: float, hi: float, radius: float, size: int) -> tuple[int, i
 
 
 @_jit
+def _segment_reach(seg, m, radius, H, W):  # pragma: no cover - compiled
+    """Segment ``m``'s start ``(ax, ay)``, direction ``(ex, ey)``, ``1 / |e|^2`` and the pixel box ``[u0, u1) x
+    [v0, v1)`` whose centres lie within ``radius`` of its bounding box."""
+    ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
+    ex, ey = bx - ax, by - ay
+    inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
+    u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
+    v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+    return ax, ay, ex, ey, inv, u0, u1, v0, v1
+
+
+@_jit
+def _closest_offset(px, py, ex, ey, inv):  # pragma: no cover - compiled
+    """For a pixel centre at ``(px, py)`` from the segment's start: the closest point's parameter ``s`` in [0, 1] and
+    the offset ``(dx, dy)`` from it to the pixel centre."""
+    s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
+    return s, px - s * ex, py - s * ey
+
+
+@_jit
 def _near_background(face_index, reach):  # pragma: no cover - compiled
     """``(B, H, W)`` bool: a background pixel lies within ``reach`` pixels (Chebyshev), by two 1-D passes."""
     B, H, W = face_index.shape
@@ -111,21 +131,15 @@ def _nearest_band(seg, seg_batch, face_index, sigma, band, out, owner, s_at, dx_
     near = _near_background(face_index, _OUTLINE_REACH)
     for m in range(seg.shape[0]):
         b = seg_batch[m]
-        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
-        if not _touches(near, b, ax, ay, bx, by):
+        if not _touches(near, b, seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]):
             continue
-        ex, ey = bx - ax, by - ay
-        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
-        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
-        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
         for v in range(v0, v1):
             py = v + 0.5 - ay
             for u in range(u0, u1):
                 if face_index[b, v, u] >= 0:
                     continue
-                px = u + 0.5 - ax
-                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
-                dx, dy = px - s * ex, py - s * ey
+                s, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
                 d2 = dx * dx + dy * dy
                 if d2 < best[b, v, u]:  # strictly nearer: ties keep the lower segment index
                     best[b, v, u] = d2
@@ -205,19 +219,13 @@ def _product_band(seg, seg_batch, face_index, sigma, band, out):  # pragma: no c
     log_q = np.zeros(face_index.shape)
     for m in range(seg.shape[0]):
         b = seg_batch[m]
-        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
-        ex, ey = bx - ax, by - ay
-        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
-        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
-        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
         for v in range(v0, v1):
             py = v + 0.5 - ay
             for u in range(u0, u1):
                 if face_index[b, v, u] >= 0:
                     continue
-                px = u + 0.5 - ax
-                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
-                dx, dy = px - s * ex, py - s * ey
+                _, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
                 d2 = dx * dx + dy * dy
                 if d2 < r2:
                     log_q[b, v, u] += math.log(1.0 + floor - math.exp(-d2 / sigma))
@@ -245,11 +253,7 @@ def _product_band_grad(seg, seg_batch, face_index, sigma, band, grad_log_q, out)
     H, W = face_index.shape[1], face_index.shape[2]
     for m in range(seg.shape[0]):
         b = seg_batch[m]
-        ax, ay, bx, by = seg[m, 0, 0], seg[m, 0, 1], seg[m, 1, 0], seg[m, 1, 1]
-        ex, ey = bx - ax, by - ay
-        inv = 1.0 / max(ex * ex + ey * ey, 1e-12)
-        u0, u1 = _pixel_range(min(ax, bx), max(ax, bx), radius, W)
-        v0, v1 = _pixel_range(min(ay, by), max(ay, by), radius, H)
+        ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
         gax = gay = gbx = gby = 0.0
         for v in range(v0, v1):
             py = v + 0.5 - ay
@@ -257,9 +261,7 @@ def _product_band_grad(seg, seg_batch, face_index, sigma, band, grad_log_q, out)
                 g = grad_log_q[b, v, u]
                 if g == 0.0 or face_index[b, v, u] >= 0:
                     continue
-                px = u + 0.5 - ax
-                s = min(max((px * ex + py * ey) * inv, 0.0), 1.0)
-                dx, dy = px - s * ex, py - s * ey
+                s, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
                 d2 = dx * dx + dy * dy
                 if d2 < r2:
                     gauss = math.exp(-d2 / sigma)
