@@ -179,21 +179,22 @@ class _CompiledSsim(torch.autograd.Function):
         B, C, H, W = y.shape
         yn = y.detach().reshape(B * C, H, W).contiguous().numpy()
         xn = x.detach().reshape(B * C, H, W).contiguous().numpy()
-        moments = blur.blur_arrays(np.concatenate([yn, yn * yn, xn * yn]), g.to(y.dtype).numpy())
+        taps = g.detach().to(y.dtype).numpy()
+        moments = blur.blur_arrays(np.concatenate([yn, yn * yn, xn * yn]), taps)
         my, yy, xy = np.split(moments, 3)
         mx = mu_x.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
         xxn = xx.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
         ssim_mean, cs_mean = np.empty(B * C, yn.dtype), np.empty(B * C, yn.dtype)
         _ssim_means(mx, xxn, my, yy, xy, c1, c2, ssim_mean, cs_mean)
-        ctx.saved = (yn, xn, mx, xxn, my, yy, xy, g.to(y.dtype).numpy(), c1, c2, (B, C))
+        ctx.saved = (yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C))
         return torch.from_numpy(ssim_mean).reshape(B, C), torch.from_numpy(cs_mean).reshape(B, C)
 
     @staticmethod
     def backward(ctx, g_ssim: Tensor, g_cs: Tensor):
         yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C) = ctx.saved
         dtype = yn.dtype
-        gs = np.zeros(B * C, dtype) if g_ssim is None else g_ssim.reshape(-1).to(torch.float64).numpy().astype(dtype)
-        gc = np.zeros(B * C, dtype) if g_cs is None else g_cs.reshape(-1).to(torch.float64).numpy().astype(dtype)
+        gs = np.zeros(B * C, dtype) if g_ssim is None else g_ssim.reshape(-1).numpy().astype(dtype)
+        gc = np.zeros(B * C, dtype) if g_cs is None else g_cs.reshape(-1).numpy().astype(dtype)
         g_moments = np.empty((3 * B * C,) + my.shape[1:], dtype)
         g_my, g_yy, g_xy = np.split(g_moments, 3)
         _ssim_means_grad(mx, xxn, my, yy, xy, c1, c2, gs, gc, g_my, g_yy, g_xy)
