@@ -3,7 +3,8 @@
 P^S = backproject(D^S, M^P, K) and P^R = backproject(D^R, M^R, K) in camera space (metres). Nearest neighbours are
 found without gradient (a SciPy KD-tree on CPU, a chunked ``cdist`` on other devices); the distances to them are
 differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap with a
-seeded generator. Two optional robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor
+seeded generator; the rendered one by pixel (:func:`sample_pixels`), so that a silhouette one pixel larger changes the
+sample by a point, not all of it. Two optional robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor
 points farther than it from the median observed point (M^P pixels that spill onto a background lie farther from the
 object than the object is large), and ``max_distance`` drops pairs farther apart than it.
 """
@@ -11,13 +12,15 @@ object than the object is large), and ``max_distance`` drops pairs farther apart
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 from torch import Tensor
 
 from ..geometry import backproject_depth
 
-__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "SensorCloud", "sensor_clouds", "within_extent"]
+__all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "SensorCloud", "sensor_clouds", "within_extent",
+           "sample_pixels"]
 
 
 def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
@@ -58,20 +61,40 @@ def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None, tr
     return total
 
 
-def _subsample(points: Tensor, cap: int, generator: torch.Generator) -> Tensor:
-    if len(points) <= cap:
-        return points
-    idx = torch.randperm(len(points), generator=generator)[:cap].to(points.device)
-    return points[idx]
+@lru_cache(maxsize=16)
+def _pixel_keys(height: int, width: int, seed: int, device: str) -> Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randperm(height * width, generator=gen).reshape(height, width).to(device)
+
+
+def sample_pixels(valid: Tensor, cap: int, seed: int = 0) -> Tensor:
+    """At most ``cap`` of the True pixels of ``valid`` ``(H, W)``: those with the smallest keys of a seeded random
+    permutation of the image's pixels (all of them when there are at most ``cap``).
+
+    A pixel's key depends only on its place and the seed, so a mask one pixel larger or smaller changes the sample by
+    at most two pixels. Drawing ``cap`` of the mask's pixel list at random instead draws a new sample whenever the
+    count changes, and the loss jumps with it.
+    """
+    if int(valid.sum()) <= cap:
+        return valid
+    keys = _pixel_keys(valid.shape[0], valid.shape[1], seed, str(valid.device))
+    threshold = torch.kthvalue(keys[valid], cap).values  # keys are distinct: exactly cap pixels pass
+    return valid & (keys <= threshold)
+
+
+def _within_extent_mask(points: Tensor, max_extent: float | None) -> Tensor | None:
+    """Which of the points ``(N, 3)`` are within ``max_extent`` of their median (None: all)."""
+    if max_extent is None or len(points) == 0:
+        return None
+    keep = (points - points.median(dim=0).values).norm(dim=1) <= max_extent
+    return keep if keep.any() else None
 
 
 def within_extent(points: Tensor, max_extent: float | None) -> Tensor:
     """The points of ``(N, 3)`` no farther than ``max_extent`` (metres) from their coordinate-wise median; all of them
     when ``max_extent`` is None or none would be left. The median lies on the object while most points do."""
-    if max_extent is None or len(points) == 0:
-        return points
-    keep = (points - points.median(dim=0).values).norm(dim=1) <= max_extent
-    return points[keep] if keep.any() else points
+    keep = _within_extent_mask(points, max_extent)
+    return points if keep is None else points[keep]
 
 
 @dataclass
@@ -87,14 +110,21 @@ def sensor_clouds(
     max_extent: float | None = None,
 ) -> list[SensorCloud]:
     """P^S = backproject(D^S, M^P, K) per image of the batch, :func:`within_extent` ``max_extent``, subsampled to
-    ``max_points`` (seeded)."""
+    ``max_points`` by :func:`sample_pixels` with ``seed``: at a pose that fits, both clouds then hold the same
+    pixels' points, rather than two independent samples of the surface, whose nearest-neighbour distances a small
+    turn can shorten."""
     B = sensor_depth.shape[0]
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
     out = []
     for i in range(B):
-        gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
-        observed = within_extent(backproject_depth(sensor_depth[i], Ks[i], target_mask[i] > 0.5).detach(), max_extent)
-        pts = _subsample(observed, max_points, gen)
+        depth = sensor_depth[i].detach()
+        valid = (target_mask[i] > 0.5) & (depth > 0)
+        keep = _within_extent_mask(backproject_depth(depth, Ks[i], valid), max_extent)
+        if keep is not None:  # the points are in row-major pixel order, as the pixels of `valid`
+            valid = valid.clone()
+            valid[valid.clone()] = keep
+        # the same pixels as the rendered cloud's sample where both surfaces are seen (sample_pixels, same seed)
+        pts = backproject_depth(depth, Ks[i], sample_pixels(valid, max_points, seed))
         tree = None
         if pts.device.type == "cpu" and len(pts):
             from scipy.spatial import cKDTree
@@ -139,12 +169,13 @@ def geom_loss(
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
     out = []
     for i in range(B):
-        gen = torch.Generator().manual_seed(seed)  # per image: a result does not depend on its place in the batch
         ps, tree = sensor[i].points, sensor[i].tree
-        pr = backproject_depth(rendered_depth[i], Ks[i], rendered_mask[i] > 0.5)
+        # per image (a result does not depend on its place in the batch), and by pixel (sample_pixels)
+        rendered = sample_pixels((rendered_mask[i] > 0.5) & (rendered_depth[i] > 0), max_points, seed)
+        pr = backproject_depth(rendered_depth[i], Ks[i], rendered)
         if len(ps) == 0 or len(pr) == 0:
             out.append(rendered_depth.new_zeros(()) + 0.0 * rendered_depth[i].sum())
             continue
-        out.append(chamfer_distance(ps, _subsample(pr, max_points, gen), max_distance, tree_a=tree))
+        out.append(chamfer_distance(ps, pr, max_distance, tree_a=tree))
     return torch.stack(out)
 

@@ -110,3 +110,30 @@ def test_max_extent_drops_a_mask_spill_onto_the_background():
     assert len(cloud) == 32 * 32 and torch.allclose(cloud[:, 2], torch.tensor(0.6))
     # nothing is dropped from a cloud that lies within the extent
     assert len(sensor_clouds(sensor, obj, K, 10_000, max_extent=0.1)[0].points) == 32 * 32
+
+
+def test_sample_pixels_keeps_cap_pixels_and_moves_by_at_most_two_when_the_mask_gains_one():
+    from poserefine.losses.geometric import sample_pixels
+
+    valid = torch.zeros(64, 64, dtype=torch.bool)
+    valid[10:50, 12:52] = True  # 1600 pixels
+    sample = sample_pixels(valid, 300, seed=2)
+    assert int(sample.sum()) == 300 and not bool((sample & ~valid).any())
+    assert torch.equal(sample, sample_pixels(valid, 300, seed=2))  # deterministic
+    assert not torch.equal(sample, sample_pixels(valid, 300, seed=3))  # the seed chooses
+    assert torch.equal(sample_pixels(valid, 5000), valid)  # fewer pixels than the cap: all of them
+    for r, c in ((9, 20), (30, 52), (50, 51)):  # one pixel more, anywhere on the outline
+        grown = valid.clone()
+        grown[r, c] = True
+        changed = int((sample_pixels(grown, 300, seed=2) ^ sample).sum())
+        assert changed <= 2, changed
+
+
+def test_equal_surfaces_in_equal_masks_give_zero_chamfer_after_subsampling():
+    """Both clouds are sampled at the same pixels: the same depth in the same mask is a chamfer distance of 0, not
+    the distance between two independent samples of one surface."""
+    sensor, _, mask = _random_depths(1, 64, 0)
+    loss = geom_loss(sensor, mask.float(), sensor.clone(), mask, K, max_points=500)
+    assert float(loss[0]) == 0.0
+    # and the sample does thin the clouds: another seed is another sample, still 0
+    assert float(geom_loss(sensor, mask.float(), sensor.clone(), mask, K, max_points=500, seed=9)[0]) == 0.0
