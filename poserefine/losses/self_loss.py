@@ -77,6 +77,7 @@ class SensorCache:
     features: list[Tensor] | None = None
     soft_target: Tensor | None = None
     occlusion_tolerance: float | None = None
+    geom_max_points: int | None = None
 
     def select(self, rows: list[int]) -> "SensorCache":
         """The cache of the images ``rows`` of the batch (each image's entries are its own)."""
@@ -92,6 +93,7 @@ class SensorCache:
             features=None if self.features is None else [pick(f) for f in self.features],
             soft_target=pick(self.soft_target),
             occlusion_tolerance=self.occlusion_tolerance,
+            geom_max_points=self.geom_max_points,
         )
 
 
@@ -155,16 +157,19 @@ class SelfLoss(nn.Module):
     @torch.no_grad()
     def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0,
                 geom_max_extent: float | None = None, occlusion_tolerance: float | None = None,
-                silhouette_sigma: float | None = None) -> SensorCache:
+                silhouette_sigma: float | None = None, geom_max_points: int | None = None) -> SensorCache:
         """Precompute the sensor side (Lab a/b, MS-SSIM pyramid, point clouds with KD-trees, AlexNet features, the
         soft target mask).
 
         ``geom_max_extent``, ``occlusion_tolerance``: for this window instead of the module's (e.g. multiples of this
         object's diameter). ``silhouette_sigma``: the render blur of this window (squared window pixels) for the soft
-        target, when it is not the module's (a coarse window). The MS-SSIM pyramid has as many of the five levels as
-        the window holds (:func:`~.msssim.levels_that_fit`: all five from 161 px).
+        target, when it is not the module's (a coarse window). ``geom_max_points``: the cap on both L_geom clouds in
+        this window instead of the module's (a coarse window, with fewer pixels, samples its surfaces as densely with
+        fewer points). The MS-SSIM pyramid has as many of the five levels as the window holds
+        (:func:`~.msssim.levels_that_fit`: all five from 161 px).
         """
         sigma = self.silhouette_sigma if silhouette_sigma is None else silhouette_sigma
+        cap = self.geom_max_points if geom_max_points is None else geom_max_points
         extent = self.geom_max_extent if geom_max_extent is None else geom_max_extent
         tolerance = self.occlusion_tolerance if occlusion_tolerance is None else occlusion_tolerance
         active = self.active_terms(sensor_depth is not None)
@@ -173,11 +178,12 @@ class SelfLoss(nn.Module):
             ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
             pyramid=(reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:])))
                      if "ms_ssim" in active else None),
-            clouds=sensor_clouds(sensor_depth, target_mask, K, self.geom_max_points, seed, extent) if "geom" in active else None,
+            clouds=sensor_clouds(sensor_depth, target_mask, K, cap, seed, extent) if "geom" in active else None,
             features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
             soft_target=soft_target_mask(target_mask, sigma, self.silhouette_band)
             if "mask" in active and self.soft_mask_target else None,
             occlusion_tolerance=tolerance if sensor_depth is not None else None,
+            geom_max_points=cap,
         )
 
     def forward(
@@ -225,7 +231,7 @@ class SelfLoss(nn.Module):
                     raise ValueError("the cache was prepared without sensor depth: the geometric term needs its clouds")
                 terms[term] = geom_loss(
                     x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
-                    self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
+                    cache.geom_max_points or self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
                 )
             if timings is not None:
                 timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start

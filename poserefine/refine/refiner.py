@@ -51,6 +51,9 @@ __all__ = ["RefineConfig", "RefineResult", "Refiner", "GroundTruth", "StepSchedu
 
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
+# The coarse window samples L_geom's clouds as densely (points per window pixel) as the full-size one: its cap is
+# geom_max_points scaled by the windows' pixel areas (500 for 128 against 256 px), never below this.
+COARSE_MIN_GEOM_POINTS = 250
 
 Status = Literal["completed", "converged", "pruned", "diverged", "empty-render", "out-of-frame"]
 
@@ -117,7 +120,8 @@ class RefineConfig:
         coarse_crop_size: side of the coarse window of the first stage (module doc), pixels; None: ``crop_size``
             throughout. Used only with a ``schedule`` (it decides when to move on).
         crop_scale: window side relative to the box of M^P and the initial silhouette (:func:`.window.window_box`).
-        geom_max_points: cap on each L_geom point cloud.
+        geom_max_points: cap on each L_geom point cloud in the full-size window (the coarse window's:
+            :attr:`coarse_geom_max_points`).
         geom_max_distance: L_geom outlier threshold, metres (None: none).
         geom_extent: L_geom keeps the observed points within this many **object diameters** of their median (None:
             all, as in the paper); the loss gets it in metres as ``geom_max_extent``.
@@ -189,6 +193,16 @@ class RefineConfig:
         """The coarse window's side the refiner uses: ``coarse_crop_size``, or None without a schedule (nothing
         would tell it when to move on) or in runs too short to finish at full size (:attr:`last_coarse_iter`)."""
         return self.coarse_crop_size if self.last_coarse_iter is not None else None
+
+    @property
+    def coarse_geom_max_points(self) -> int | None:
+        """L_geom's cap on each cloud in the coarse window (None without one): ``geom_max_points`` scaled by the
+        windows' pixel areas, at least ``COARSE_MIN_GEOM_POINTS`` and at most ``geom_max_points``."""
+        coarse = self.coarse_size_used
+        if coarse is None:
+            return None
+        scaled = round(self.geom_max_points * (coarse / self.crop_size) ** 2)
+        return min(self.geom_max_points, max(COARSE_MIN_GEOM_POINTS, scaled))
 
     @property
     def last_coarse_iter(self) -> int | None:
@@ -648,16 +662,17 @@ class Refiner:
         scaled to the coarse pixels, so the silhouette is the same in the image."""
         cfg = self.config
 
-        def stage(size: int, sigma: float | None) -> ComparisonWindow:
+        def stage(size: int, sigma: float | None, points: int | None = None) -> ComparisonWindow:
             return ComparisonWindow.from_frame(
                 frame, [h.target_mask for h in hyps], init_masks, size, cfg.crop_scale, loss, cfg.seed,
-                geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma)
+                geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma,
+                geom_max_points=points)
 
         stages = {"fine": stage(cfg.crop_size, cfg.sigma)}
         coarse = cfg.coarse_size_used
         if coarse is not None:
             base = DIBR_SIGMA_PX2 if cfg.sigma is None else cfg.sigma
-            stages["coarse"] = stage(coarse, base * (coarse / cfg.crop_size) ** 2)
+            stages["coarse"] = stage(coarse, base * (coarse / cfg.crop_size) ** 2, cfg.coarse_geom_max_points)
             for h in hyps:
                 h.stage = "coarse"
         return stages

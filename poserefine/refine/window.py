@@ -175,6 +175,7 @@ class ComparisonWindow:
         device: str | torch.device = "cpu",
         occlusion_tolerance: float | None = None,
         silhouette_sigma: float | None = None,
+        geom_max_points: int | None = None,
     ) -> "ComparisonWindow":
         """Windows of one numpy frame, cropped with cv2 (``crop_image``).
 
@@ -191,6 +192,7 @@ class ComparisonWindow:
             silhouette_sigma: the render blur of these windows in squared window pixels, rendered by
                 :func:`compare` and used for the loss's soft target (None: the renderer's default and the loss's
                 own setting).
+            geom_max_points: the cap on L_geom's clouds in these windows (None: the loss's own).
         """
         inits = init_masks if init_masks is not None else [None] * len(target_masks)
         boxes = [window_box(mask_bbox(m), None if i is None else mask_bbox(i), crop_scale) for m, i in zip(target_masks, inits)]
@@ -203,7 +205,8 @@ class ComparisonWindow:
         if frame.depth is not None:
             depth = torch.stack([torch.as_tensor(crop_image(frame.depth, box, size, nearest=True), **f32) for box in boxes])
         cache = loss.prepare(rgb, target, depth, K_win, seed, geom_max_extent=geom_max_extent,
-                             occlusion_tolerance=occlusion_tolerance, silhouette_sigma=silhouette_sigma)
+                             occlusion_tolerance=occlusion_tolerance, silhouette_sigma=silhouette_sigma,
+                             geom_max_points=geom_max_points)
         return cls(boxes, size, K_win, rgb, target, depth, cache, silhouette_sigma)
 
     @classmethod

@@ -89,3 +89,16 @@ def test_a_per_call_extent_with_a_cache_is_refused(perceptual):
     cache = loss.prepare(x.sensor_rgb, x.target_mask, x.sensor_depth, x.K)
     with pytest.raises(ValueError, match="geom_max_extent"):
         loss(x, cache=cache, geom_max_extent=EXTENT)
+
+
+def test_a_per_window_point_cap_equals_a_module_with_that_cap(perceptual):
+    """``prepare(geom_max_points=N)`` caps both clouds of that window at N: the same loss as a module built with N."""
+    x = _inputs(True)
+    loss = SelfLoss(LossWeights().only("geom"), perceptual, geom_max_points=300)
+    small = SelfLoss(LossWeights().only("geom"), perceptual, geom_max_points=60)
+    cache = loss.prepare(x.sensor_rgb, x.target_mask, x.sensor_depth, x.K, 3, geom_max_points=60)
+    assert all(len(c.points) <= 60 for c in cache.clouds)
+    capped = loss(x, seed=3, cache=cache)
+    _assert_same(capped, small(x, seed=3))
+    assert not torch.equal(capped[1]["geom"], loss(x, seed=3)[1]["geom"])  # the cap had an effect
+    assert cache.select([0]).geom_max_points == 60

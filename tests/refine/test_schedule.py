@@ -11,7 +11,7 @@ from poserefine.errors import InputError
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.losses import LossWeights
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
-from poserefine.refine.refiner import _Hypothesis
+from poserefine.refine.refiner import COARSE_MIN_GEOM_POINTS, _Hypothesis
 
 
 def _feed(losses, schedule, stage="fine"):
@@ -84,6 +84,26 @@ def test_the_last_two_schedule_windows_are_always_at_full_size(case):
     short = dataclasses.replace(cfg, iters=8)
     assert short.coarse_size_used is None
     assert {e["stage"] for e in Refiner(short).refine(frame, mesh, init, mask).iterations} == {"fine"}
+
+
+def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(case):
+    """L_geom's cap in the coarse window is the full-size cap scaled by the pixel areas (a quarter at half the side),
+    never below COARSE_MIN_GEOM_POINTS nor above the full-size cap."""
+    frame, mesh, inst, mask = case
+    cfg = RefineConfig(iters=40, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
+                       geom_max_points=1200, hypotheses=1)
+    refiner = Refiner(cfg)
+    loss, _ = refiner._loss_for(mesh)
+    hyp = _Hypothesis("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
+    stages = refiner._stages(frame, [hyp], mask[None], loss, None, None)
+    assert cfg.coarse_geom_max_points == 300
+    assert stages["fine"].cache.geom_max_points == 1200 and stages["coarse"].cache.geom_max_points == 300
+    assert len(stages["fine"].cache.clouds[0].points) == 1200  # the object has more observed points than either cap
+    assert len(stages["coarse"].cache.clouds[0].points) == 300
+    low = Refiner(dataclasses.replace(cfg, geom_max_points=400))
+    assert low._stages(frame, [hyp], mask[None], loss, None, None)["coarse"].cache.geom_max_points == COARSE_MIN_GEOM_POINTS
+    tiny = Refiner(dataclasses.replace(cfg, geom_max_points=100))
+    assert tiny._stages(frame, [hyp], mask[None], loss, None, None)["coarse"].cache.geom_max_points == 100
 
 
 def test_a_coarse_window_must_be_smaller_than_the_window():

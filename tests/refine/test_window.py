@@ -128,7 +128,8 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
     t = torch.as_tensor(inst.pose.t, dtype=torch.float32)[None]
     # the refiner's window: M^P joined with the initial silhouette
     window = ComparisonWindow.from_frame(frame, [mask], [_silhouette(rmesh, R, t, frame)], size, cfg.crop_scale,
-                                         refiner.loss, cfg.seed, silhouette_sigma=sigma)
+                                         refiner.loss, cfg.seed, silhouette_sigma=sigma,
+                                         geom_max_points=cfg.coarse_geom_max_points)
     assert window.boxes == [res.crop_box]
     timings: dict[str, float] = {}
     total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", timings=timings)
