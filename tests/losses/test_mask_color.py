@@ -86,3 +86,37 @@ def test_ab_loss_on_the_rendered_mask_only_equals_the_full_conversion():
     (g_part,) = torch.autograd.grad(part.sum(), rendered)
     assert torch.allclose(full, part, atol=1e-12)
     assert torch.allclose(g_full * mask[:, None], g_part, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_ab_loss_equals_kornias_conversion(dtype):
+    """With the sensor's a, b prepared and the render's mask, the compiled loops give kornia's loss and gradient,
+    also for colours outside [0, 1] (clamped, no gradient) and for several images at once."""
+    from poserefine.losses.color import _compiled_ab_usable
+
+    gen = torch.Generator().manual_seed(1)
+    mask = torch.rand(2, 20, 24, generator=gen) > 0.6
+    rendered = (torch.rand(2, 3, 20, 24, generator=gen, dtype=dtype) * 1.2 - 0.1) * mask[:, None]
+    sensor = torch.rand(2, 3, 20, 24, generator=gen, dtype=dtype)
+    target = (torch.rand(2, 20, 24, generator=gen) > 0.5).to(dtype)
+    sensor_ab = rgb_to_ab(sensor)
+    assert _compiled_ab_usable(rendered, sensor_ab, mask)
+    a, b = rendered.clone().requires_grad_(True), rendered.clone().requires_grad_(True)
+    tensor_ops = ab_loss(sensor, a, target, None, mask)  # without the prepared a, b: kornia's path
+    compiled = ab_loss(sensor, b, target, sensor_ab, mask)
+    weights = torch.tensor([0.7, -1.3], dtype=dtype)
+    (g_a,) = torch.autograd.grad((tensor_ops * weights).sum(), a)
+    (g_b,) = torch.autograd.grad((compiled * weights).sum(), b)
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    assert torch.allclose(tensor_ops, compiled, atol=tol, rtol=0) and compiled.dtype == dtype
+    assert torch.allclose(g_a, g_b, atol=tol * 0.1, rtol=0) and float(g_b.abs().max()) > 1e-3
+
+
+def test_compiled_ab_loss_gradcheck():
+    gen = torch.Generator().manual_seed(2)
+    mask = torch.rand(1, 8, 8, generator=gen) > 0.3
+    sensor = torch.rand(1, 3, 8, 8, generator=gen, dtype=torch.float64)
+    target = (torch.rand(1, 8, 8, generator=gen) > 0.4).double()
+    rendered = (torch.rand(1, 3, 8, 8, generator=gen, dtype=torch.float64) * 0.9 + 0.05).requires_grad_(True)
+    sensor_ab = rgb_to_ab(sensor)
+    assert torch.autograd.gradcheck(lambda x: ab_loss(sensor, x * mask[:, None], target, sensor_ab, mask), (rendered,))
