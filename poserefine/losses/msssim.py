@@ -134,16 +134,22 @@ def ssim_components(
 
 @blur.jit
 def _ssim_means(mx, xx, my, yy, xy, c1, c2, ssim_mean, cs_mean):  # pragma: no cover - compiled
+    # c1, c2 come in the arrays' dtype, and each row sums in it: float64 constants would turn every operation into
+    # a float64 one (half the vector width); rows are short enough for float32 sums
     n_img, H, W = mx.shape
+    zero = c1 - c1
     for n in range(n_img):
         s_sum, c_sum = 0.0, 0.0
         for h in range(H):
+            s_row, c_row = zero, zero
             for w in range(W):
                 a, b = mx[n, h, w], my[n, h, w]
-                cs = (2.0 * (xy[n, h, w] - a * b) + c2) / (xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2)
-                lum = (2.0 * a * b + c1) / (a * a + b * b + c1)
-                s_sum += lum * cs
-                c_sum += cs
+                cs = (2 * (xy[n, h, w] - a * b) + c2) / (xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2)
+                lum = (2 * a * b + c1) / (a * a + b * b + c1)
+                s_row += lum * cs
+                c_row += cs
+            s_sum += s_row
+            c_sum += c_row
         ssim_mean[n] = s_sum / (H * W)
         cs_mean[n] = c_sum / (H * W)
 
@@ -152,23 +158,23 @@ def _ssim_means(mx, xx, my, yy, xy, c1, c2, ssim_mean, cs_mean):  # pragma: no c
 def _ssim_means_grad(mx, xx, my, yy, xy, c1, c2, g_ssim, g_cs, g_my, g_yy, g_xy):  # pragma: no cover - compiled
     n_img, H, W = mx.shape
     for n in range(n_img):
-        gs, gc = g_ssim[n] / (H * W), g_cs[n] / (H * W)
+        gs, gc = g_ssim[n] / (H * W), g_cs[n] / (H * W)  # the arrays' dtype, as c1 and c2 (see _ssim_means)
         for h in range(H):
             for w in range(W):
                 a, b = mx[n, h, w], my[n, h, w]
-                num1 = 2.0 * (xy[n, h, w] - a * b) + c2
+                num1 = 2 * (xy[n, h, w] - a * b) + c2
                 den1 = xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2
-                num2 = 2.0 * a * b + c1
+                num2 = 2 * a * b + c1
                 den2 = a * a + b * b + c1
                 cs, lum = num1 / den1, num2 / den2
                 d_cs = gs * lum + gc  # d loss / d cs at this pixel
                 d_lum = gs * cs
-                d_sxy = d_cs * 2.0 / den1  # cs = (2 sxy + c2) / (sxx + syy + c2)
+                d_sxy = d_cs * 2 / den1  # cs = (2 sxy + c2) / (sxx + syy + c2)
                 d_syy = -d_cs * cs / den1
                 # sxy = xy - a b, syy = yy - b^2, lum = (2 a b + c1) / (a^2 + b^2 + c1)
                 g_xy[n, h, w] = d_sxy
                 g_yy[n, h, w] = d_syy
-                g_my[n, h, w] = -a * d_sxy - 2.0 * b * d_syy + d_lum * (2.0 * a - 2.0 * b * lum) / den2
+                g_my[n, h, w] = -a * d_sxy - 2 * b * d_syy + d_lum * (2 * a - 2 * b * lum) / den2
 
 
 class _CompiledSsim(torch.autograd.Function):
@@ -185,6 +191,7 @@ class _CompiledSsim(torch.autograd.Function):
         mx = mu_x.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
         xxn = xx.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
         ssim_mean, cs_mean = np.empty(B * C, yn.dtype), np.empty(B * C, yn.dtype)
+        c1, c2 = yn.dtype.type(c1), yn.dtype.type(c2)  # the constants in the images' precision (see _ssim_means)
         _ssim_means(mx, xxn, my, yy, xy, c1, c2, ssim_mean, cs_mean)
         ctx.saved = (yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C))
         return torch.from_numpy(ssim_mean).reshape(B, C), torch.from_numpy(cs_mean).reshape(B, C)
