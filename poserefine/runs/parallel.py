@@ -3,11 +3,13 @@
 Why processes with one thread each: the refinement loop is many small torch ops, and on a busy machine several
 OpenMP threads per process spin against each other (a render then takes ~1 s instead of ~30 ms). One thread per
 process and one process per core scales instead. Workers are spawned (not forked), so that no torch or OpenMP
-thread state is inherited.
+thread state is inherited. A worker leaves without the interpreter's teardown (about 1 s with torch loaded, which the
+batch would wait for at its end): its results are sent by then.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 from collections import deque
 import sys
@@ -39,8 +41,20 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"warning: {message}", file=sys.stderr)
 
 
+def _exit_at_once() -> None:
+    """A worker's last step (the first of its exit handlers to run): flush and leave, skipping the teardown of the
+    interpreter; the pool has its results, sent synchronously, and multiprocessing's own exit step has run."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a closed stream must not keep the worker alive
+            pass
+    os._exit(0)
+
+
 def _init_worker(threads: int, initializer: Callable[[], None] | None) -> None:
     warnings.showwarning = _show_warning  # one line per warning, as the CLI prints them
+    atexit.register(_exit_at_once)
     set_threads(threads)
     if initializer is not None:
         initializer()
