@@ -4,9 +4,11 @@ Usage: python benchmarks/batch_workers.py [--n 12] [--iters 50]
 
 Refines ``--n`` perturbed ground-truth instances of the bundled sample (15 deg / 20 mm, the study's starts) with
 ``--workers 1`` and with ``--workers 2`` (one torch thread each), and prints wall seconds, instances per second and
-the 2 / 1 ratio; then the seconds a fresh worker takes to start (spawn, imports) and to run its first instance
-(mesh and renderer caches) beyond the steady per-instance time. Measure on an otherwise idle machine: the load
-average is printed.
+the 2 / 1 ratio; then the seconds a fresh interpreter takes to import the batch code (what each spawned worker pays
+first). Last, the ceiling of this machine: the same instances split in two halves, each refined by its own
+``--workers 1`` process, both at once: no pool, no scheduling, only two busy processes. When those two together are
+no faster than ``--workers 2``, the rest of the gap to 2x is the machine's (two virtual cores that slow each other
+down), not the pool's. Measure on an otherwise idle machine: the load average is printed.
 """
 
 from __future__ import annotations
@@ -23,12 +25,25 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "ycbv-real"
 
 
+def _batch_command(init_csv: Path, workers: int, iters: int, out: Path) -> list[str]:
+    return [sys.executable, "-m", "poserefine.cli.main", "batch", str(SAMPLE), "--init", str(init_csv), "--workers",
+            str(workers), "--threads", "1", "--iters", str(iters), "--schedule", "constant", "--max-per-object",
+            "1000", "--out", str(out)]
+
+
 def batch_seconds(init_csv: Path, workers: int, iters: int, out: Path) -> float:
-    cmd = [sys.executable, "-m", "poserefine.cli.main", "batch", str(SAMPLE), "--init", str(init_csv), "--workers",
-           str(workers), "--threads", "1", "--iters", str(iters), "--schedule", "constant", "--max-per-object", "1000",
-           "--out", str(out)]
     start = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(_batch_command(init_csv, workers, iters, out), check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def two_halves_seconds(halves: list[Path], iters: int, out: Path) -> float:
+    """Wall seconds of two ``--workers 1`` batches, one per half of the instances, run at the same time."""
+    start = time.perf_counter()
+    procs = [subprocess.Popen(_batch_command(csv, 1, iters, out / f"half{k}"), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL) for k, csv in enumerate(halves)]
+    if any(p.wait() != 0 for p in procs):
+        raise RuntimeError("a half batch failed")
     return time.perf_counter() - start
 
 
@@ -44,7 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
         init_csv = Path(tmp) / "init.csv"
-        write_results_csv(init_csv, perturbed_estimates(ds, args.n, 15.0, 20.0, seed=0))
+        estimates = perturbed_estimates(ds, args.n, 15.0, 20.0, seed=0)
+        write_results_csv(init_csv, estimates)
+        halves = [Path(tmp) / "half0.csv", Path(tmp) / "half1.csv"]
+        for k, half in enumerate(halves):  # alternate instances: each half has as many of each object
+            write_results_csv(half, estimates[k::2])
         start = time.perf_counter()
         subprocess.run([sys.executable, "-c", "import poserefine.runs.batch, poserefine.render"], check=True)
         imports = time.perf_counter() - start
@@ -57,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         print(f"2 workers / 1 worker: {rates[2] / rates[1]:.2f}x; a fresh interpreter importing the batch code: "
               f"{imports:.1f} s ({os.cpu_count()} CPUs)")
+        load = os.getloadavg()[0]
+        seconds = two_halves_seconds(halves, args.iters, Path(tmp))
+        print(f"ceiling, two --workers 1 processes with half the instances each, at once: {seconds:6.1f} s, "
+              f"{args.n / seconds / rates[1]:.2f}x of 1 worker (load average before {load:.2f})", flush=True)
     return 0
 
 
