@@ -77,7 +77,9 @@ def _drift(pose: Pose) -> tuple[float, float]:
 # because where the loss is this flat the end point depends on rounding: the compiled MS-SSIM loops agree with the
 # matrix form to 6 digits in the loss and its gradient here, yet from starts 1e-6..1e-4 rad off the truth the runs end
 # 0.15-0.50 deg away with them and 0.11-0.25 deg with the matrix form (the paper's objective turns it 3.5 deg).
-@pytest.mark.parametrize("terms, max_mm, max_deg", [(("mask",), 2.0, 0.5), (("geom",), 1.0, 0.5), (("ab",), 3.0, 0.5),
+# Colour alone: 3.5 mm, for the same reason along z: from the truth and starts 1e-6..1e-4 rad off it, the last pose
+# ends 2.56-3.30 mm away with kornia's conversion and 2.60-3.22 mm with the compiled L_ab (the same loss to 6e-8).
+@pytest.mark.parametrize("terms, max_mm, max_deg", [(("mask",), 2.0, 0.5), (("geom",), 1.0, 0.5), (("ab",), 3.5, 0.5),
                                                     (("mask", "ab", "ms_ssim", "geom"), 1.0, 0.6)])
 def test_unbiased_objective_stays_at_the_truth_of_an_occluded_object(scene, brick, terms, max_mm, max_deg):
     for noise in (0.0, 0.002):
