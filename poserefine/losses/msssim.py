@@ -104,13 +104,18 @@ def reference_pyramid(x: Tensor, levels: int = len(MS_SSIM_WEIGHTS)) -> Referenc
 
 def ssim_components(
     x: Tensor, y: Tensor, g: Tensor, data_range: float = 1.0, mu_x: Tensor | None = None, xx: Tensor | None = None,
-    compiled: bool | None = None,
+    compiled: bool | None = None, support: np.ndarray | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Mean SSIM (l * cs) and mean contrast-structure term cs per image and channel, ``(B, C)`` each.
 
     ``mu_x`` and ``xx`` (the blurred ``x`` and ``x * x``) may be given when ``x`` is fixed. Then, on CPU, compiled
     loops replace the two dozen element-wise tensor ops and their autograd nodes (``compiled``: None = whenever they
     can; False: tensor ops; the same values either way). The gradient flows into ``y`` only in that case.
+
+    ``support``: ``(B, 4)`` int rows ``[r0, r1)`` and columns ``[c0, c1)`` per image outside which ``y`` is 0 and a
+    constant of the caller (a render off its silhouette). The compiled loops then blur and differentiate only the
+    window positions that see the box: the same values, and the gradient in ``y`` exact inside the box and 0 outside
+    it. The tensor ops ignore it (their gradient is exact everywhere).
     """
     c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
     usable = (mu_x is not None and xx is not None and not x.requires_grad and blur.compiled_for(y) and y.ndim == 4
@@ -120,7 +125,7 @@ def ssim_components(
     elif compiled and not usable:
         raise ValueError("compiled=True needs a fixed x with its moments, float CPU tensors and numba")
     if compiled:
-        return _CompiledSsim.apply(y, x, mu_x, xx, g, c1, c2)
+        return _CompiledSsim.apply(y, x, mu_x, xx, g, c1, c2, support)
     # one batched blur of the moments instead of separate convolutions
     if mu_x is None or xx is None:
         mu_x, mu_y, xx, yy, xy = blur_valid(torch.cat([x, y, x * x, y * y, x * y], 1), g).chunk(5, dim=1)
@@ -133,21 +138,42 @@ def ssim_components(
 
 
 @blur.jit
-def _ssim_means(mx, xx, my, yy, xy, c1, c2, ssim_mean, cs_mean):  # pragma: no cover - compiled
-    # c1, c2 come in the arrays' dtype, and each row sums in it: float64 constants would turn every operation into
-    # a float64 one (half the vector width); rows are short enough for float32 sums
+def _ssim_row_blank(mx, xx, c1, c2, w0, w1, zero):  # pragma: no cover - compiled
+    # SSIM and cs summed over positions w0 .. w1 of one row where y's moments are 0
+    s_row, c_row = zero, zero
+    for w in range(w0, w1):
+        a = mx[w]
+        cs = c2 / (xx[w] - a * a + c2)
+        s_row += c1 / (a * a + c1) * cs
+        c_row += cs
+    return s_row, c_row
+
+
+@blur.jit
+def _ssim_means(mx, xx, my, yy, xy, oa, pa, c1, c2, ssim_mean, cs_mean):  # pragma: no cover - compiled
+    # Means over the whole (n_img, H, W) output grid; the blurred moments of y are given on a region of it only,
+    # starting at (oa, pa): y's moments are 0 elsewhere. c1, c2 come in the arrays' dtype, and each row sums in it:
+    # float64 constants would turn every operation into a float64 one (half the vector width). Each row is split
+    # into its blank and its computed stretch, so the inner loops have no branch (they vectorise).
     n_img, H, W = mx.shape
+    _, Hr, Wr = my.shape
     zero = c1 - c1
     for n in range(n_img):
         s_sum, c_sum = 0.0, 0.0
         for h in range(H):
-            s_row, c_row = zero, zero
-            for w in range(W):
-                a, b = mx[n, h, w], my[n, h, w]
-                cs = (2 * (xy[n, h, w] - a * b) + c2) / (xx[n, h, w] - a * a + yy[n, h, w] - b * b + c2)
-                lum = (2 * a * b + c1) / (a * a + b * b + c1)
-                s_row += lum * cs
-                c_row += cs
+            if not (oa <= h < oa + Hr) or Wr == 0:
+                s_row, c_row = _ssim_row_blank(mx[n, h], xx[n, h], c1, c2, 0, W, zero)
+            else:
+                s_row, c_row = _ssim_row_blank(mx[n, h], xx[n, h], c1, c2, 0, pa, zero)
+                s_end, c_end = _ssim_row_blank(mx[n, h], xx[n, h], c1, c2, pa + Wr, W, zero)
+                s_row += s_end
+                c_row += c_end
+                r = h - oa
+                for j in range(Wr):
+                    a, b = mx[n, h, pa + j], my[n, r, j]
+                    cs = (2 * (xy[n, r, j] - a * b) + c2) / (xx[n, h, pa + j] - a * a + yy[n, r, j] - b * b + c2)
+                    s_row += (2 * a * b + c1) / (a * a + b * b + c1) * cs
+                    c_row += cs
             s_sum += s_row
             c_sum += c_row
         ssim_mean[n] = s_sum / (H * W)
@@ -155,10 +181,11 @@ def _ssim_means(mx, xx, my, yy, xy, c1, c2, ssim_mean, cs_mean):  # pragma: no c
 
 
 @blur.jit
-def _ssim_means_grad(mx, xx, my, yy, xy, c1, c2, g_ssim, g_cs, g_my, g_yy, g_xy):  # pragma: no cover - compiled
+def _ssim_means_grad(mx, xx, my, yy, xy, count, c1, c2, g_ssim, g_cs, g_my, g_yy, g_xy):  # pragma: no cover
+    # on a region of the output grid (all arrays cut to it); ``count`` = the whole grid's pixels (the means' divisor)
     n_img, H, W = mx.shape
     for n in range(n_img):
-        gs, gc = g_ssim[n] / (H * W), g_cs[n] / (H * W)  # the arrays' dtype, as c1 and c2 (see _ssim_means)
+        gs, gc = g_ssim[n] / count, g_cs[n] / count  # the arrays' dtype, as c1 and c2 (see _ssim_means)
         for h in range(H):
             for w in range(W):
                 a, b = mx[n, h, w], my[n, h, w]
@@ -177,38 +204,75 @@ def _ssim_means_grad(mx, xx, my, yy, xy, c1, c2, g_ssim, g_cs, g_my, g_yy, g_xy)
                 g_my[n, h, w] = -a * d_sxy - 2 * b * d_syy + d_lum * (2 * a - 2 * b * lum) / den2
 
 
+def _regions(support: np.ndarray | None, B: int, H: int, W: int, k: int) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]:
+    """Per image: the support box ``(r0, r1, c0, c1)`` (the whole image without one) and the output positions whose
+    ``k x k`` window meets it, ``(oa, ob, pa, pb)`` (empty for an empty box)."""
+    Ho, Wo = H - k + 1, W - k + 1
+    out = []
+    for b in range(B):
+        r0, r1, c0, c1 = (0, H, 0, W) if support is None else (int(v) for v in support[b])
+        r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
+        if r1 <= r0 or c1 <= c0:
+            out.append(((0, 0, 0, 0), (0, 0, 0, 0)))
+            continue
+        out.append(((r0, r1, c0, c1), (max(0, r0 - k + 1), min(Ho, r1), max(0, c0 - k + 1), min(Wo, c1))))
+    return out
+
+
 class _CompiledSsim(torch.autograd.Function):
-    """:func:`ssim_components` for a fixed ``x`` (its blurred moments given) by compiled loops; gradient in ``y``."""
+    """:func:`ssim_components` for a fixed ``x`` (its blurred moments given) by compiled loops; gradient in ``y``,
+    on each image's support box (:func:`ssim_components`)."""
 
     @staticmethod
-    def forward(ctx, y: Tensor, x: Tensor, mu_x: Tensor, xx: Tensor, g: Tensor, c1: float, c2: float):
+    def forward(ctx, y: Tensor, x: Tensor, mu_x: Tensor, xx: Tensor, g: Tensor, c1: float, c2: float,
+                support: np.ndarray | None = None):
         B, C, H, W = y.shape
-        yn = y.detach().reshape(B * C, H, W).contiguous().numpy()
-        xn = x.detach().reshape(B * C, H, W).contiguous().numpy()
+        yn = y.detach().reshape(B, C, H, W).contiguous().numpy()
+        xn = x.detach().reshape(B, C, H, W).contiguous().numpy()
         taps = g.detach().to(y.dtype).numpy()
-        moments = blur.blur_arrays(np.concatenate([yn, yn * yn, xn * yn]), taps)
-        my, yy, xy = np.split(moments, 3)
-        mx = mu_x.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
-        xxn = xx.detach().reshape(B * C, *my.shape[1:]).contiguous().numpy()
-        ssim_mean, cs_mean = np.empty(B * C, yn.dtype), np.empty(B * C, yn.dtype)
+        k = taps.shape[0]
+        mx = mu_x.detach().reshape(B, C, H - k + 1, W - k + 1).contiguous().numpy()
+        xxn = xx.detach().reshape(B, C, H - k + 1, W - k + 1).contiguous().numpy()
         c1, c2 = yn.dtype.type(c1), yn.dtype.type(c2)  # the constants in the images' precision (see _ssim_means)
-        _ssim_means(mx, xxn, my, yy, xy, c1, c2, ssim_mean, cs_mean)
-        ctx.saved = (yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C))
-        return torch.from_numpy(ssim_mean).reshape(B, C), torch.from_numpy(cs_mean).reshape(B, C)
+        ssim_mean, cs_mean = np.empty((B, C), yn.dtype), np.empty((B, C), yn.dtype)
+        regions = _regions(support, B, H, W, k)
+        saved = []
+        for b, (_, (oa, ob, pa, pb)) in enumerate(regions):
+            ys, xs = yn[b, :, oa:ob + k - 1, pa:pb + k - 1], xn[b, :, oa:ob + k - 1, pa:pb + k - 1]
+            if ob > oa and pb > pa:
+                moments = blur.blur_arrays(np.concatenate([ys, ys * ys, xs * ys]), taps)
+            else:
+                moments = np.zeros((3 * C, 0, 0), yn.dtype)
+            my, yy, xy = np.split(moments, 3)
+            _ssim_means(mx[b], xxn[b], my, yy, xy, oa, pa, c1, c2, ssim_mean[b], cs_mean[b])
+            saved.append((my, yy, xy))
+        ctx.saved = (yn, xn, mx, xxn, saved, regions, taps, c1, c2)
+        return torch.from_numpy(ssim_mean), torch.from_numpy(cs_mean)
 
     @staticmethod
     def backward(ctx, g_ssim: Tensor, g_cs: Tensor):
-        yn, xn, mx, xxn, my, yy, xy, taps, c1, c2, (B, C) = ctx.saved
+        yn, xn, mx, xxn, saved, regions, taps, c1, c2 = ctx.saved
+        B, C, H, W = yn.shape
+        k = taps.shape[0]
         dtype = yn.dtype
-        gs = np.zeros(B * C, dtype) if g_ssim is None else g_ssim.reshape(-1).numpy().astype(dtype)
-        gc = np.zeros(B * C, dtype) if g_cs is None else g_cs.reshape(-1).numpy().astype(dtype)
-        g_moments = np.empty((3 * B * C,) + my.shape[1:], dtype)
-        g_my, g_yy, g_xy = np.split(g_moments, 3)
-        _ssim_means_grad(mx, xxn, my, yy, xy, c1, c2, gs, gc, g_my, g_yy, g_xy)
-        up = blur.blur_adjoint_arrays(g_moments, taps)
-        u_my, u_yy, u_xy = np.split(up, 3)
-        g_y = u_my + 2.0 * yn * u_yy + xn * u_xy  # the moments were y, y * y and x * y
-        return torch.from_numpy(g_y).reshape(B, C, *yn.shape[1:]), None, None, None, None, None, None
+        gs = np.zeros((B, C), dtype) if g_ssim is None else g_ssim.numpy().astype(dtype)
+        gc = np.zeros((B, C), dtype) if g_cs is None else g_cs.numpy().astype(dtype)
+        count = dtype.type((H - k + 1) * (W - k + 1))
+        g_y = np.zeros_like(yn)
+        for b, ((r0, r1, c0, c1_), (oa, ob, pa, pb)) in enumerate(regions):
+            if ob <= oa or pb <= pa:
+                continue  # nothing rendered: no gradient
+            my, yy, xy = saved[b]
+            g_moments = np.empty((3 * C,) + my.shape[1:], dtype)
+            g_my, g_yy, g_xy = np.split(g_moments, 3)
+            _ssim_means_grad(mx[b, :, oa:ob, pa:pb], xxn[b, :, oa:ob, pa:pb], my, yy, xy, count, c1, c2, gs[b], gc[b],
+                             g_my, g_yy, g_xy)
+            u_my, u_yy, u_xy = np.split(blur.blur_adjoint_arrays(g_moments, taps), 3)  # on rows oa .. ob + k - 1
+            # the moments were y, y * y and x * y; only the support box's pixels get their whole gradient here
+            rows, cols = slice(r0 - oa, r1 - oa), slice(c0 - pa, c1_ - pa)
+            ys, xs = yn[b, :, r0:r1, c0:c1_], xn[b, :, r0:r1, c0:c1_]
+            g_y[b, :, r0:r1, c0:c1_] = u_my[:, rows, cols] + 2.0 * ys * u_yy[:, rows, cols] + xs * u_xy[:, rows, cols]
+        return torch.from_numpy(g_y), None, None, None, None, None, None, None
 
 
 def _check_size(x: Tensor, levels: int) -> None:
@@ -223,12 +287,17 @@ def ms_ssim(
     data_range: float = 1.0,
     weights: tuple[float, ...] = MS_SSIM_WEIGHTS,
     x_pyramid: ReferencePyramid | None = None,
+    y_support: Tensor | None = None,
 ) -> Tensor:
     """MS-SSIM of two image batches.
 
     Args:
         x, y: ``(B, C, H, W)`` in ``[0, data_range]``, ``min(H, W) >= (11 - 1) * 2**(levels - 1) + 1``.
         x_pyramid: ``reference_pyramid(x)`` when ``x`` is fixed over many calls (same result, less work).
+        y_support: ``(B, H, W)`` bool, the pixels where ``y`` may be non-zero (a render's silhouette); ``y`` must be 0
+            elsewhere. With ``x_pyramid`` on CPU, the compiled loops then work on its bounding box at each level
+            (:func:`ssim_components`): the same value, and the gradient in ``y`` exact on the box (off it ``y`` is
+            the caller's constant, and its gradient is left incomplete).
 
     Returns:
         ``(B,)``, 1 for identical images.
@@ -240,10 +309,14 @@ def ms_ssim(
     g = gaussian_window(dtype=x.dtype, device=x.device)
     w = torch.tensor(weights, dtype=x.dtype, device=x.device)
     cs_levels = []
+    boxes = None if y_support is None or x_pyramid is None else _support_boxes(y_support)
     for level in range(levels):
         if x_pyramid is not None:
             x = x_pyramid.images[level]
-            ssim_mean, cs = ssim_components(x, y, g, data_range, x_pyramid.means[level], x_pyramid.squares[level])
+            ssim_mean, cs = ssim_components(x, y, g, data_range, x_pyramid.means[level], x_pyramid.squares[level],
+                                            support=boxes)
+            if boxes is not None:  # 2 x 2 pooling: a pixel of the next level sees rows 2i, 2i + 1
+                boxes = np.stack([boxes[:, 0] // 2, (boxes[:, 1] + 1) // 2, boxes[:, 2] // 2, (boxes[:, 3] + 1) // 2], 1)
         else:
             ssim_mean, cs = ssim_components(x, y, g, data_range)
         cs_levels.append(cs)
@@ -255,17 +328,31 @@ def ms_ssim(
     return torch.prod(terms ** w, -1).mean(1)
 
 
+def _support_boxes(mask: Tensor) -> np.ndarray:
+    """``(B, 4)`` int64 ``[r0, r1, c0, c1]``: the bounding box of each image's True pixels (empty: all zeros)."""
+    m = mask.detach().bool().cpu().numpy()
+    out = np.zeros((m.shape[0], 4), np.int64)
+    for b in range(m.shape[0]):
+        rows, cols = np.flatnonzero(m[b].any(1)), np.flatnonzero(m[b].any(0))
+        if len(rows):
+            out[b] = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    return out
+
+
 def ms_ssim_loss(
     sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_pyramid: ReferencePyramid | None = None,
-    levels: int = len(MS_SSIM_WEIGHTS),
+    levels: int = len(MS_SSIM_WEIGHTS), rendered_mask: Tensor | None = None,
 ) -> Tensor:
     """``1 - MS-SSIM(I^S * M^P, I^R)``, ``(B,)``; images ``(B, 3, H, W)`` in [0, 1], mask ``(B, H, W)``.
 
     ``sensor_pyramid`` = ``reference_pyramid(I^S * M^P, levels)`` may be passed when the sensor side is fixed;
-    ``levels`` below five use :func:`level_weights` (small windows).
+    ``levels`` below five use :func:`level_weights` (small windows). ``rendered_mask``: ``(B, H, W)`` bool, where the
+    render may be non-black (its hard mask; the render must be black elsewhere): with the pyramid, on CPU, only the
+    window positions that see its bounding box are computed (``y_support`` of :func:`ms_ssim`).
     """
     if sensor_pyramid is not None and len(sensor_pyramid.images) != levels:
         raise ValueError(f"the sensor pyramid has {len(sensor_pyramid.images)} levels, expected {levels}")
     masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-    return 1.0 - ms_ssim(masked, rendered_rgb, weights=level_weights(levels), x_pyramid=sensor_pyramid)
+    return 1.0 - ms_ssim(masked, rendered_rgb, weights=level_weights(levels), x_pyramid=sensor_pyramid,
+                         y_support=rendered_mask)
 

@@ -223,7 +223,8 @@ class SelfLoss(nn.Module):
                                       None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
             elif term == "ms_ssim":
                 terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid,
-                                           len(cache.pyramid.images))
+                                           len(cache.pyramid.images),
+                                           None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
             elif term == "perceptual":
                 terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features)
             elif term == "geom":

@@ -155,3 +155,45 @@ def test_compiled_level_backward_matches_gradcheck():
     y = torch.rand(1, 2, 16, 13, dtype=torch.float64, requires_grad=True)
     fn = lambda p: ssim_components(x, p, g, 1.0, pyr.means[0], pyr.squares[0], compiled=True)  # noqa: E731
     assert torch.autograd.gradcheck(fn, (y,))
+
+
+@pytest.mark.parametrize("side, dtype", [(256, torch.float64), (203, torch.float64), (128, torch.float32)])
+def test_a_support_box_gives_the_same_loss_and_the_same_gradient_on_it(side, dtype):
+    """With the render's mask, the compiled loops blur and differentiate only what sees its bounding box at each
+    level: the loss equals the full computation and the tensor ops, the gradient does on the box (odd sides, fewer
+    levels and a box touching the border included)."""
+    levels = levels_that_fit(side)
+    gen = torch.Generator().manual_seed(side)
+    sensor = torch.rand(2, 3, side, side, generator=gen, dtype=dtype)
+    target = (torch.rand(2, side, side, generator=gen) > 0.3).to(dtype)
+    mask = torch.zeros(2, side, side, dtype=torch.bool)
+    mask[0, 40:170, 55:side] = True
+    mask[1, side // 3:side // 2, 3:side // 2] = True
+    mask &= torch.rand(2, side, side, generator=gen) > 0.1
+    rendered = torch.rand(2, 3, side, side, generator=gen, dtype=dtype) * mask[:, None]
+    pyramid = reference_pyramid(sensor * target[:, None], levels)
+    runs = {}
+    for name, pyr, support in (("full", pyramid, None), ("box", pyramid, mask), ("tensor", None, None)):
+        y = rendered.clone().requires_grad_(True)
+        loss = ms_ssim_loss(sensor, y, target, pyr, levels, rendered_mask=support)
+        (grad,) = torch.autograd.grad((loss * torch.tensor([1.0, -0.5], dtype=dtype)).sum(), y)
+        runs[name] = loss, grad
+    box = torch.zeros_like(mask)
+    for b in range(2):
+        rows, cols = torch.nonzero(mask[b].any(1)).flatten(), torch.nonzero(mask[b].any(0)).flatten()
+        box[b, rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] = True
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    for name in ("full", "tensor"):
+        assert torch.allclose(runs["box"][0], runs[name][0], atol=tol, rtol=0)
+        assert torch.allclose(runs["box"][1] * box[:, None], runs[name][1] * box[:, None], atol=tol * 1e-3, rtol=0)
+    assert float(runs["box"][1].abs().max()) > 1e-5
+
+
+def test_an_empty_support_is_the_blank_render():
+    sensor = torch.rand(1, 3, 176, 176, generator=torch.Generator().manual_seed(3))
+    pyramid = reference_pyramid(sensor, 5)
+    y = torch.zeros(1, 3, 176, 176, requires_grad=True)
+    loss = ms_ssim_loss(sensor, y, torch.ones(1, 176, 176), pyramid, 5, rendered_mask=torch.zeros(1, 176, 176, dtype=torch.bool))
+    assert torch.equal(loss, ms_ssim_loss(sensor, y, torch.ones(1, 176, 176), pyramid, 5))
+    loss.sum().backward()
+    assert float(y.grad.abs().max()) == 0.0
