@@ -1,6 +1,7 @@
 """Seconds per frame of `Refiner.refine`, per stage, and the accuracy of each timed configuration, against ICP.
 
-Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,14,21] [--perceptual]
+Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,14,21] [--configs default,fixed]
+[--perceptual]
 
 On each of the sample's three objects (the foam brick's mesh has 16k faces) from the same ``--n`` seeded starts
 (10-20 deg, 1-3 cm), one frame at a time, it times:
@@ -61,8 +62,10 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--obj", default="8,14,21")
+    ap.add_argument("--configs", default=",".join(CONFIGS), help=f"of {','.join(CONFIGS)}")
     ap.add_argument("--perceptual", action="store_true", help="time the perceptual term too (random AlexNet)")
     args = ap.parse_args()
+    configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     warnings.simplefilter("ignore")
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -80,7 +83,7 @@ def main() -> None:
         icp = [icp_refine(frame, mesh, p, mask) for p in starts]
         icp_s = (time.perf_counter() - t0) / args.n
         print(f"\nobj {obj_id} ({mesh.num_faces} faces): icp {icp_s:6.2f} s/frame; {accuracy(icp, gt, mesh, ds.is_symmetric(obj_id))}")
-        for name, extra in CONFIGS.items():
+        for name, extra in configs.items():
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, **extra), perceptual)
             refiner.refine(frame, mesh, starts[0], mask)  # warm-up (caches, first-call costs)
             results, stages = [], {}
