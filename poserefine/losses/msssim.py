@@ -204,6 +204,70 @@ def _ssim_means_grad(mx, xx, my, yy, xy, count, c1, c2, g_ssim, g_cs, g_my, g_yy
                 g_my[n, h, w] = -a * d_sxy - 2 * b * d_syy + d_lum * (2 * a - 2 * b * lum) / den2
 
 
+@blur.jit
+def _blur_moments(y, x, g, out):  # pragma: no cover - compiled
+    # out[:C], out[C:2C], out[2C:] = the 'valid' blur of y, y * y and x * y, each (C, H - k + 1, W - k + 1): the
+    # products are formed row by row, not as three whole images
+    C, H, W = y.shape
+    k = g.shape[0]
+    Ho, Wo = H - k + 1, W - k + 1
+    rows = np.empty((3, W), dtype=y.dtype)
+    tmp = np.empty((3, H, Wo), dtype=y.dtype)
+    for c in range(C):
+        for h in range(H):
+            for j in range(W):
+                v = y[c, h, j]
+                rows[0, j] = v
+                rows[1, j] = v * v
+                rows[2, j] = x[c, h, j] * v
+            for m in range(3):
+                for j in range(Wo):
+                    tmp[m, h, j] = 0.0
+                for i in range(k):
+                    gi = g[i]
+                    for j in range(Wo):
+                        tmp[m, h, j] += gi * rows[m, i + j]
+        for m in range(3):
+            for h in range(Ho):
+                for j in range(Wo):
+                    out[m * C + c, h, j] = 0.0
+                for i in range(k):
+                    gi = g[i]
+                    for j in range(Wo):
+                        out[m * C + c, h, j] += gi * tmp[m, h + i, j]
+
+
+@blur.jit
+def _moments_adjoint(gm, y, x, g, r0, r1, c0, c1, gy):  # pragma: no cover - compiled
+    # the adjoint of _blur_moments at y: gy = A'(g_my) + 2 y A'(g_yy) + x A'(g_xy), on rows r0 .. r1 and columns
+    # c0 .. c1 of y only (gy is (C, r1 - r0, c1 - c0))
+    C, H, W = y.shape
+    k = g.shape[0]
+    Ho, Wo = H - k + 1, W - k + 1
+    tmp = np.empty((3, H, Wo), dtype=y.dtype)
+    up = np.empty((3, W), dtype=y.dtype)
+    for c in range(C):
+        for m in range(3):
+            for h in range(H):
+                for j in range(Wo):
+                    tmp[m, h, j] = 0.0
+            for h in range(Ho):  # adjoint of the column pass
+                for i in range(k):
+                    gi = g[i]
+                    for j in range(Wo):
+                        tmp[m, h + i, j] += gi * gm[m * C + c, h, j]
+        for h in range(r0, r1):  # adjoint of the row pass, then the products' derivatives
+            for m in range(3):
+                for j in range(W):
+                    up[m, j] = 0.0
+                for i in range(k):
+                    gi = g[i]
+                    for j in range(Wo):
+                        up[m, i + j] += gi * tmp[m, h, j]
+            for j in range(c0, c1):
+                gy[c, h - r0, j - c0] = up[0, j] + 2.0 * y[c, h, j] * up[1, j] + x[c, h, j] * up[2, j]
+
+
 def _regions(support: np.ndarray | None, B: int, H: int, W: int, k: int) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]:
     """Per image: the support box ``(r0, r1, c0, c1)`` (the whole image without one) and the output positions whose
     ``k x k`` window meets it, ``(oa, ob, pa, pb)`` (empty for an empty box)."""
@@ -238,9 +302,10 @@ class _CompiledSsim(torch.autograd.Function):
         regions = _regions(support, B, H, W, k)
         saved = []
         for b, (_, (oa, ob, pa, pb)) in enumerate(regions):
-            ys, xs = yn[b, :, oa:ob + k - 1, pa:pb + k - 1], xn[b, :, oa:ob + k - 1, pa:pb + k - 1]
             if ob > oa and pb > pa:
-                moments = blur.blur_arrays(np.concatenate([ys, ys * ys, xs * ys]), taps)
+                moments = np.empty((3 * C, ob - oa, pb - pa), yn.dtype)
+                _blur_moments(np.ascontiguousarray(yn[b, :, oa:ob + k - 1, pa:pb + k - 1]),
+                              np.ascontiguousarray(xn[b, :, oa:ob + k - 1, pa:pb + k - 1]), taps, moments)
             else:
                 moments = np.zeros((3 * C, 0, 0), yn.dtype)
             my, yy, xy = np.split(moments, 3)
@@ -267,11 +332,12 @@ class _CompiledSsim(torch.autograd.Function):
             g_my, g_yy, g_xy = np.split(g_moments, 3)
             _ssim_means_grad(mx[b, :, oa:ob, pa:pb], xxn[b, :, oa:ob, pa:pb], my, yy, xy, count, c1, c2, gs[b], gc[b],
                              g_my, g_yy, g_xy)
-            u_my, u_yy, u_xy = np.split(blur.blur_adjoint_arrays(g_moments, taps), 3)  # on rows oa .. ob + k - 1
-            # the moments were y, y * y and x * y; only the support box's pixels get their whole gradient here
-            rows, cols = slice(r0 - oa, r1 - oa), slice(c0 - pa, c1_ - pa)
-            ys, xs = yn[b, :, r0:r1, c0:c1_], xn[b, :, r0:r1, c0:c1_]
-            g_y[b, :, r0:r1, c0:c1_] = u_my[:, rows, cols] + 2.0 * ys * u_yy[:, rows, cols] + xs * u_xy[:, rows, cols]
+            # the input rows oa .. ob + k - 1 hold the support box; only its pixels get their whole gradient here
+            box = np.empty((C, r1 - r0, c1_ - c0), dtype)
+            _moments_adjoint(g_moments, np.ascontiguousarray(yn[b, :, oa:ob + k - 1, pa:pb + k - 1]),
+                             np.ascontiguousarray(xn[b, :, oa:ob + k - 1, pa:pb + k - 1]), taps,
+                             r0 - oa, r1 - oa, c0 - pa, c1_ - pa, box)
+            g_y[b, :, r0:r1, c0:c1_] = box
         return torch.from_numpy(g_y), None, None, None, None, None, None, None
 
 
