@@ -130,7 +130,7 @@ def test_eval_stage1_writes_its_json(scripts, checkpoint):
 
 def test_the_teacher_script_parses_and_passes_only_options_that_exist():
     """``teacher.sh`` (issue 18's evidence) is not run here: it is valid bash, and every option it passes is one of
-    ``poserefine finetune`` (or the comparison script's ``--score-threshold``)."""
+    ``poserefine finetune`` or of the two scripts it calls (comparison, label-rule hold-out)."""
     import re
 
     from poserefine.cli.main import cli
@@ -139,5 +139,8 @@ def test_the_teacher_script_parses_and_passes_only_options_that_exist():
     assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
     command = cli.commands["finetune"]
     known = {opt for p in command.params for opt in p.opts if opt.startswith("--")}
+    for helper in ("compare_checkpoints.py", "label_rule_holdout.py"):
+        usage = subprocess.run([sys.executable, str(EVIDENCE / helper), "--help"], capture_output=True, text=True)
+        known |= set(re.findall(r"(?<![\w-])--[a-z][a-z-]*", usage.stdout))
     used = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*", script.read_text()))
     assert used and used <= known, used - known

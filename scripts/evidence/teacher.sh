@@ -55,6 +55,8 @@ TEACHER=(--teacher refine --pseudo-labels "$OUT/pseudo_labels" --refine-workers 
 # 1. the pseudo-label pass (resumable: rerun this script after an interruption)
 timed pseudo_labels "${COMMON[@]}" --lr "$LR_TEACHER" "${TEACHER[@]}" --labels-only --out "$OUT/stage2_teacher"
 cat "$OUT/pseudo_labels/quality.md"
+# the label rule chosen on one half of the frames and scored on the other (from the cache only)
+python scripts/evidence/label_rule_holdout.py "$OUT/pseudo_labels" --repeats 5 --out "$OUT/label_rule_holdout.md"
 
 # 2. fine-tuning on the pseudo-labels (the cache is reused: no refinement)
 timed stage2_teacher "${COMMON[@]}" --lr "$LR_TEACHER" "${TEACHER[@]}" --out "$OUT/stage2_teacher"
