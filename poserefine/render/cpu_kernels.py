@@ -16,6 +16,10 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 * :func:`contour_table`: the contour table of :mod:`.silhouette` from the front-facing table.
 * :func:`contour_segments` / :func:`scatter_segment_grad`: the contour table to segments and the segments' gradient
   back onto the projected vertices (no tensor of segments in between).
+* :func:`interpolate_rows` / :func:`interpolate_rows_grad`: per-vertex attributes at the fragments (a gather and a
+  weighted sum of three rows) and the gradient onto the barycentrics and the attributes.
+* :func:`scatter_planes` / :func:`gather_planes`: fragments' values into ``(B, C, H, W)`` images and back (the
+  images of :meth:`~.interpolate.Fragments.to_image` without a pixel-major image and its transposed copy).
 
 A pixel belongs to an edge's band when its centre ``(u + 0.5, v + 0.5)`` is closer than ``radius`` to the segment,
 as in the tensor path; the band loops compute in float64. Single-threaded (the refiner batches its hypotheses into
@@ -40,7 +44,7 @@ except Exception:  # a broken numba install must not break rendering: the torch 
 __all__ = [
     "AVAILABLE", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
     "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
-    "product_band_grad",
+    "product_band_grad", "interpolate_rows", "interpolate_rows_grad", "scatter_planes", "gather_planes",
 ]
 
 
@@ -515,3 +519,85 @@ def covered_pixels(face_index: np.ndarray, faces: np.ndarray, dtype) -> tuple[np
     px, py = np.empty(n, dtype=dtype), np.empty(n, dtype=dtype)
     _covered_pixels(face_index, faces, index, face, batch, vid, px, py)
     return index, face, batch, vid, px, py
+
+
+@_jit
+def _interpolate_rows(attr, vid, bary, out):  # pragma: no cover - compiled
+    N, C = out.shape
+    for n in range(N):
+        for c in range(C):
+            out[n, c] = bary[n, 0] * attr[vid[n, 0], c] + bary[n, 1] * attr[vid[n, 1], c] + bary[n, 2] * attr[vid[n, 2], c]
+
+
+def interpolate_rows(attr: np.ndarray, vid: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """``out[n] = sum_k bary[n, k] attr[vid[n, k]]``: ``attr`` ``(V, C)``, ``vid`` ``(N, 3)``, ``bary`` ``(N, 3)`` of
+    ``attr``'s dtype; ``(N, C)``."""
+    out = np.empty((vid.shape[0], attr.shape[1]), dtype=bary.dtype)
+    _interpolate_rows(attr, vid, bary, out)
+    return out
+
+
+@_jit
+def _interpolate_rows_grad(attr, vid, bary, grad, want_attr, g_bary, g_attr):  # pragma: no cover - compiled
+    N, C = grad.shape
+    for n in range(N):
+        for k in range(3):
+            v = vid[n, k]
+            acc = 0.0
+            for c in range(C):
+                acc += grad[n, c] * attr[v, c]
+                if want_attr:
+                    g_attr[v, c] += bary[n, k] * grad[n, c]
+            g_bary[n, k] = acc
+
+
+def interpolate_rows_grad(attr: np.ndarray, vid: np.ndarray, bary: np.ndarray, grad: np.ndarray,
+                          want_attr: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """The gradient of :func:`interpolate_rows` onto ``bary`` ``(N, 3)`` and (``want_attr``) ``attr`` ``(V, C)``."""
+    g_bary = np.empty(bary.shape, dtype=bary.dtype)
+    g_attr = np.zeros(attr.shape if want_attr else (1, attr.shape[1]), dtype=bary.dtype)
+    _interpolate_rows_grad(attr, vid, bary, grad, want_attr, g_bary, g_attr)
+    return g_bary, (g_attr if want_attr else None)
+
+
+@_jit
+def _scatter_planes(values, index, fill, out):  # pragma: no cover - compiled
+    B, C, H, W = out.shape
+    hw = H * W
+    for b in range(B):
+        for c in range(C):
+            for h in range(H):
+                for w in range(W):
+                    out[b, c, h, w] = fill
+    for n in range(index.shape[0]):
+        b, p = index[n] // hw, index[n] % hw
+        h, w = p // W, p % W
+        for c in range(C):
+            out[b, c, h, w] = values[n, c]
+
+
+def scatter_planes(values: np.ndarray, index: np.ndarray, shape: tuple[int, int, int], fill: float) -> np.ndarray:
+    """``(B, C, H, W)`` images holding ``values[n]`` ``(N, C)`` at flat pixel ``index[n]`` of ``B * H * W``, ``fill``
+    elsewhere."""
+    B, H, W = shape
+    out = np.empty((B, values.shape[1], H, W), dtype=values.dtype)
+    _scatter_planes(values, index, fill, out)
+    return out
+
+
+@_jit
+def _gather_planes(images, index, out):  # pragma: no cover - compiled
+    B, C, H, W = images.shape
+    hw = H * W
+    for n in range(index.shape[0]):
+        b, p = index[n] // hw, index[n] % hw
+        h, w = p // W, p % W
+        for c in range(C):
+            out[n, c] = images[b, c, h, w]
+
+
+def gather_planes(images: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """The adjoint of :func:`scatter_planes` in ``values``: ``(N, C)`` read at the flat pixel indices."""
+    out = np.empty((index.shape[0], images.shape[1]), dtype=images.dtype)
+    _gather_planes(images, index, out)
+    return out

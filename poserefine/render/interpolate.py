@@ -46,14 +46,55 @@ class Fragments:
         _, h, w = self.shape
         return torch.div(self.index, h * w, rounding_mode="floor")
 
-    def to_image(self, values: Tensor, fill: float = 0.0) -> Tensor:
-        """Scatter ``(N, C)`` per-fragment values into ``(B, C, H, W)`` images, ``fill`` elsewhere (differentiable)."""
+    def to_image(self, values: Tensor, fill: float = 0.0, compiled: bool | None = None) -> Tensor:
+        """Scatter ``(N, C)`` per-fragment values into ``(B, C, H, W)`` images, ``fill`` elsewhere (differentiable).
+
+        ``compiled``: one compiled loop each way (:func:`~.cpu_kernels.scatter_planes`; None: for float CPU tensors
+        when numba imports) or torch ops (False); the same images.
+        """
         if values.ndim != 2 or values.shape[0] != self.index.shape[0]:
             raise ValueError(f"values must have shape ({self.index.shape[0]}, C), got {tuple(values.shape)}")
+        if compiled is None:
+            compiled = (cpu_kernels.AVAILABLE and values.device.type == "cpu"
+                        and values.dtype in (torch.float32, torch.float64))
+        if compiled:
+            return _CompiledScatter.apply(values, self.index, self.shape, fill)
         b, h, w = self.shape
         out = values.new_full((b * h * w, values.shape[1]), fill)
         out = out.index_put((self.index,), values)
         return out.reshape(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+
+class _CompiledScatter(torch.autograd.Function):
+    """:meth:`Fragments.to_image` as compiled loops: scatter forward, gather backward."""
+
+    @staticmethod
+    def forward(ctx, values: Tensor, index: Tensor, shape: tuple[int, int, int], fill: float) -> Tensor:
+        ctx.index = index.contiguous().numpy()
+        return torch.from_numpy(cpu_kernels.scatter_planes(values.detach().contiguous().numpy(), ctx.index, shape,
+                                                           fill))
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return torch.from_numpy(cpu_kernels.gather_planes(grad.contiguous().numpy(), ctx.index)), None, None, None
+
+
+class _CompiledInterpolate(torch.autograd.Function):
+    """:func:`interpolate` of ``(V, C)`` attributes as compiled loops, gradient onto barycentrics and attributes."""
+
+    @staticmethod
+    def forward(ctx, attributes: Tensor, vertex_ids: Tensor, bary: Tensor) -> Tensor:
+        ctx.args = (attributes.detach().to(bary.dtype).contiguous().numpy(), vertex_ids.contiguous().numpy(),
+                    bary.detach().contiguous().numpy())
+        ctx.attr_dtype = attributes.dtype
+        return torch.from_numpy(cpu_kernels.interpolate_rows(*ctx.args))
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        want_attr = ctx.needs_input_grad[0]
+        g_bary, g_attr = cpu_kernels.interpolate_rows_grad(*ctx.args, grad.contiguous().numpy(), want_attr)
+        g_attr = None if g_attr is None else torch.from_numpy(g_attr).to(ctx.attr_dtype)
+        return g_attr, None, torch.from_numpy(g_bary)
 
 
 def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor, compiled: bool | None = None) -> Fragments:
@@ -140,16 +181,26 @@ class _CompiledFragments(torch.autograd.Function):
         return torch.from_numpy(g_xy).to(ctx.dtype), torch.from_numpy(g_z).to(ctx.dtype), None, None, None, None
 
 
-def interpolate(attributes: Tensor, frags: Fragments) -> Tensor:
+def interpolate(attributes: Tensor, frags: Fragments, compiled: bool | None = None) -> Tensor:
     """Interpolate per-vertex attributes at the fragments with their perspective-correct barycentrics.
 
     Args:
         attributes: ``(V, C)`` shared by the batch, or ``(B, V, C)`` per batch element.
         frags: from :func:`fragments`.
+        compiled: for ``(V, C)`` float attributes on CPU, a compiled loop (:func:`~.cpu_kernels.interpolate_rows`;
+            None: when numba imports) or torch ops (False); the same values.
 
     Returns:
         ``(N, C)``; differentiable w.r.t. the attributes and the barycentrics.
     """
+    usable = (attributes.ndim == 2 and cpu_kernels.AVAILABLE and attributes.device.type == "cpu"
+              and frags.bary.dtype in (torch.float32, torch.float64) and attributes.is_floating_point())
+    if compiled is None:
+        compiled = usable
+    elif compiled and not usable:
+        raise ValueError("compiled=True needs (V, C) float attributes on CPU and numba")
+    if compiled:
+        return _CompiledInterpolate.apply(attributes, frags.vertex_ids, frags.bary)
     if attributes.ndim == 2:
         a = take_rows(attributes, frags.vertex_ids)
     elif attributes.ndim == 3 and attributes.shape[0] == frags.shape[0]:

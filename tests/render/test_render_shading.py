@@ -84,6 +84,37 @@ def test_compiled_fragments_equal_torch_ops_and_gradcheck(brick, brick_gt_pose, 
     assert torch.autograd.gradcheck(fn, (xy, z))
 
 
+def test_compiled_interpolation_and_images_equal_torch_ops_and_gradcheck():
+    """Attributes at the fragments and the fragments' values as images: the compiled loops against the torch ops
+    (values and gradients, attributes that require grad included), and against finite differences."""
+    from poserefine.render.interpolate import Fragments
+
+    gen = torch.Generator().manual_seed(0)
+    B, H, W, V = 2, 7, 9, 6
+    index = torch.randperm(B * H * W, generator=gen)[:40]
+    vid = torch.randint(0, V, (40, 3), generator=gen)
+    bary = torch.rand(40, 3, generator=gen, dtype=torch.float64)
+    attr = torch.rand(V, 4, generator=gen, dtype=torch.float64)
+    frags = Fragments(index, torch.zeros(40, dtype=torch.long), vid, bary, bary[:, 0], (B, H, W))
+    weights = torch.rand(B, 4, H, W, generator=gen, dtype=torch.float64)
+    outs = []
+    for compiled in (False, True):
+        a, b = attr.clone().requires_grad_(True), bary.clone().requires_grad_(True)
+        f = Fragments(index, frags.face, vid, b, frags.depth, (B, H, W))
+        image = f.to_image(interpolate(a, f, compiled=compiled), fill=0.25, compiled=compiled)
+        (image * weights).sum().backward()
+        outs.append((image.detach(), a.grad, b.grad))
+    assert outs[0][0].shape == (B, 4, H, W) and float(outs[0][0].max()) > 0.25
+    for x, y in zip(*outs):
+        assert torch.allclose(x, y, rtol=1e-12, atol=1e-12)
+
+    def fn(a, b):
+        f = Fragments(index, frags.face, vid, b, frags.depth, (B, H, W))
+        return f.to_image(interpolate(a, f, compiled=True), compiled=True)
+
+    assert torch.autograd.gradcheck(fn, (attr.clone().requires_grad_(True), bary.clone().requires_grad_(True)))
+
+
 def test_texture_lookup_matches_numpy_reference(brick_textured):
     tex = texture_tensor(brick_textured.texture[:512, :512].copy(), max_size=None)
     rng = np.random.default_rng(0)
