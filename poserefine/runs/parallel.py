@@ -2,9 +2,11 @@
 
 Why processes with one thread each: the refinement loop is many small torch ops, and on a busy machine several
 OpenMP threads per process spin against each other (a render then takes ~1 s instead of ~30 ms). One thread per
-process and one process per core scales instead. Workers are spawned (not forked), so that no torch or OpenMP
-thread state is inherited. A worker leaves without the interpreter's teardown (about 1 s with torch loaded, which the
-batch would wait for at its end): its results are sent by then.
+process and one process per core scales instead. Workers are forked from a fork server, a fresh interpreter that
+has only imported the modules (never from this process), so that no torch or OpenMP thread state is inherited, and
+each worker starts without importing torch again (both ready 1.8 s after the pool starts, where spawned workers
+were ready after 1.9 and 3.3 s). A worker leaves without the interpreter's teardown (about 1 s with torch loaded,
+which the batch would wait for at its end): its results are sent by then.
 """
 
 from __future__ import annotations
@@ -60,6 +62,18 @@ def _init_worker(threads: int, initializer: Callable[[], None] | None) -> None:
         initializer()
 
 
+def _worker_context(fn: Callable):
+    """Where the workers come from: a fork server (a fresh interpreter that has imported the main module, torch and
+    ``fn``'s module once, with no threads started) forks each worker, so they start without importing anything;
+    where there is no fork server (not POSIX), each worker is a spawned interpreter."""
+    try:
+        ctx = get_context("forkserver")
+    except ValueError:
+        return get_context("spawn")
+    ctx.set_forkserver_preload(["__main__", "torch", fn.__module__])
+    return ctx
+
+
 def run_tasks(
     tasks: Sequence[T],
     fn: Callable[[T], R],
@@ -97,10 +111,10 @@ def run_tasks(
     queue = deque(tasks)
     suspects: deque = deque()  # in flight when a worker died: rerun one at a time to find the culprit
     env_before = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by the spawned interpreters at import
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by the fork server (or spawned interpreters) at import
     try:
         while queue or suspects:
-            ctx = get_context("spawn")
+            ctx = _worker_context(fn)
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(threads, initializer)) as pool:
                 running: dict[Future, T] = {}
                 alone = False

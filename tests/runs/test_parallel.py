@@ -46,3 +46,17 @@ def test_workers_run_every_task_on_one_thread_and_survive_a_crash():
 def test_rejects_zero_workers():
     with pytest.raises(ValueError):
         run_tasks([1], square_or_fail, lambda t, r: None, workers=0)
+
+
+def parent_pid(_: int) -> int:
+    return os.getppid()
+
+
+def test_workers_come_from_a_fork_server():
+    """Workers are not children of this process (spawned ones would be, forked ones would inherit its threads) but
+    of one fork server, a fresh interpreter that imported the modules once."""
+    seen = {}
+    run_tasks([1, 2, 3], parent_pid, lambda t, r: seen.__setitem__(t, r), workers=2, threads=1)
+    assert all(not isinstance(r, BaseException) for r in seen.values()), seen
+    parents = set(seen.values())
+    assert os.getpid() not in parents and len(parents) == 1
