@@ -268,7 +268,10 @@ def _moments_adjoint(gm, y, x, g, r0, r1, c0, c1, gy):  # pragma: no cover - com
                 gy[c, h - r0, j - c0] = up[0, j] + 2.0 * y[c, h, j] * up[1, j] + x[c, h, j] * up[2, j]
 
 
-def _regions(support: np.ndarray | None, B: int, H: int, W: int, k: int) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]:
+_Box = tuple[int, int, int, int]
+
+
+def _regions(support: np.ndarray | None, B: int, H: int, W: int, k: int) -> list[tuple[_Box, _Box]]:
     """Per image: the support box ``(r0, r1, c0, c1)`` (the whole image without one) and the output positions whose
     ``k x k`` window meets it, ``(oa, ob, pa, pb)`` (empty for an empty box)."""
     Ho, Wo = H - k + 1, W - k + 1
@@ -324,7 +327,7 @@ class _CompiledSsim(torch.autograd.Function):
         gc = np.zeros((B, C), dtype) if g_cs is None else g_cs.numpy().astype(dtype)
         count = dtype.type((H - k + 1) * (W - k + 1))
         g_y = np.zeros_like(yn)
-        for b, ((r0, r1, c0, c1_), (oa, ob, pa, pb)) in enumerate(regions):
+        for b, ((r0, r1, q0, q1), (oa, ob, pa, pb)) in enumerate(regions):
             if ob <= oa or pb <= pa:
                 continue  # nothing rendered: no gradient
             my, yy, xy = saved[b]
@@ -333,11 +336,11 @@ class _CompiledSsim(torch.autograd.Function):
             _ssim_means_grad(mx[b, :, oa:ob, pa:pb], xxn[b, :, oa:ob, pa:pb], my, yy, xy, count, c1, c2, gs[b], gc[b],
                              g_my, g_yy, g_xy)
             # the input rows oa .. ob + k - 1 hold the support box; only its pixels get their whole gradient here
-            box = np.empty((C, r1 - r0, c1_ - c0), dtype)
+            box = np.empty((C, r1 - r0, q1 - q0), dtype)
             _moments_adjoint(g_moments, np.ascontiguousarray(yn[b, :, oa:ob + k - 1, pa:pb + k - 1]),
                              np.ascontiguousarray(xn[b, :, oa:ob + k - 1, pa:pb + k - 1]), taps,
-                             r0 - oa, r1 - oa, c0 - pa, c1_ - pa, box)
-            g_y[b, :, r0:r1, c0:c1_] = box
+                             r0 - oa, r1 - oa, q0 - pa, q1 - pa, box)
+            g_y[b, :, r0:r1, q0:q1] = box
         return torch.from_numpy(g_y), None, None, None, None, None, None, None
 
 
