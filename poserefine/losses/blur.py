@@ -24,7 +24,8 @@ except Exception:  # a broken numba install must not break the loss: the matrix 
     numba = None
     _COMPILED = False
 
-__all__ = ["blur_valid", "blur_arrays", "blur_adjoint_arrays", "compiled_for", "jit"]
+__all__ = ["blur_valid", "blur_arrays", "blur_adjoint_arrays", "compiled_for", "jit", "valid_row",
+           "valid_row_adjoint", "valid_columns", "valid_columns_adjoint"]
 
 
 def jit(fn):
@@ -38,50 +39,79 @@ def compiled_for(x: Tensor) -> bool:
 
 
 @jit
+def valid_row(src, g, out):  # pragma: no cover - compiled
+    """One row: ``out[j] = sum_i g[i] src[i + j]`` for the ``len(src) - k + 1`` positions where the taps fit."""
+    k = g.shape[0]
+    n = out.shape[0]
+    for j in range(n):
+        out[j] = 0.0
+    for i in range(k):
+        gi = g[i]
+        for j in range(n):
+            out[j] += gi * src[i + j]
+
+
+@jit
+def valid_row_adjoint(grad, g, out):  # pragma: no cover - compiled
+    """The adjoint of :func:`valid_row`: ``out[i + j] += g[i] grad[j]``, ``out`` of ``len(grad) + k - 1`` (zeroed
+    here)."""
+    k = g.shape[0]
+    n = grad.shape[0]
+    for j in range(out.shape[0]):
+        out[j] = 0.0
+    for i in range(k):
+        gi = g[i]
+        for j in range(n):
+            out[i + j] += gi * grad[j]
+
+
+@jit
+def valid_columns(tmp, g, out):  # pragma: no cover - compiled
+    """Along columns: ``out[h, j] = sum_i g[i] tmp[h + i, j]`` for ``out`` of ``H - k + 1`` rows."""
+    k = g.shape[0]
+    Ho, Wo = out.shape
+    for h in range(Ho):
+        for j in range(Wo):
+            out[h, j] = 0.0
+        for i in range(k):
+            gi = g[i]
+            for j in range(Wo):
+                out[h, j] += gi * tmp[h + i, j]
+
+
+@jit
+def valid_columns_adjoint(grad, g, out):  # pragma: no cover - compiled
+    """The adjoint of :func:`valid_columns`: ``out[h + i, j] += g[i] grad[h, j]`` (``out`` zeroed here)."""
+    k = g.shape[0]
+    Ho, Wo = grad.shape
+    for h in range(out.shape[0]):
+        for j in range(Wo):
+            out[h, j] = 0.0
+    for h in range(Ho):
+        for i in range(k):
+            gi = g[i]
+            for j in range(Wo):
+                out[h + i, j] += gi * grad[h, j]
+
+
+@jit
 def _blur_loops(x, g, out):  # pragma: no cover - compiled
     n_img, H, W = x.shape
-    k = g.shape[0]
-    Ho, Wo = H - k + 1, W - k + 1
-    tmp = np.empty((H, Wo), dtype=x.dtype)
+    tmp = np.empty((H, W - g.shape[0] + 1), dtype=x.dtype)
     for n in range(n_img):
-        for h in range(H):  # along rows: tmp[h, j] = sum_i g[i] x[h, j + i]
-            for j in range(Wo):
-                tmp[h, j] = 0.0
-            for i in range(k):
-                gi = g[i]
-                for j in range(Wo):
-                    tmp[h, j] += gi * x[n, h, i + j]
-        for h in range(Ho):  # along columns: out[h, j] = sum_i g[i] tmp[h + i, j]
-            for j in range(Wo):
-                out[n, h, j] = 0.0
-            for i in range(k):
-                gi = g[i]
-                for j in range(Wo):
-                    out[n, h, j] += gi * tmp[h + i, j]
+        for h in range(H):  # along rows, then along columns
+            valid_row(x[n, h], g, tmp[h])
+        valid_columns(tmp, g, out[n])
 
 
 @jit
 def _blur_adjoint_loops(grad, g, out):  # pragma: no cover - compiled
     n_img, Ho, Wo = grad.shape
-    k = g.shape[0]
-    H, W = Ho + k - 1, Wo + k - 1
-    tmp = np.empty((H, Wo), dtype=grad.dtype)
+    tmp = np.empty((Ho + g.shape[0] - 1, Wo), dtype=grad.dtype)
     for n in range(n_img):
-        for h in range(H):
-            for j in range(Wo):
-                tmp[h, j] = 0.0
-        for h in range(Ho):  # adjoint of the column pass: tmp[h + i, j] += g[i] grad[h, j]
-            for i in range(k):
-                gi = g[i]
-                for j in range(Wo):
-                    tmp[h + i, j] += gi * grad[n, h, j]
-        for h in range(H):  # adjoint of the row pass: out[h, j + i] += g[i] tmp[h, j]
-            for j in range(W):
-                out[n, h, j] = 0.0
-            for i in range(k):
-                gi = g[i]
-                for j in range(Wo):
-                    out[n, h, i + j] += gi * tmp[h, j]
+        valid_columns_adjoint(grad[n], g, tmp)  # the adjoint of the column pass, then of the row pass
+        for h in range(tmp.shape[0]):
+            valid_row_adjoint(tmp[h], g, out[n, h])
 
 
 def blur_arrays(x: np.ndarray, g: np.ndarray) -> np.ndarray:

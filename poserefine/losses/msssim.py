@@ -207,10 +207,9 @@ def _ssim_means_grad(mx, xx, my, yy, xy, count, c1, c2, g_ssim, g_cs, g_my, g_yy
 @blur.jit
 def _blur_moments(y, x, g, out):  # pragma: no cover - compiled
     # out[:C], out[C:2C], out[2C:] = the 'valid' blur of y, y * y and x * y, each (C, H - k + 1, W - k + 1): the
-    # products are formed row by row, not as three whole images
+    # products are formed row by row, not as three whole images (blur.valid_row / valid_columns do the taps)
     C, H, W = y.shape
-    k = g.shape[0]
-    Ho, Wo = H - k + 1, W - k + 1
+    Wo = W - g.shape[0] + 1
     rows = np.empty((3, W), dtype=y.dtype)
     tmp = np.empty((3, H, Wo), dtype=y.dtype)
     for c in range(C):
@@ -221,20 +220,9 @@ def _blur_moments(y, x, g, out):  # pragma: no cover - compiled
                 rows[1, j] = v * v
                 rows[2, j] = x[c, h, j] * v
             for m in range(3):
-                for j in range(Wo):
-                    tmp[m, h, j] = 0.0
-                for i in range(k):
-                    gi = g[i]
-                    for j in range(Wo):
-                        tmp[m, h, j] += gi * rows[m, i + j]
+                blur.valid_row(rows[m], g, tmp[m, h])
         for m in range(3):
-            for h in range(Ho):
-                for j in range(Wo):
-                    out[m * C + c, h, j] = 0.0
-                for i in range(k):
-                    gi = g[i]
-                    for j in range(Wo):
-                        out[m * C + c, h, j] += gi * tmp[m, h + i, j]
+            blur.valid_columns(tmp[m], g, out[m * C + c])
 
 
 @blur.jit
@@ -242,28 +230,15 @@ def _moments_adjoint(gm, y, x, g, r0, r1, c0, c1, gy):  # pragma: no cover - com
     # the adjoint of _blur_moments at y: gy = A'(g_my) + 2 y A'(g_yy) + x A'(g_xy), on rows r0 .. r1 and columns
     # c0 .. c1 of y only (gy is (C, r1 - r0, c1 - c0))
     C, H, W = y.shape
-    k = g.shape[0]
-    Ho, Wo = H - k + 1, W - k + 1
+    Wo = W - g.shape[0] + 1
     tmp = np.empty((3, H, Wo), dtype=y.dtype)
     up = np.empty((3, W), dtype=y.dtype)
     for c in range(C):
         for m in range(3):
-            for h in range(H):
-                for j in range(Wo):
-                    tmp[m, h, j] = 0.0
-            for h in range(Ho):  # adjoint of the column pass
-                for i in range(k):
-                    gi = g[i]
-                    for j in range(Wo):
-                        tmp[m, h + i, j] += gi * gm[m * C + c, h, j]
-        for h in range(r0, r1):  # adjoint of the row pass, then the products' derivatives
+            blur.valid_columns_adjoint(gm[m * C + c], g, tmp[m])
+        for h in range(r0, r1):  # the adjoint of the row pass, then the products' derivatives
             for m in range(3):
-                for j in range(W):
-                    up[m, j] = 0.0
-                for i in range(k):
-                    gi = g[i]
-                    for j in range(Wo):
-                        up[m, i + j] += gi * tmp[m, h, j]
+                blur.valid_row_adjoint(tmp[m, h], g, up[m])
             for j in range(c0, c1):
                 gy[c, h - r0, j - c0] = up[0, j] + 2.0 * y[c, h, j] * up[1, j] + x[c, h, j] * up[2, j]
 
