@@ -2,17 +2,17 @@
 
 P^S = backproject(D^S, M^P, K) and P^R = backproject(D^R, M^R, K) in camera space (metres). Nearest neighbours are
 found without gradient (a SciPy KD-tree on CPU, a chunked ``cdist`` on other devices); the distances to them are
-differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap with a
-seeded generator; the rendered one by pixel (:func:`sample_pixels`), so that a silhouette one pixel larger changes the
-sample by a point, not all of it. Two optional robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor
-points farther than it from the median observed point (M^P pixels that spill onto a background lie farther from the
-object than the object is large), and ``max_distance`` drops pairs farther apart than it.
+differentiable, so gradients reach R and t through the rendered depth. Both clouds are subsampled to a cap by pixel
+with one seeded key per window pixel (:func:`sample_pixels`): a silhouette one pixel larger changes the sample by a
+point, not all of it, and where both surfaces are seen both clouds hold the same pixels. Two optional
+robustifications, for imperfect masks and noisy depth: ``max_extent`` drops sensor points farther than it from the
+median observed point (M^P pixels that spill onto a background lie farther from the object than the object is
+large), and ``max_distance`` drops pairs farther apart than it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import torch
 from torch import Tensor
@@ -20,7 +20,7 @@ from torch import Tensor
 from ..geometry import backproject_depth
 
 __all__ = ["nearest_neighbors", "chamfer_distance", "geom_loss", "SensorCloud", "sensor_clouds", "within_extent",
-           "sample_pixels"]
+           "sample_pixels", "pixel_keys"]
 
 
 def nearest_neighbors(query: Tensor, reference: Tensor, chunk: int = 4096, tree=None) -> Tensor:
@@ -61,23 +61,25 @@ def chamfer_distance(a: Tensor, b: Tensor, max_distance: float | None = None, tr
     return total
 
 
-@lru_cache(maxsize=16)
-def _pixel_keys(height: int, width: int, seed: int, device: str) -> Tensor:
+def pixel_keys(height: int, width: int, seed: int = 0, device: str | torch.device = "cpu") -> Tensor:
+    """``(height, width)`` int64: a seeded random permutation of a window's pixels, the keys of :func:`sample_pixels`."""
     gen = torch.Generator().manual_seed(seed)
     return torch.randperm(height * width, generator=gen).reshape(height, width).to(device)
 
 
-def sample_pixels(valid: Tensor, cap: int, seed: int = 0) -> Tensor:
+def sample_pixels(valid: Tensor, cap: int, seed: int = 0, keys: Tensor | None = None) -> Tensor:
     """At most ``cap`` of the True pixels of ``valid`` ``(H, W)``: those with the smallest keys of a seeded random
     permutation of the image's pixels (all of them when there are at most ``cap``).
 
     A pixel's key depends only on its place and the seed, so a mask one pixel larger or smaller changes the sample by
     at most two pixels. Drawing ``cap`` of the mask's pixel list at random instead draws a new sample whenever the
-    count changes, and the loss jumps with it.
+    count changes, and the loss jumps with it. ``keys``: ``pixel_keys(H, W, seed)`` when they are at hand (a
+    window's :class:`SensorCloud` keeps them), else they are drawn here.
     """
     if int(valid.sum()) <= cap:
         return valid
-    keys = _pixel_keys(valid.shape[0], valid.shape[1], seed, str(valid.device))
+    if keys is None:
+        keys = pixel_keys(valid.shape[0], valid.shape[1], seed, valid.device)
     threshold = torch.kthvalue(keys[valid], cap).values  # keys are distinct: exactly cap pixels pass
     return valid & (keys <= threshold)
 
@@ -99,10 +101,12 @@ def within_extent(points: Tensor, max_extent: float | None) -> Tensor:
 
 @dataclass
 class SensorCloud:
-    """The observed visible surface of one image, subsampled once, with its KD-tree (CPU) for repeated queries."""
+    """The observed visible surface of one image, subsampled once, with its KD-tree (CPU) for repeated queries, and
+    the window's :func:`pixel_keys` (the rendered cloud is sampled with the same ones)."""
 
     points: Tensor
     tree: object | None = None
+    keys: Tensor | None = None
 
 
 def sensor_clouds(
@@ -115,22 +119,24 @@ def sensor_clouds(
     turn can shorten."""
     B = sensor_depth.shape[0]
     Ks = K.expand(B, 3, 3) if K.ndim == 2 else K
+    keys = pixel_keys(sensor_depth.shape[1], sensor_depth.shape[2], seed, sensor_depth.device)
     out = []
     for i in range(B):
         depth = sensor_depth[i].detach()
         valid = (target_mask[i] > 0.5) & (depth > 0)
         keep = _within_extent_mask(backproject_depth(depth, Ks[i], valid), max_extent)
-        if keep is not None:  # the points are in row-major pixel order, as the pixels of `valid`
-            valid = valid.clone()
-            valid[valid.clone()] = keep
+        if keep is not None:  # the points are in row-major pixel order, as the True pixels of `valid`
+            rows, cols = torch.nonzero(valid, as_tuple=True)
+            valid = torch.zeros_like(valid)
+            valid[rows[keep], cols[keep]] = True
         # the same pixels as the rendered cloud's sample where both surfaces are seen (sample_pixels, same seed)
-        pts = backproject_depth(depth, Ks[i], sample_pixels(valid, max_points, seed))
+        pts = backproject_depth(depth, Ks[i], sample_pixels(valid, max_points, seed, keys))
         tree = None
         if pts.device.type == "cpu" and len(pts):
             from scipy.spatial import cKDTree
 
             tree = cKDTree(pts.double().numpy())
-        out.append(SensorCloud(pts, tree))
+        out.append(SensorCloud(pts, tree, keys))
     return out
 
 
@@ -171,7 +177,7 @@ def geom_loss(
     for i in range(B):
         ps, tree = sensor[i].points, sensor[i].tree
         # per image (a result does not depend on its place in the batch), and by pixel (sample_pixels)
-        rendered = sample_pixels((rendered_mask[i] > 0.5) & (rendered_depth[i] > 0), max_points, seed)
+        rendered = sample_pixels((rendered_mask[i] > 0.5) & (rendered_depth[i] > 0), max_points, seed, sensor[i].keys)
         pr = backproject_depth(rendered_depth[i], Ks[i], rendered)
         if len(ps) == 0 or len(pr) == 0:
             out.append(rendered_depth.new_zeros(()) + 0.0 * rendered_depth[i].sum())
