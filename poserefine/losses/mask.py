@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import torch
+from scipy.ndimage import distance_transform_edt
 from torch import Tensor
 
 from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
@@ -40,16 +40,25 @@ def soft_target_mask(target: Tensor, sigma: float = DIBR_SIGMA_PX2, band: float 
         target: ``(B, H, W)`` bool or 0/1 M^P.
 
     Returns:
-        ``(B, H, W)`` float in [0, 1] on ``target``'s device (computed on the CPU with OpenCV; it is fixed per window).
+        ``(B, H, W)`` float in [0, 1] on ``target``'s device (computed on the CPU with SciPy; it is fixed per window).
     """
     hard = (target > 0.5).cpu().numpy()
     out = np.empty(hard.shape, np.float32)
     floor = math.exp(-band * band)
     for k, m in enumerate(hard):
-        d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) if m.any() else np.full(m.shape, np.inf, np.float32)
-        d = np.maximum(d - 0.5, 0.0)
+        d = np.maximum(_distance_to_inside(m) - 0.5, 0.0)
         out[k] = np.where(m, 1.0, np.maximum(np.exp(-(d * d) / sigma) - floor, 0.0))
     return torch.from_numpy(out).to(device=target.device)
+
+
+def _distance_to_inside(mask: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float64: Euclidean distance from each pixel centre to the nearest centre of a True pixel of ``mask``
+    (0 on them; inf everywhere when there is none).
+
+    SciPy's exact transform, not OpenCV's ``distanceTransform``: the latter's last bits depend on where the array
+    sits in memory (its SIMD path), and a refinement of one window then differed from another run by 1e-4 m after 30
+    steps."""
+    return distance_transform_edt(~mask) if mask.any() else np.full(mask.shape, np.inf)
 
 
 def mask_loss(soft_mask: Tensor, target: Tensor, eps: float = 1e-6, soft_target: Tensor | None = None,

@@ -1,10 +1,12 @@
 import math
 
 import kornia
+import numpy as np
 import pytest
 import torch
 
 from poserefine.losses import ab_loss, mask_loss, rgb_to_ab
+from poserefine.losses.mask import _distance_to_inside, soft_target_mask
 
 
 def test_mask_loss_matches_formula_by_hand():
@@ -38,6 +40,42 @@ def test_mask_loss_gradient_direction():
     mask_loss(soft, target).sum().backward()
     assert (soft.grad[0, 1:3, 1:3] < 0).all()  # raise probability inside M^P
     assert (soft.grad[0, 4:, 4:] > 0).all()  # lower it outside
+
+
+def _blob(size: int = 40) -> torch.Tensor:
+    yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    return ((((yy - 17.3) / 9) ** 2 + ((xx - 21.6) / 13) ** 2) < 1) | ((yy > 25) & (xx > 8) & (xx < 14) & (yy < 33))
+
+
+def test_soft_target_mask_is_the_formula_with_the_nearest_inside_pixel():
+    target = _blob()[None]
+    sigma, band = 14.6, 3.0
+    inside = torch.nonzero(target[0]).double()
+    every = torch.cartesian_prod(torch.arange(40.0), torch.arange(40.0)).double()
+    d = torch.cdist(every, inside).min(1).values.reshape(40, 40)  # pixel centre to the nearest inside centre
+    d = (d - 0.5).clamp(min=0)
+    expected = torch.where(target[0], 1.0, ((-d * d / sigma).exp() - math.exp(-band * band)).clamp(min=0))
+    got = soft_target_mask(target, sigma, band)[0].double()
+    assert torch.allclose(got, expected, atol=1e-6)
+    assert ((got > 0) & (got < 1)).sum() > 50  # a real band around the blob
+    empty = soft_target_mask(torch.zeros(1, 8, 8, dtype=torch.bool))
+    assert torch.equal(empty, torch.zeros(1, 8, 8))
+
+
+def test_the_distance_transform_is_exact_to_the_last_bit():
+    # OpenCV's distanceTransform gave other last bits for other memory alignments of its input (7 of 16 byte
+    # offsets), and one refinement then differed from another of the same window by 1e-4 m after 30 steps. The exact
+    # transform is sqrt(dx^2 + dy^2) of integers, correctly rounded, wherever the array sits.
+    mask = _blob().numpy()
+    inside = np.argwhere(mask)
+    every = np.argwhere(np.ones_like(mask))
+    squared = ((every[:, None, :] - inside[None, :, :]) ** 2).sum(-1).min(1).reshape(mask.shape)
+    exact = np.sqrt(squared.astype(np.float64))
+    for offset in range(16):
+        moved = np.zeros(offset + mask.size, dtype=bool)[offset:].reshape(mask.shape)
+        moved[:] = mask
+        assert np.array_equal(_distance_to_inside(moved), exact)
+    assert np.isinf(_distance_to_inside(np.zeros((3, 4), bool))).all()
 
 
 def test_rgb_to_ab_neutral_is_zero_and_red_is_positive_a():
