@@ -9,12 +9,12 @@ from .geometric import SensorCloud, chamfer_distance, geom_loss, nearest_neighbo
 from .mask import mask_loss
 from .objective import OBJECTIVES, Objective, make_self_loss, resolve_objective
 from .msssim import ms_ssim, ms_ssim_loss
-from .perceptual import AlexNetFeatures, PerceptualLoss, load_alexnet, perceptual_loss
+from .perceptual import AlexNetFeatures, PerceptualLoss, load_alexnet, perceptual_input, perceptual_loss
 from .self_loss import LOSS_TERMS, LossInputs, LossWeights, SelfLoss, SensorCache
 
 __all__ = [
     "ab_loss", "rgb_to_ab", "SensorCloud", "sensor_clouds", "chamfer_distance", "geom_loss", "nearest_neighbors",
     "mask_loss", "ms_ssim", "ms_ssim_loss", "AlexNetFeatures", "PerceptualLoss",
-    "load_alexnet", "perceptual_loss", "LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss",
+    "load_alexnet", "perceptual_input", "perceptual_loss", "LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss",
     "SensorCache", "Objective", "OBJECTIVES", "resolve_objective", "make_self_loss",
 ]

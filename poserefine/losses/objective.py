@@ -76,9 +76,11 @@ def make_self_loss(
     geom_max_points: int = 2000,
     geom_max_distance: float | None = None,
     silhouette_sigma: float | None = None,
+    perceptual_size: int | None = None,
 ) -> SelfLoss:
     """The L_self module of ``objective`` (see :class:`poserefine.losses.SelfLoss` for the other arguments;
     ``silhouette_sigma`` None: the renderer's DIB-R default)."""
     obj = resolve_objective(objective)
     return SelfLoss(weights, perceptual, geom_max_points, geom_max_distance, soft_mask_target=obj.soft_mask_target,
-                    silhouette_sigma=DIBR_SIGMA_PX2 if silhouette_sigma is None else silhouette_sigma)
+                    silhouette_sigma=DIBR_SIGMA_PX2 if silhouette_sigma is None else silhouette_sigma,
+                    perceptual_size=perceptual_size)

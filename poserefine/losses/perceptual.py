@@ -4,6 +4,11 @@
 The network is the ImageNet AlexNet (torchvision's layout, re-declared here so torchvision is not needed). Weights come
 from a local file or, when online, torchvision's download URL through ``torch.hub``; when neither works the term is
 switched off with one warning: random features would give a meaningless loss.
+
+``size``: both images are area-averaged to at most ``size`` pixels a side before AlexNet (None: as they come). The
+comparison window is the object's box, so at 64 px (the patch size LPIPS was fitted on) the features still span the
+object, and a pose costs a fifth of the network's time at 256 px: 4-9 ms against 50 ms forward and backward on one
+core. MS-SSIM and L_ab compare the full-resolution detail.
 """
 
 from __future__ import annotations
@@ -11,11 +16,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..io.weights import load_weights
 
-__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_loss", "sensor_features", "PerceptualLoss", "ALEXNET_URL"]
+__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_input", "perceptual_loss", "sensor_features", "PerceptualLoss",
+           "ALEXNET_URL"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -83,27 +90,41 @@ def _unit(f: Tensor, eps: float = 1e-10) -> Tensor:
     return f / (f.pow(2).sum(1, keepdim=True) + eps).sqrt()
 
 
-def sensor_features(net: AlexNetFeatures, sensor_rgb: Tensor, target_mask: Tensor) -> list[Tensor]:
-    """Unit-normalised features of ``I^S * M^P``, for a sensor image fixed over many calls."""
+def perceptual_input(images: Tensor, size: int | None) -> Tensor:
+    """``(B, C, H, W)`` area-averaged so that its longer side is at most ``size`` pixels (aspect kept; as it is when
+    already that small or ``size`` is None)."""
+    H, W = images.shape[-2:]
+    if size is None or max(H, W) <= size:
+        return images
+    scale = size / max(H, W)
+    return F.interpolate(images, size=(max(1, round(H * scale)), max(1, round(W * scale))), mode="area")
+
+
+def sensor_features(net: AlexNetFeatures, sensor_rgb: Tensor, target_mask: Tensor,
+                    size: int | None = None) -> list[Tensor]:
+    """Unit-normalised features of ``I^S * M^P`` (at :func:`perceptual_input` ``size``), for a sensor image fixed
+    over many calls."""
     with torch.no_grad():
         masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-        return [_unit(f) for f in net(masked)]
+        return [_unit(f) for f in net(perceptual_input(masked, size))]
 
 
 def perceptual_loss(
     net: AlexNetFeatures, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor,
-    sensor_feats: list[Tensor] | None = None,
+    sensor_feats: list[Tensor] | None = None, size: int | None = None,
 ) -> Tensor:
-    """``(B,)`` perceptual distance between ``I^S * M^P`` and ``I^R`` (both ``(B, 3, H, W)`` in [0, 1]).
+    """``(B,)`` perceptual distance between ``I^S * M^P`` and ``I^R`` (both ``(B, 3, H, W)`` in [0, 1]), both
+    compared at :func:`perceptual_input` ``size`` (None: as they are).
 
-    ``sensor_feats`` = :func:`sensor_features` may be given when the sensor side is fixed.
+    ``sensor_feats`` = :func:`sensor_features` (of the same ``size``) may be given when the sensor side is fixed.
     """
+    rendered = perceptual_input(rendered_rgb, size)
     if sensor_feats is None:
-        masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-        feats = net(torch.cat([masked, rendered_rgb], 0))
+        masked = perceptual_input(sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None], size)
+        feats = net(torch.cat([masked, rendered], 0))
         pairs = [_unit(f).chunk(2, 0) for f in feats]
     else:
-        pairs = list(zip(sensor_feats, (_unit(f) for f in net(rendered_rgb))))
+        pairs = list(zip(sensor_feats, (_unit(f) for f in net(rendered))))
     total = 0.0
     for a, b in pairs:
         total = total + (a - b).pow(2).sum(1).mean((1, 2))
@@ -121,7 +142,8 @@ class PerceptualLoss(nn.Module):
     def available(self) -> bool:
         return self.net is not None
 
-    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor, sensor_feats: list[Tensor] | None = None) -> Tensor:
+    def forward(self, sensor_rgb: Tensor, rendered_rgb: Tensor, target_mask: Tensor,
+                sensor_feats: list[Tensor] | None = None, size: int | None = None) -> Tensor:
         if self.net is None:
             return sensor_rgb.new_zeros(sensor_rgb.shape[0])
-        return perceptual_loss(self.net, sensor_rgb, rendered_rgb, target_mask, sensor_feats)
+        return perceptual_loss(self.net, sensor_rgb, rendered_rgb, target_mask, sensor_feats, size)

@@ -114,6 +114,8 @@ class SelfLoss(nn.Module):
             front of the render by more than this (:func:`occluded_pixels`) leave L_mask's negatives, are blacked out
             of the render the colour terms see, and leave L_geom's rendered cloud. None: the paper. ``prepare`` can
             override it per call (per object).
+        perceptual_size: L_perceptual compares both images area-averaged to at most this many pixels a side
+            (:func:`~.perceptual.perceptual_input`); None: at the window's resolution.
     """
 
     def __init__(
@@ -127,8 +129,11 @@ class SelfLoss(nn.Module):
         silhouette_sigma: float = DIBR_SIGMA_PX2,
         silhouette_band: float = DEFAULT_BAND,
         occlusion_tolerance: float | None = None,
+        perceptual_size: int | None = None,
     ):
         super().__init__()
+        if perceptual_size is not None and perceptual_size < 32:
+            raise ValueError(f"perceptual_size must be at least 32 px (AlexNet's five layers), got {perceptual_size}")
         self.weights = weights or LossWeights()
         self.perceptual = perceptual
         if self.weights.perceptual > 0 and self.perceptual is None:
@@ -140,6 +145,7 @@ class SelfLoss(nn.Module):
         self.silhouette_sigma = silhouette_sigma
         self.silhouette_band = silhouette_band
         self.occlusion_tolerance = occlusion_tolerance
+        self.perceptual_size = perceptual_size
 
     def active_terms(self, has_depth: bool) -> tuple[str, ...]:
         """The terms that contribute, given whether sensor depth is available."""
@@ -179,7 +185,8 @@ class SelfLoss(nn.Module):
             pyramid=(reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:])))
                      if "ms_ssim" in active else None),
             clouds=sensor_clouds(sensor_depth, target_mask, K, cap, seed, extent) if "geom" in active else None,
-            features=sensor_features(self.perceptual.net, sensor_rgb, target_mask) if "perceptual" in active else None,
+            features=(sensor_features(self.perceptual.net, sensor_rgb, target_mask, self.perceptual_size)
+                      if "perceptual" in active else None),
             soft_target=soft_target_mask(target_mask, sigma, self.silhouette_band)
             if "mask" in active and self.soft_mask_target else None,
             occlusion_tolerance=tolerance if sensor_depth is not None else None,
@@ -226,7 +233,8 @@ class SelfLoss(nn.Module):
                                            len(cache.pyramid.images),
                                            None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
             elif term == "perceptual":
-                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features)
+                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features,
+                                              self.perceptual_size)
             elif term == "geom":
                 if cache.clouds is None:  # geom_loss would cut its own clouds, without the cache's extent
                     raise ValueError("the cache was prepared without sensor depth: the geometric term needs its clouds")

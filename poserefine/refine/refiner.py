@@ -143,6 +143,11 @@ class RefineConfig:
             (:mod:`.hypotheses`, :meth:`Refiner.refine_multistart`); 1: the initial pose alone.
         prune_every: with several hypotheses, every this many iterations the worse half of them (by the mean loss of
             their last few poses, among those in the same window) stops (status ``pruned``).
+        perceptual_size: L_perceptual compares the window's two images area-averaged to at most this many pixels a
+            side (:func:`poserefine.losses.perceptual_input`); None: at the window's resolution.
+        coarse_perceptual: whether the coarse window's L_self includes L_perceptual; off by default, as the coarse
+            window only finds the basin (it also caps L_geom's points) and AlexNet took most of its time. The
+            full-size window, whose loss picks the returned pose, always has every active term.
     """
 
     iters: int = 200
@@ -175,12 +180,18 @@ class RefineConfig:
     hypotheses: int = 4
     # measured: pruning every 8 iterations lost 3 of 20 box starts that every 16 keeps
     prune_every: int = 16
+    # measured: AlexNet forward + backward 4-9 ms a pose at 64 px against 50 ms at 256 (docs/results.md)
+    perceptual_size: int | None = 64
+    coarse_perceptual: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
             raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
         if self.prune_every < 1:
             raise InputError("prune_every", f"must be at least 1, got {self.prune_every}")
+        if self.perceptual_size is not None and self.perceptual_size < 32:
+            raise InputError("perceptual_size", f"must be at least 32 px (AlexNet's five layers) or None, got "
+                                                f"{self.perceptual_size}")
         resolve_objective(self.objective)
         if self.coarse_crop_size is not None and not 11 <= self.coarse_crop_size < self.crop_size:
             raise InputError("coarse_crop_size", f"must be at least 11 and below crop_size ({self.crop_size}) px, or "
@@ -442,12 +453,12 @@ def _pose_errors(gt: GroundTruth, mesh: Mesh) -> Callable[[Pose], dict[str, floa
 
 
 class _RunningComparison:
-    """Renders and compares each hypothesis still running in the window of its stage (stopped ones would be wasted
-    work), and returns the loss of every hypothesis in the batch order (0 for stopped ones)."""
+    """Renders and compares each hypothesis still running in the window of its stage with that stage's loss (stopped
+    ones would be wasted work), and returns the loss of every hypothesis in the batch order (0 for stopped ones)."""
 
     def __init__(self, hyps: list[_Hypothesis], stages: dict[str, ComparisonWindow], rmesh: RenderMesh,
-                 loss: SelfLoss, cfg: RefineConfig):
-        self.hyps, self.stages, self.rmesh, self.loss, self.cfg = hyps, stages, rmesh, loss, cfg
+                 losses: dict[str, SelfLoss], cfg: RefineConfig):
+        self.hyps, self.stages, self.rmesh, self.losses, self.cfg = hyps, stages, rmesh, losses, cfg
         self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
 
     def _window(self, stage: str, rows: list[int]) -> tuple[ComparisonWindow, Tensor]:
@@ -461,7 +472,8 @@ class _RunningComparison:
         return kept[1], kept[2]
 
     def compare(self, R: Tensor, t: Tensor, timings: dict[str, float]) -> tuple[Tensor, dict[str, Tensor], list[bool]]:
-        """Total ``(B,)``, each term ``(B,)`` and whether each hypothesis's render covers a pixel (True if stopped)."""
+        """Total ``(B,)``, each term ``(B,)`` (NaN in the rows of a stage without it) and whether each hypothesis's
+        render covers a pixel (True if stopped)."""
         B = len(self.hyps)
         total, terms, covered = R.new_zeros(B), {}, [True] * B
         for name in self.stages:
@@ -473,15 +485,16 @@ class _RunningComparison:
             # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
             # normalised steps followed the noise near the optimum
             part, part_terms, out = compare(window, self.rmesh, R if full else R[idx], t if full else t[idx],
-                                            self.loss, self.cfg.seed, aggregate=self.cfg.silhouette_aggregate,
+                                            self.losses[name], self.cfg.seed,
+                                            aggregate=self.cfg.silhouette_aggregate,
                                             timings=timings)
             for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
                 covered[k] = c
             if full:
                 return part, part_terms, covered
             total = total.index_copy(0, idx, part)
-            for term, v in part_terms.items():
-                terms[term] = (terms[term] if term in terms else v.new_zeros(B)).index_copy(0, idx, v)
+            for term, v in part_terms.items():  # NaN: a term the row's stage does not have (not logged)
+                terms[term] = (terms[term] if term in terms else v.new_full((B,), math.nan)).index_copy(0, idx, v)
         return total, terms, covered
 
 
@@ -505,11 +518,12 @@ class Refiner:
             perceptual = PerceptualLoss()
         self.loss = self._make_loss(self.config.weights, perceptual)
         self._flat_loss: SelfLoss | None = None  # the same without the appearance terms, made on first use
+        self._coarse_losses: dict[int, SelfLoss] = {}  # the coarse window's, per full-size loss, made on first use
 
     def _make_loss(self, weights: LossWeights, perceptual: PerceptualLoss | None) -> SelfLoss:
         cfg = self.config
         return make_self_loss(cfg.objective, weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance,
-                              cfg.sigma).to(cfg.device)
+                              cfg.sigma, cfg.perceptual_size).to(cfg.device)
 
     def _loss_for(self, mesh: Mesh) -> tuple[SelfLoss, list[str]]:
         """The loss for this mesh, and the notes saying what was switched off for it."""
@@ -521,6 +535,15 @@ class Refiner:
             self._flat_loss = self._make_loss(self.config.weights.without(*APPEARANCE_TERMS), self.loss.perceptual)
         return self._flat_loss, [f"the mesh has neither vertex colours nor a texture: {', '.join(active)} off "
                                  "(its render is flat; appearance='on' compares it all the same)"]
+
+    def _coarse_loss(self, loss: SelfLoss) -> SelfLoss:
+        """The coarse window's L_self for the full-size ``loss``: the same without L_perceptual unless
+        ``config.coarse_perceptual``."""
+        if self.config.coarse_perceptual or loss.weights.perceptual <= 0:
+            return loss
+        if id(loss) not in self._coarse_losses:
+            self._coarse_losses[id(loss)] = self._make_loss(loss.weights.without("perceptual"), loss.perceptual)
+        return self._coarse_losses[id(loss)]
 
     # ------------------------------------------------------------------------------------------------------------
     def refine(
@@ -623,8 +646,8 @@ class Refiner:
         extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
         loss, notes = self._loss_for(mesh)
         tolerance = resolve_objective(cfg.objective).occlusion_tolerance(mesh.diameter)
-        stages = self._stages(frame, hyps, init_masks if window_masks is None else window_masks, loss, extent,
-                              tolerance)
+        stages, losses = self._stages(frame, hyps, init_masks if window_masks is None else window_masks, loss,
+                                      extent, tolerance)
         window = stages["fine"]
         active_terms = loss.active_terms(window.sensor_depth is not None)
         if cfg.weights.perceptual > 0 and "perceptual" not in active_terms and loss is self.loss:
@@ -635,7 +658,7 @@ class Refiner:
             h.notes.extend(notes)
         pose_errors = None if gt is None else _pose_errors(gt, mesh)
         start = time.perf_counter()
-        timings = self._optimise(hyps, stages, rmesh, frame, loss, pose_errors, on_iteration, prune)
+        timings = self._optimise(hyps, stages, rmesh, frame, losses, pose_errors, on_iteration, prune)
         seconds = (time.perf_counter() - start) / len(hyps)
         confidences = self._confidences(hyps, stages["fine"], rmesh, mesh, tolerance)
         results = [h.result(box, active_terms, seconds, timings, c)
@@ -656,26 +679,31 @@ class Refiner:
         return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
 
     def _stages(self, frame: Frame, hyps: list[_Hypothesis], init_masks: np.ndarray, loss: SelfLoss,
-                extent: float | None, tolerance: float | None) -> dict[str, ComparisonWindow]:
-        """The full-size comparison window (``"fine"``) and, with a coarse size and a schedule, the same boxes at
-        the coarse size (``"coarse"``), where every hypothesis then starts; the coarse blur is the full-size one
-        scaled to the coarse pixels, so the silhouette is the same in the image."""
+                extent: float | None, tolerance: float | None
+                ) -> tuple[dict[str, ComparisonWindow], dict[str, SelfLoss]]:
+        """The full-size comparison window (``"fine"``, compared with ``loss``) and, with a coarse size and a
+        schedule, the same boxes at the coarse size (``"coarse"``, with :meth:`_coarse_loss`), where every
+        hypothesis then starts; the coarse blur is the full-size one scaled to the coarse pixels, so the silhouette
+        is the same in the image. Returns the windows and each one's loss."""
         cfg = self.config
 
-        def stage(size: int, sigma: float | None, points: int | None = None) -> ComparisonWindow:
+        def stage(size: int, sigma: float | None, points: int | None = None,
+                  stage_loss: SelfLoss = loss) -> ComparisonWindow:
             return ComparisonWindow.from_frame(
-                frame, [h.target_mask for h in hyps], init_masks, size, cfg.crop_scale, loss, cfg.seed,
+                frame, [h.target_mask for h in hyps], init_masks, size, cfg.crop_scale, stage_loss, cfg.seed,
                 geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma,
                 geom_max_points=points)
 
-        stages = {"fine": stage(cfg.crop_size, cfg.sigma)}
+        stages, losses = {"fine": stage(cfg.crop_size, cfg.sigma)}, {"fine": loss}
         coarse = cfg.coarse_size_used
         if coarse is not None:
             base = DIBR_SIGMA_PX2 if cfg.sigma is None else cfg.sigma
-            stages["coarse"] = stage(coarse, base * (coarse / cfg.crop_size) ** 2, cfg.coarse_geom_max_points)
+            losses["coarse"] = self._coarse_loss(loss)
+            stages["coarse"] = stage(coarse, base * (coarse / cfg.crop_size) ** 2, cfg.coarse_geom_max_points,
+                                     losses["coarse"])
             for h in hyps:
                 h.stage = "coarse"
-        return stages
+        return stages, losses
 
     def _initial_render(self, rmesh: RenderMesh, init_poses: list[Pose], frame: Frame, labels: list[str]) -> RenderOutput:
         """Full-frame render at the initial poses (the box and the fallback mask start from it); none may be empty."""
@@ -705,7 +733,7 @@ class Refiner:
         return hyps
 
     def _optimise(self, hyps: list[_Hypothesis], stages: dict[str, ComparisonWindow], rmesh: RenderMesh, frame: Frame,
-                  loss: SelfLoss, pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None,
+                  losses: dict[str, SelfLoss], pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None,
                   prune: bool = False) -> dict[str, float]:
         """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""
         cfg = self.config
@@ -715,7 +743,7 @@ class Refiner:
         t = t_init.clone().requires_grad_(True)
         opt = make_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}], cfg.optimizer)
         timings: dict[str, float] = {}
-        running = _RunningComparison(hyps, stages, rmesh, loss, cfg)
+        running = _RunningComparison(hyps, stages, rmesh, losses, cfg)
         for it in range(cfg.iters + 1):
             R = rotvec_to_matrix(w) @ R0
             self._check_poses(hyps, R, t, frame, it)
@@ -764,7 +792,7 @@ class Refiner:
                 h.stop("diverged", f"iteration {it}: the loss is not finite")
                 continue
             entry = {"iter": it, "stage": h.stage, "total": float(values[k]),
-                     **{name: float(v[k]) for name, v in term_values.items()}}
+                     **{name: float(v[k]) for name, v in term_values.items() if not math.isnan(v[k])}}
             if pose_errors is not None:
                 entry.update(pose_errors(h.pose))
             h.record(entry)

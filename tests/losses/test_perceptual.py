@@ -69,3 +69,41 @@ def test_cached_sensor_features_give_the_same_loss(tmp_path):
     direct = perceptual_loss(net, x, y, mask)
     cached = perceptual_loss(net, x, y, mask, sensor_features(net, x, mask))
     assert torch.allclose(direct, cached, rtol=1e-5)
+
+
+def test_perceptual_input_averages_blocks_and_keeps_small_images():
+    from poserefine.losses import perceptual_input
+
+    x = torch.rand(2, 3, 128, 96)
+    small = perceptual_input(x, 64)
+    assert small.shape == (2, 3, 64, 48)
+    assert torch.allclose(small, x.reshape(2, 3, 64, 2, 48, 2).mean((3, 5)), atol=1e-6)  # 2 x 2 block means
+    assert perceptual_input(x, 128) is x and perceptual_input(x, None) is x
+
+
+def test_a_perceptual_size_compares_the_averaged_images(tmp_path):
+    from poserefine.losses import perceptual_input
+    from poserefine.losses.perceptual import sensor_features
+
+    torch.manual_seed(2)
+    path = tmp_path / "w.pth"
+    torch.save(AlexNetFeatures().state_dict(), path)
+    net = load_alexnet(path)
+    x, mask = torch.rand(1, 3, 256, 256), (torch.rand(1, 256, 256) > 0.2).float()
+    y = torch.rand(1, 3, 256, 256, requires_grad=True)
+    at64 = perceptual_loss(net, x, y, mask, size=64)
+    by_hand = perceptual_loss(net, perceptual_input(x * mask[:, None], 64), perceptual_input(y, 64),
+                              torch.ones(1, 64, 64))
+    assert torch.allclose(at64, by_hand, rtol=1e-5)
+    cached = perceptual_loss(net, x, y, mask, sensor_features(net, x, mask, 64), size=64)
+    assert torch.allclose(at64, cached, rtol=1e-5)
+    at64.sum().backward()
+    assert y.grad.shape == y.shape and y.grad.abs().sum() > 0
+    assert not torch.allclose(at64, perceptual_loss(net, x, y, mask))  # not the full-resolution value
+
+
+def test_a_perceptual_size_below_alexnets_reach_is_refused():
+    from poserefine.losses import SelfLoss
+
+    with pytest.raises(ValueError, match="perceptual_size must be at least 32"):
+        SelfLoss(perceptual_size=16)

@@ -95,15 +95,40 @@ def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(ca
     refiner = Refiner(cfg)
     loss, _ = refiner._loss_for(mesh)
     hyp = _Hypothesis("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
-    stages = refiner._stages(frame, [hyp], mask[None], loss, None, None)
+    stages, _ = refiner._stages(frame, [hyp], mask[None], loss, None, None)
     assert cfg.coarse_geom_max_points == 300
     assert stages["fine"].cache.geom_max_points == 1200 and stages["coarse"].cache.geom_max_points == 300
     assert len(stages["fine"].cache.clouds[0].points) == 1200  # the object has more observed points than either cap
     assert len(stages["coarse"].cache.clouds[0].points) == 300
     low = Refiner(dataclasses.replace(cfg, geom_max_points=400))
-    assert low._stages(frame, [hyp], mask[None], loss, None, None)["coarse"].cache.geom_max_points == COARSE_MIN_GEOM_POINTS
+    assert low._stages(frame, [hyp], mask[None], loss, None, None)[0]["coarse"].cache.geom_max_points == COARSE_MIN_GEOM_POINTS
     tiny = Refiner(dataclasses.replace(cfg, geom_max_points=100))
-    assert tiny._stages(frame, [hyp], mask[None], loss, None, None)["coarse"].cache.geom_max_points == 100
+    assert tiny._stages(frame, [hyp], mask[None], loss, None, None)[0]["coarse"].cache.geom_max_points == 100
+
+
+def test_the_coarse_window_leaves_the_perceptual_term_to_the_full_size_one(case, tmp_path):
+    """By default L_perceptual is compared in the full-size window only (the returned pose is chosen there with every
+    term); ``coarse_perceptual`` compares it in both. The log has a term only where it was computed."""
+    import torch
+
+    from poserefine.losses import AlexNetFeatures, PerceptualLoss
+
+    frame, mesh, inst, mask = case
+    path = tmp_path / "alexnet.pth"
+    torch.manual_seed(0)
+    torch.save(AlexNetFeatures().state_dict(), path)
+    perceptual = PerceptualLoss(path, allow_download=False)
+    init = perturb_pose(inst.pose, np.random.default_rng(7), (5, 10), (0.005, 0.01))
+    cfg = RefineConfig(iters=20, crop_size=176, coarse_crop_size=88, schedule=StepSchedule(patience=4), hypotheses=1)
+    for both in (False, True):
+        res = Refiner(dataclasses.replace(cfg, coarse_perceptual=both), perceptual).refine(frame, mesh, init, mask)
+        stages = {e["stage"] for e in res.iterations}
+        assert stages == {"coarse", "fine"} and "perceptual" in res.active_terms
+        for e in res.iterations:
+            assert ("perceptual" in e) == (both or e["stage"] == "fine"), e
+            assert "ms_ssim" in e and "geom" in e
+    with pytest.raises(InputError, match="perceptual_size"):
+        RefineConfig(perceptual_size=20)
 
 
 def test_a_coarse_window_must_be_smaller_than_the_window():
