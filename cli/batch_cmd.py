@@ -52,7 +52,7 @@ from .options import config_from_options, refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
-              symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, schedule, coarse_size, hypotheses, seed, optimizer,
+              symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, schedule, coarse_size, hypotheses, perceptual_size, seed, optimizer,
               disable, only, aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
     """Refine every initial estimate in DATASET (a BOP root or a plain folder, see docs/formats.md) and write OUT/results.csv.
 
@@ -92,7 +92,7 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     if not items:
         raise InputError(init_path, f"no initial estimate matches a frame of {dataset} (split {split}, filters, shard {i}/{n})")
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance, schedule, coarse_size, hypotheses)
+                                 appearance, schedule, coarse_size, hypotheses, perceptual_size)
     settings = BatchSettings(spec, config, decimate, None if alexnet_weights is None else str(alexnet_weights), log_iterations)
     run_info = {"argv": sys.argv, "init": str(init_path), "masks": masks, "shard": f"{i}/{n}"}
     click.echo(f"{len(items)} instances in {len({(t.scene_id, t.im_id) for t in items})} images"

@@ -80,6 +80,10 @@ def _refine_option_list(prefix: str = "", exclude: tuple[str, ...] = (), help_pr
         ("geom-extent", dict(type=GEOM_EXTENT, default="none", show_default=True, help=GEOM_EXTENT_HELP)),
         ("alexnet-weights", dict(type=click.Path(path_type=Path),
                                  help="ImageNet AlexNet state dict for the perceptual term.")),
+        ("perceptual-size", dict(type=click.IntRange(min=0), default=RefineConfig.perceptual_size, show_default=True,
+                                 help="L_perceptual compares both images averaged down to this many pixels a side, "
+                                      "in the full-size window only (AlexNet costs a fifth of its time at 256 px); "
+                                      "0: at the window's resolution.")),
         ("device", dict(type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")),
     ]
     names = "|".join(name for name, _ in specs)
@@ -123,8 +127,10 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
 def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
                         geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
                         schedule: str = "converge", coarse_size: int = RefineConfig.coarse_crop_size,
-                        hypotheses: int = RefineConfig.hypotheses) -> RefineConfig:
+                        hypotheses: int = RefineConfig.hypotheses,
+                        perceptual_size: int | None = RefineConfig.perceptual_size) -> RefineConfig:
     return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
                         device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
                         appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None,
-                        coarse_crop_size=coarse_size or None, hypotheses=hypotheses)
+                        coarse_crop_size=coarse_size or None, hypotheses=hypotheses,
+                        perceptual_size=perceptual_size or None)

@@ -44,7 +44,7 @@ from .options import config_from_options, refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, init_model, obj_id,
-               im_id, scene_id, mask_path, gt_path, symmetric, iters, schedule, coarse_size, hypotheses, seed, optimizer, disable, only,
+               im_id, scene_id, mask_path, gt_path, symmetric, iters, schedule, coarse_size, hypotheses, perceptual_size, seed, optimizer, disable, only,
                aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
     """Refine the pose of MODEL in one frame by minimising L_self, starting from --init (or the network of --init-model).
 
@@ -80,7 +80,7 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     notes = check_inputs(mesh, init, frame.K, frame.width, frame.height, frame.depth, depth_path or "depth",
                          list(frame.notes))
     config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance, schedule, coarse_size, hypotheses)
+                                 appearance, schedule, coarse_size, hypotheses, perceptual_size)
     perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
     with IterationBar(iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)

@@ -48,9 +48,12 @@ class AlexNetFeatures(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.taps = (1, 4, 7, 9, 11)
+        # NHWC: on one CPU thread PyTorch then takes oneDNN's convolutions where NCHW takes its slow im2col path at
+        # small batches (forward + backward at 64 px: 5.2 against 7.7 ms a pose)
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        x = (x - self.mean) / self.std
+        x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         out = []
         for i, layer in enumerate(self.features):
             x = layer(x)

@@ -129,12 +129,18 @@ _FINGERPRINT_V1_FIELDS = {
 }
 # Fields added after version 1 whose default is not the earlier behaviour: the value that is.
 _VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None,
-                                     "coarse_crop_size": None, "hypotheses": 1}}
+                                     "coarse_crop_size": None, "hypotheses": 1, "perceptual_size": None,
+                                     "coarse_perceptual": True}}
 
 
 # Fields whose value has no effect in some settings: the value in effect is fingerprinted (a coarse window size
 # without a schedule is never used, so a constant-step run resumes whatever it says).
-_VALUE_IN_EFFECT = {RefineConfig: {"coarse_crop_size": lambda c: c.coarse_size_used}}
+_VALUE_IN_EFFECT = {RefineConfig: {
+    "coarse_crop_size": lambda c: c.coarse_size_used,
+    # the perceptual term's settings matter only with the term (runs with its weight at 0 resume as before)
+    "perceptual_size": lambda c: c.perceptual_size if c.weights.perceptual > 0 else None,
+    "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
+}}
 
 
 def _field_default(f: dataclasses.Field):

@@ -205,6 +205,7 @@ CASES = [
     ("decimate-zero", refine_args(decimate="0"), "Invalid value for '--decimate'"),
     ("decimate-negative", refine_args(decimate="-5"), "Invalid value for '--decimate'"),
     ("geom-extent-negative", refine_args(geom_extent="-1"), "Invalid value for '--geom-extent'"),
+    ("perceptual-size-below-alexnet", refine_args(perceptual_size="20"), "perceptual_size: must be at least 32 px"),
     ("device-cuda-without-gpu", refine_args(device="cuda:7"), "Invalid value for '--device'"),
     ("device-invalid", refine_args(device="bogus"), "not a torch device: 'bogus'"),
     ("device-unsupported", refine_args(device="mps"), "device type 'mps' is not supported"),

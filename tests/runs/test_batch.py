@@ -159,6 +159,19 @@ def test_fingerprint_has_the_geometric_extent_only_when_it_is_on(sample):
     assert on["config"]["geom_extent"] == 1.0 and on != off
 
 
+def test_fingerprint_has_the_perceptual_settings_only_with_the_term(sample):
+    import dataclasses
+
+    spec = sample[0]
+    off = BatchSettings(spec, FAST).fingerprint()["config"]
+    assert "perceptual_size" not in off and "coarse_perceptual" not in off  # runs without the term resume as before
+    with_term = dataclasses.replace(FAST, weights=LossWeights(), iters=200)  # long enough for a coarse stage
+    on = BatchSettings(spec, with_term).fingerprint()["config"]
+    assert on["perceptual_size"] == 64 and on["coarse_perceptual"] is False
+    before = BatchSettings(spec, dataclasses.replace(with_term, perceptual_size=None, coarse_perceptual=True))
+    assert "perceptual_size" not in before.fingerprint()["config"]  # what every run did before the two options
+
+
 # RefineConfig's fields when batch.json fingerprints began (version 1, before geom_extent; git 86af1aa)
 V1_CONFIG_FIELDS = ("iters", "optimizer", "lr_rot", "lr_trans", "weights", "crop_size", "crop_scale", "geom_max_points",
                     "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm")
