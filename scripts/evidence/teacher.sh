@@ -29,6 +29,7 @@ REFINE_WORKERS=${REFINE_WORKERS:-2}                                # processes o
 REFINE_ITERS=${REFINE_ITERS:-200}                                  # refine's defaults otherwise
 REFINE_HYPOTHESES=${REFINE_HYPOTHESES:-4}
 LOSS_QUANTILE=${LOSS_QUANTILE:-}                                   # e.g. 0.8: also reject the worst-loss 20 %
+KEEP_FLAGGED=${KEEP_FLAGGED:-}                                     # 1: accept flagged poses (teacher masks spill)
 SELF_WEIGHT=${SELF_WEIGHT:-0}                                      # L_self beside the pseudo-label terms
 THREADS=${THREADS:-1}                                              # torch threads per process
 
@@ -50,7 +51,8 @@ COMMON=(poserefine finetune "$DATA" --split "$UNLABELED" --model "$STAGE1" --eva
         --disable perceptual)
 TEACHER=(--teacher refine --pseudo-labels "$OUT/pseudo_labels" --refine-workers "$REFINE_WORKERS"
          --refine-iters "$REFINE_ITERS" --refine-hypotheses "$REFINE_HYPOTHESES" --refine-disable perceptual
-         --self-weight "$SELF_WEIGHT" ${LOSS_QUANTILE:+--label-loss-quantile "$LOSS_QUANTILE"})
+         --self-weight "$SELF_WEIGHT" ${LOSS_QUANTILE:+--label-loss-quantile "$LOSS_QUANTILE"}
+         ${KEEP_FLAGGED:+--label-keep-flagged})
 
 # 1. the pseudo-label pass (resumable: rerun this script after an interruption)
 timed pseudo_labels "${COMMON[@]}" --lr "$LR_TEACHER" "${TEACHER[@]}" --labels-only --out "$OUT/stage2_teacher"
