@@ -52,9 +52,9 @@ def plot_refine_curves(path: str | Path, iterations: list[dict], title: str = ""
     fig, axes = plt.subplots(1, 3 if has_gt else 1, figsize=(15 if has_gt else 6, 4), squeeze=False)
     ax = axes[0, 0]
     ax.plot(its, [r["total"] for r in iterations], "k", lw=2, label="L_self")
-    for term in LOSS_TERMS:
-        if term in iterations[0]:
-            ax.plot(its, [max(r[term], 1e-8) for r in iterations], lw=1, label=term)
+    for term in LOSS_TERMS:  # a term only some windows have (L_perceptual: the full-size one) leaves gaps
+        if any(term in r for r in iterations):
+            ax.plot(its, [max(r[term], 1e-8) if term in r else np.nan for r in iterations], lw=1, label=term)
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss (terms unweighted)")
