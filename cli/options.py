@@ -82,7 +82,7 @@ def _refine_option_list(prefix: str = "", exclude: tuple[str, ...] = (), help_pr
                                  help="ImageNet AlexNet state dict for the perceptual term.")),
         ("perceptual-size", dict(type=click.IntRange(min=0), default=RefineConfig.perceptual_size, show_default=True,
                                  help="L_perceptual compares both images averaged down to this many pixels a side, "
-                                      "in the full-size window only (AlexNet costs a fifth of its time at 256 px); "
+                                      "in the full-size window only (AlexNet costs a tenth of its time at 256 px); "
                                       "0: at the window's resolution.")),
         ("device", dict(type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")),
     ]

@@ -7,7 +7,7 @@ switched off with one warning: random features would give a meaningless loss.
 
 ``size``: both images are area-averaged to at most ``size`` pixels a side before AlexNet (None: as they come). The
 comparison window is the object's box, so at 64 px (the patch size LPIPS was fitted on) the features still span the
-object, and a pose costs a fifth of the network's time at 256 px: 4-9 ms against 50 ms forward and backward on one
+object, and a pose costs a tenth of the network's time at 256 px: 4-6 ms against 40-58 ms forward and backward on one
 core. MS-SSIM and L_ab compare the full-resolution detail.
 """
 
@@ -21,8 +21,8 @@ from torch import Tensor, nn
 
 from ..io.weights import load_weights
 
-__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_input", "perceptual_loss", "sensor_features", "PerceptualLoss",
-           "ALEXNET_URL"]
+__all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_input", "perceptual_loss", "sensor_features",
+           "PerceptualLoss", "ALEXNET_URL"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -180,7 +180,7 @@ class RefineConfig:
     hypotheses: int = 4
     # measured: pruning every 8 iterations lost 3 of 20 box starts that every 16 keeps
     prune_every: int = 16
-    # measured: AlexNet forward + backward 4-9 ms a pose at 64 px against 50 ms at 256 (docs/results.md)
+    # measured: AlexNet forward + backward 4-6 ms a pose at 64 px against 40-58 ms at 256 (docs/results.md)
     perceptual_size: int | None = 64
     coarse_perceptual: bool = False
 
