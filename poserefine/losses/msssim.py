@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..geometry import mask_bbox
 from . import blur
 from .blur import blur_valid
 
@@ -377,9 +378,10 @@ def _support_boxes(mask: Tensor) -> np.ndarray:
     m = mask.detach().bool().cpu().numpy()
     out = np.zeros((m.shape[0], 4), np.int64)
     for b in range(m.shape[0]):
-        rows, cols = np.flatnonzero(m[b].any(1)), np.flatnonzero(m[b].any(0))
-        if len(rows):
-            out[b] = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        box = mask_bbox(m[b])
+        if box is not None:
+            x, y, w, h = box
+            out[b] = y, y + h, x, x + w
     return out
 
 
