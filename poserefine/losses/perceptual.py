@@ -25,6 +25,7 @@ __all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_input", "perceptual_lo
            "PerceptualLoss", "ALEXNET_URL"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
+MIN_INPUT_SIZE = 32  # pixels: the smallest side AlexNet's five layers leave a feature map on (1 x 1 at relu3-5)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

@@ -20,7 +20,7 @@ from .mask import mask_loss, soft_target_mask
 from .occlusion import occluded_pixels
 from .msssim import ReferencePyramid, levels_that_fit, ms_ssim_loss, reference_pyramid
 from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
-from .perceptual import PerceptualLoss, sensor_features
+from .perceptual import MIN_INPUT_SIZE, PerceptualLoss, sensor_features
 
 __all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache"]
 
@@ -132,8 +132,9 @@ class SelfLoss(nn.Module):
         perceptual_size: int | None = None,
     ):
         super().__init__()
-        if perceptual_size is not None and perceptual_size < 32:
-            raise ValueError(f"perceptual_size must be at least 32 px (AlexNet's five layers), got {perceptual_size}")
+        if perceptual_size is not None and perceptual_size < MIN_INPUT_SIZE:
+            raise ValueError(f"perceptual_size must be at least {MIN_INPUT_SIZE} px (AlexNet's five layers), got "
+                             f"{perceptual_size}")
         self.weights = weights or LossWeights()
         self.perceptual = perceptual
         if self.weights.perceptual > 0 and self.perceptual is None:

@@ -38,6 +38,7 @@ from ..io.mesh import Mesh
 from ..io.pose_file import pose_to_json
 from ..losses import LossWeights, PerceptualLoss, SelfLoss
 from ..losses.objective import Objective, make_self_loss, resolve_objective
+from ..losses.perceptual import MIN_INPUT_SIZE
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
 from ..render.silhouette import DIBR_SIGMA_PX2
@@ -189,9 +190,9 @@ class RefineConfig:
             raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
         if self.prune_every < 1:
             raise InputError("prune_every", f"must be at least 1, got {self.prune_every}")
-        if self.perceptual_size is not None and self.perceptual_size < 32:
-            raise InputError("perceptual_size", f"must be at least 32 px (AlexNet's five layers) or None, got "
-                                                f"{self.perceptual_size}")
+        if self.perceptual_size is not None and self.perceptual_size < MIN_INPUT_SIZE:
+            raise InputError("perceptual_size", f"must be at least {MIN_INPUT_SIZE} px (AlexNet's five layers) or "
+                                                f"None, got {self.perceptual_size}")
         resolve_objective(self.objective)
         if self.coarse_crop_size is not None and not 11 <= self.coarse_crop_size < self.crop_size:
             raise InputError("coarse_crop_size", f"must be at least 11 and below crop_size ({self.crop_size}) px, or "
