@@ -42,7 +42,7 @@ except Exception:  # a broken numba install must not break rendering: the torch 
     AVAILABLE = False
 
 __all__ = [
-    "AVAILABLE", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
+    "AVAILABLE", "serves", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
     "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
     "product_band_grad", "interpolate_rows", "interpolate_rows_grad", "scatter_planes", "gather_planes",
 ]
@@ -50,6 +50,14 @@ __all__ = [
 
 def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if AVAILABLE else fn
+
+
+def serves(tensor, floats: bool = False) -> bool:
+    """Whether these loops can take ``tensor``: numba imports and it is on the CPU (with ``floats``: and float32 or
+    float64, the dtypes the float loops are compiled for)."""
+    if not (AVAILABLE and tensor.device.type == "cpu"):
+        return False
+    return not floats or (tensor.is_floating_point() and tensor.element_size() in (4, 8))
 
 
 _OUTLINE_REACH = 3  # pixels: contour edges farther than this from every background pixel cannot be the nearest

@@ -55,8 +55,7 @@ class Fragments:
         if values.ndim != 2 or values.shape[0] != self.index.shape[0]:
             raise ValueError(f"values must have shape ({self.index.shape[0]}, C), got {tuple(values.shape)}")
         if compiled is None:
-            compiled = (cpu_kernels.AVAILABLE and values.device.type == "cpu"
-                        and values.dtype in (torch.float32, torch.float64))
+            compiled = cpu_kernels.serves(values, floats=True)
         if compiled:
             return _CompiledScatter.apply(values, self.index, self.shape, fill)
         b, h, w = self.shape
@@ -124,7 +123,7 @@ def fragments(xy: Tensor, z: Tensor, faces: Tensor, face_index: Tensor, compiled
     B, V = z.shape
     _, H, W = face_index.shape
     if compiled is None:
-        compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
+        compiled = cpu_kernels.serves(xy)
     if compiled:
         dtype = torch.empty(0, dtype=xy.dtype).numpy().dtype
         index, face, b, vid, cx, cy = (torch.from_numpy(a) for a in cpu_kernels.covered_pixels(
@@ -193,8 +192,8 @@ def interpolate(attributes: Tensor, frags: Fragments, compiled: bool | None = No
     Returns:
         ``(N, C)``; differentiable w.r.t. the attributes and the barycentrics.
     """
-    usable = (attributes.ndim == 2 and cpu_kernels.AVAILABLE and attributes.device.type == "cpu"
-              and frags.bary.dtype in (torch.float32, torch.float64) and attributes.is_floating_point())
+    usable = (attributes.ndim == 2 and attributes.is_floating_point() and cpu_kernels.serves(attributes)
+              and cpu_kernels.serves(frags.bary, floats=True))
     if compiled is None:
         compiled = usable
     elif compiled and not usable:

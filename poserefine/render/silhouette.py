@@ -82,7 +82,7 @@ def contour_edges(front: Tensor, neighbors: Tensor, compiled: bool | None = None
     if front.ndim != 2 or neighbors.shape != (front.shape[1], 3):
         raise ValueError(f"need front (B, F) and neighbors (F, 3), got {tuple(front.shape)}, {tuple(neighbors.shape)}")
     if compiled is None:
-        compiled = cpu_kernels.AVAILABLE and front.device.type == "cpu"
+        compiled = cpu_kernels.serves(front)
     if compiled:  # one loop instead of a (B, F, 3) gather and two boolean passes: 3x faster for a 45k-face batch of 4
         return torch.from_numpy(cpu_kernels.contour_table(front.contiguous().numpy(), neighbors.contiguous().numpy()))
     padded = torch.cat([front, torch.zeros_like(front[:, :1])], 1)  # neighbour -1 reads the appended False column
@@ -308,8 +308,8 @@ def soft_silhouette(
         raise ValueError(f"aggregate must be 'product' or 'nearest', got {aggregate!r}")
     _, H, W = face_index.shape
     if compiled is None:
-        compiled = cpu_kernels.AVAILABLE and xy.device.type == "cpu"
-    elif compiled and not (cpu_kernels.AVAILABLE and xy.device.type == "cpu"):
+        compiled = cpu_kernels.serves(xy)
+    elif compiled and not cpu_kernels.serves(xy):
         raise ValueError("compiled=True needs CPU tensors and numba")
     if compiled:
         return _CompiledBand.apply(xy, contour, faces, face_index, float(sigma), float(band), aggregate)
