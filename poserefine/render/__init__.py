@@ -12,8 +12,9 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
    rebuild). ``backend="auto"`` picks the compiled loop on CPU (Open3D, then torch, if numba does not import) and torch
    on CUDA.
 2. :func:`fragments` / :func:`interpolate` -- **differentiable shading inputs.** For the covered pixels only (flat
-   lists, never pixels x faces), the visible face's vertices are projected in torch, screen-space barycentrics are
-   computed from edge functions at the pixel centre and made perspective-correct with the vertex depths; depth is
+   lists, never pixels x faces), the visible face's projected vertices (:func:`camera_vertices`: every vertex moved
+   and projected once per pose, one compiled loop each way on CPU) give screen-space barycentrics
+   from edge functions at the pixel centre, made perspective-correct with the vertex depths; depth is
    the perspective-correct camera-space z. Vertex attributes (colours, UVs) are interpolated with these weights, and a
    texture is sampled bilinearly at the interpolated UV (:func:`sample_texture`; the uint8 texture is converted to a
    float tensor once and area-downsampled to at most 1024 texels a side by default). Gradients reach the projected
@@ -51,7 +52,7 @@ threads can slow small torch ops by orders of magnitude; ``OMP_WAIT_POLICY=PASSI
 from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, face_neighbors
 from .raster import Raycaster, rasterize, resolve_backend
-from .renderer import Renderer, RenderOutput, Shader, render, render_mesh, window_camera
+from .renderer import Renderer, RenderOutput, Shader, camera_vertices, render, render_mesh, window_camera
 from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, front_facing, soft_silhouette
 from .texture import sample_texture
 
@@ -78,4 +79,5 @@ __all__ = [
     "sample_texture",
     "resolve_backend",
     "window_camera",
+    "camera_vertices",
 ]

@@ -4,6 +4,10 @@ The tensor paths materialise every candidate as a tensor entry and run a dozen o
 more than the arithmetic: a 16k-face mesh in a 256 px window has hundreds of thousands of (contour edge, band pixel)
 pairs, about 15 per band pixel. These loops visit the same candidates without storing them:
 
+* :func:`camera_vertices` / :func:`camera_vertices_grad`: the mesh's vertices moved into the camera and projected
+  (``geometry.transform_points`` and ``project_points``, about 30 tensor ops forward and 60 backward on every vertex)
+  as one loop each way, the backward reducing straight onto R, t (and the vertices when they need it).
+* :func:`front_faces`: the front-facing table of :func:`~.raster.front_faces_from_pose` (a plane test per face).
 * :func:`zbuffer`: the torch z-buffer of :mod:`.raster` (per-face box, edge-function test at the pixel centre,
   perspective-correct depth, nearest wins) as one loop over faces, in float32 like it.
 * :func:`covered_pixels`, :func:`fragment_weights` / :func:`fragment_weights_grad`: the covered pixels,
@@ -42,7 +46,7 @@ except Exception:  # a broken numba install must not break rendering: the torch 
     AVAILABLE = False
 
 __all__ = [
-    "AVAILABLE", "serves", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
+    "AVAILABLE", "serves", "camera_vertices", "camera_vertices_grad", "front_faces", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
     "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
     "product_band_grad", "interpolate_rows", "interpolate_rows_grad", "scatter_planes", "gather_planes",
 ]
@@ -299,6 +303,118 @@ def product_band_grad(
     grad_log_q = grad.astype(np.float64) * (soft.astype(np.float64) - 1.0)
     out = np.zeros(seg.shape)
     _product_band_grad(seg, seg_batch, face_index, float(sigma), float(band), grad_log_q, out)
+    return out
+
+
+@_jit
+def _camera_vertices(R, t, K, v, min_depth, cam, z, xy):  # pragma: no cover - compiled
+    for b in range(R.shape[0]):
+        fx, skew, cx, fy, cy = K[b, 0, 0], K[b, 0, 1], K[b, 0, 2], K[b, 1, 1], K[b, 1, 2]
+        for n in range(v.shape[0]):
+            x, y, w = v[n, 0], v[n, 1], v[n, 2]
+            px = R[b, 0, 0] * x + R[b, 0, 1] * y + R[b, 0, 2] * w + t[b, 0]
+            py = R[b, 1, 0] * x + R[b, 1, 1] * y + R[b, 1, 2] * w + t[b, 1]
+            pz = R[b, 2, 0] * x + R[b, 2, 1] * y + R[b, 2, 2] * w + t[b, 2]
+            cam[b, n, 0], cam[b, n, 1], cam[b, n, 2] = px, py, pz
+            z[b, n] = pz
+            zc = max(pz, min_depth)
+            xn, yn = px / zc, py / zc
+            xy[b, n, 0] = fx * xn + skew * yn + cx
+            xy[b, n, 1] = fy * yn + cy
+
+
+def camera_vertices(R: np.ndarray, t: np.ndarray, K: np.ndarray, vertices: np.ndarray,
+                    min_depth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``R (B, 3, 3)``, ``t (B, 3)``, ``K (B, 3, 3)`` and model ``vertices (V, 3)`` (one dtype) to the camera-frame
+    vertices ``(B, V, 3)``, their depths ``(B, V)`` and their projections ``(B, V, 2)``: ``X = R v + t`` and
+    ``project_points(X, K, min_depth)`` (depths clamped to ``min_depth`` in the division only)."""
+    B, V = R.shape[0], vertices.shape[0]
+    cam = np.empty((B, V, 3), dtype=vertices.dtype)
+    z = np.empty((B, V), dtype=vertices.dtype)
+    xy = np.empty((B, V, 2), dtype=vertices.dtype)
+    _camera_vertices(R, t, K, vertices, vertices.dtype.type(min_depth), cam, z, xy)
+    return cam, z, xy
+
+
+@_jit
+def _camera_vertices_grad(R, K, v, cam, min_depth, g_cam, has_cam, g_z, has_z, g_xy, has_xy, want_v, g_R, g_t,
+                          g_v):  # pragma: no cover - compiled
+    for b in range(R.shape[0]):
+        fx, skew, fy = K[b, 0, 0], K[b, 0, 1], K[b, 1, 1]
+        r = np.zeros(9)  # the sums over vertices in float64: tens of thousands of terms
+        s = np.zeros(3)
+        for n in range(v.shape[0]):
+            gx = gy = gz = 0.0
+            if has_cam:
+                gx, gy, gz = g_cam[b, n, 0], g_cam[b, n, 1], g_cam[b, n, 2]
+            if has_z:
+                gz += g_z[b, n]
+            if has_xy:
+                pz = cam[b, n, 2]
+                zc = max(pz, min_depth)
+                xn, yn = cam[b, n, 0] / zc, cam[b, n, 1] / zc
+                gxn = fx * g_xy[b, n, 0]
+                gyn = skew * g_xy[b, n, 0] + fy * g_xy[b, n, 1]
+                gx += gxn / zc
+                gy += gyn / zc
+                if pz >= min_depth:  # torch's clamp passes the gradient at its bound too
+                    gz -= (gxn * xn + gyn * yn) / zc
+            if gx == 0.0 and gy == 0.0 and gz == 0.0:
+                continue  # most vertices are hidden: nothing reaches them
+            x, y, w = v[n, 0], v[n, 1], v[n, 2]
+            r[0] += gx * x
+            r[1] += gx * y
+            r[2] += gx * w
+            r[3] += gy * x
+            r[4] += gy * y
+            r[5] += gy * w
+            r[6] += gz * x
+            r[7] += gz * y
+            r[8] += gz * w
+            s[0] += gx
+            s[1] += gy
+            s[2] += gz
+            if want_v:
+                for j in range(3):
+                    g_v[n, j] += R[b, 0, j] * gx + R[b, 1, j] * gy + R[b, 2, j] * gz
+        for i in range(3):
+            g_t[b, i] = s[i]
+            for j in range(3):
+                g_R[b, i, j] = r[3 * i + j]
+
+
+def camera_vertices_grad(
+    R: np.ndarray, K: np.ndarray, vertices: np.ndarray, cam: np.ndarray, min_depth: float,
+    g_cam: np.ndarray | None, g_z: np.ndarray | None, g_xy: np.ndarray | None, want_vertices: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Gradients on ``R (B, 3, 3)``, ``t (B, 3)`` and (``want_vertices``) ``vertices (V, 3)``, float64, of
+    ``sum(g_cam * cam) + sum(g_z * z) + sum(g_xy * xy)`` for :func:`camera_vertices`' outputs (None: no gradient
+    reaches that output)."""
+    B, V = R.shape[0], vertices.shape[0]
+    g_R, g_t = np.empty((B, 3, 3)), np.empty((B, 3))
+    g_v = np.zeros((V, 3) if want_vertices else (0, 3))
+    empty3, empty2 = np.zeros((0, 0, 3)), np.zeros((0, 0))
+    _camera_vertices_grad(R, K, vertices, cam, float(min_depth),
+                          empty3 if g_cam is None else g_cam, g_cam is not None,
+                          empty2 if g_z is None else g_z, g_z is not None,
+                          np.zeros((0, 0, 2)) if g_xy is None else g_xy, g_xy is not None,
+                          want_vertices, g_R, g_t, g_v)
+    return g_R, g_t, (g_v if want_vertices else None)
+
+
+@_jit
+def _front_faces(normals, offsets, origin, out):  # pragma: no cover - compiled
+    for b in range(origin.shape[0]):
+        ox, oy, oz = origin[b, 0], origin[b, 1], origin[b, 2]
+        for f in range(normals.shape[0]):
+            out[b, f] = ox * normals[f, 0] + oy * normals[f, 1] + oz * normals[f, 2] > offsets[f]
+
+
+def front_faces(normals: np.ndarray, offsets: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """``(B, F)`` bool: ``origin (B, 3)`` (the camera centres in the model frame) is on the outer side of each face's
+    plane ``n . x = offset`` (``normals (F, 3)``, ``offsets (F,)``, one dtype)."""
+    out = np.empty((origin.shape[0], normals.shape[0]), dtype=np.bool_)
+    _front_faces(normals, offsets, origin, out)
     return out
 
 

@@ -198,6 +198,9 @@ def front_faces_from_pose(normals: Tensor, offsets: Tensor, R: Tensor, t: Tensor
     and the same for every ray through the face, which is what culling needs.
     """
     origin = -(t[:, None, :].to(normals.dtype) @ R.to(normals.dtype))[:, 0]  # (B, 3)
+    if cpu_kernels.serves(normals, floats=True) and offsets.dtype == normals.dtype:
+        return torch.from_numpy(cpu_kernels.front_faces(normals.contiguous().numpy(), offsets.contiguous().numpy(),
+                                                        origin.contiguous().numpy()))
     return (origin @ normals.T) > offsets
 
 
@@ -347,6 +350,7 @@ def rasterize(
     near: float = DEFAULT_NEAR,
     raycaster: Raycaster | None = None,
     front: Tensor | None = None,
+    projected: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> Tensor:
     """Face seen at each pixel centre of the window (z-buffer, back faces culled). Not differentiable.
 
@@ -364,6 +368,9 @@ def rasterize(
         raycaster: a prebuilt :class:`Raycaster` of ``(vertices, faces)`` to reuse (open3d backend).
         front: optional ``(B, F)`` bool front-facing table for this pose (:func:`front_faces_from_pose`), to share it
             with the caller (compiled and open3d backends; the torch backend culls by the projected winding).
+        projected: the vertices at these poses when the caller has them, ``(B, V, 3)`` camera frame, ``(B, V)``
+            depths and ``(B, V, 2)`` window points (:func:`~poserefine.render.renderer.camera_vertices`), instead of
+            moving and projecting them again.
 
     Returns:
         ``(B, H, W)`` int64 face index, -1 where no face is seen.
@@ -380,14 +387,18 @@ def rasterize(
         raise ValueError(f"window must have positive size, got {width} x {height}")
     which = resolve_backend(backend, vertices.device)
     with torch.no_grad():
-        verts_cam = transform_points(R, t, vertices.detach().to(R.dtype))
+        if projected is None:
+            verts_cam = transform_points(R, t, vertices.detach().to(R.dtype))
+            z, xy = verts_cam[..., 2], None
+        else:
+            verts_cam, z, xy = (p.detach() for p in projected)
         if which == "torch":
             return _rasterize_torch(verts_cam, faces, K.to(R.dtype), width, height, cull_backfaces, near)
         if which == "compiled":
-            xy = project_points(verts_cam, K.to(R.dtype)).float()
+            xy = (project_points(verts_cam, K.to(R.dtype)) if xy is None else xy).float().contiguous()
             table = None if not cull_backfaces or front is None else front.contiguous().numpy()
             face = cpu_kernels.zbuffer(
-                xy.numpy(), verts_cam[..., 2].float().contiguous().numpy(), faces.contiguous().numpy(), table,
+                xy.numpy(), z.float().contiguous().numpy(), faces.contiguous().numpy(), table,
                 cull_backfaces, near, width, height,
             )
             return torch.from_numpy(face)

@@ -12,13 +12,14 @@ from torch import Tensor, nn
 
 from ..geometry import crop_camera, project_points, transform_points
 from ..io.mesh import Mesh
+from . import cpu_kernels
 from .interpolate import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, cached_render_mesh
 from .raster import DEFAULT_NEAR, Backend, front_faces_from_pose, rasterize, resolve_backend, take_rows
 from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, soft_silhouette
 from .texture import sample_texture
 
-__all__ = ["RenderOutput", "Shader", "render", "render_mesh", "Renderer", "window_camera"]
+__all__ = ["RenderOutput", "Shader", "render", "render_mesh", "Renderer", "window_camera", "camera_vertices"]
 
 Shader = Callable[[Tensor, Fragments, Tensor], Tensor]
 """``shader(albedo (N, 3), fragments, verts_cam (B, V, 3)) -> (N, 3)``: a hook for a lighting term."""
@@ -105,6 +106,58 @@ def window_camera(
     return crop_camera(K, tuple(float(c) for c in crop), (out_w, out_h)), out_w, out_h
 
 
+class _CompiledCameraVertices(torch.autograd.Function):
+    """:func:`camera_vertices` as the compiled loops of :mod:`.cpu_kernels`, gradient onto R, t and the vertices."""
+
+    @staticmethod
+    def forward(ctx, R: Tensor, t: Tensor, K: Tensor, vertices: Tensor, min_depth: float):
+        arrays = [x.detach().contiguous().numpy() for x in (R, t, K, vertices)]
+        cam, z, xy = cpu_kernels.camera_vertices(*arrays, min_depth)
+        ctx.arrays, ctx.cam, ctx.min_depth = arrays, cam, min_depth
+        ctx.set_materialize_grads(False)  # an output no loss reaches gets None, not a tensor of zeros
+        return torch.from_numpy(cam), torch.from_numpy(z), torch.from_numpy(xy)
+
+    @staticmethod
+    def backward(ctx, g_cam: Tensor | None, g_z: Tensor | None, g_xy: Tensor | None):
+        R, _, K, vertices = ctx.arrays
+        grads = [None if g is None else g.detach().contiguous().numpy() for g in (g_cam, g_z, g_xy)]
+        g_R, g_t, g_v = cpu_kernels.camera_vertices_grad(R, K, vertices, ctx.cam, ctx.min_depth, *grads,
+                                                         want_vertices=ctx.needs_input_grad[3])
+        dtype = torch.float32 if R.dtype == np.float32 else torch.float64
+        return (torch.from_numpy(g_R).to(dtype), torch.from_numpy(g_t).to(dtype), None,
+                None if g_v is None else torch.from_numpy(g_v).to(dtype), None)
+
+
+def camera_vertices(R: Tensor, t: Tensor, K: Tensor, vertices: Tensor, min_depth: float = 1e-6,
+                    compiled: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Model vertices in the camera frame of B poses, their depths and their projections into the window.
+
+    Poses are model-to-camera (``X = R v + t``, metres), OpenCV camera; the projection is
+    :func:`~poserefine.geometry.project_points` (pixel centres at ``u + 0.5``, depths clamped to ``min_depth`` in
+    the division).
+
+    Args:
+        R: ``(B, 3, 3)``; t: ``(B, 3)``; K: ``(B, 3, 3)`` window intrinsics; vertices: ``(V, 3)``, all one dtype.
+        compiled: on CPU, one compiled loop forward and one backward (:func:`~.cpu_kernels.camera_vertices`; the same
+            values to rounding; None: whenever numba imports, the tensors are float CPU tensors and K needs no
+            gradient), or ``geometry``'s tensor ops (False; any device).
+
+    Returns:
+        ``(B, V, 3)`` camera-frame vertices, ``(B, V)`` their depths and ``(B, V, 2)`` image points; differentiable in
+        R, t and the vertices (and K on the tensor path).
+    """
+    usable = (all(cpu_kernels.serves(x, floats=True) and x.dtype == R.dtype for x in (R, t, K, vertices))
+              and not K.requires_grad)
+    if compiled is None:
+        compiled = usable
+    elif compiled and not usable:
+        raise ValueError("compiled=True needs float32/float64 CPU tensors of one dtype, numba, and K without grad")
+    if compiled:
+        return _CompiledCameraVertices.apply(R, t, K, vertices, min_depth)
+    cam = transform_points(R, t, vertices)
+    return cam, cam[..., 2], project_points(cam, K, min_depth)
+
+
 def _albedo(mesh: RenderMesh, frags: Fragments) -> Tensor:
     """Flat colour per fragment: texture at the interpolated UV, else vertex colours, else white."""
     if mesh.texture is not None:
@@ -114,10 +167,10 @@ def _albedo(mesh: RenderMesh, frags: Fragments) -> Tensor:
     return frags.bary.new_ones(frags.bary.shape[0], 3)
 
 
-def _front_faces(mesh: RenderMesh, R: Tensor, t: Tensor, verts_cam: Tensor, near: float) -> Tensor:
+def _front_faces(mesh: RenderMesh, R: Tensor, t: Tensor, verts_z: Tensor, near: float) -> Tensor:
     """``(B, F)`` front faces with all corners beyond ``near`` (one table for culling and for the contour)."""
     front = front_faces_from_pose(*mesh.face_planes(), R.detach(), t.detach())
-    z = verts_cam[..., 2].detach()
+    z = verts_z.detach()
     if bool((z.min(1).values <= near).any()):  # rare: only then pay for the per-face test
         front &= take_rows(z.T, mesh.faces).min(1).values.T > near
     return front
@@ -161,8 +214,8 @@ def render(
     """
     R, t, K = _batch_inputs(R, t, K, mesh.device)
     which = resolve_backend(backend, mesh.device)
-    verts_cam = transform_points(R, t, mesh.vertices.to(R.dtype))
-    front = _front_faces(mesh, R, t, verts_cam, near)
+    verts_cam, verts_z, xy = camera_vertices(R, t, K, mesh.vertices.to(R.dtype))
+    front = _front_faces(mesh, R, t, verts_z, near)
     face_index = rasterize(
         mesh.vertices,
         mesh.faces,
@@ -176,9 +229,9 @@ def render(
         near=near,
         raycaster=mesh.raycaster() if which == "open3d" else None,
         front=front,
+        projected=(verts_cam, verts_z, xy),
     )
-    xy = project_points(verts_cam, K)
-    frags = fragments(xy, verts_cam[..., 2], mesh.faces, face_index)
+    frags = fragments(xy, verts_z, mesh.faces, face_index)
     color = _albedo(mesh, frags)
     if shader is not None:
         color = shader(color, frags, verts_cam)

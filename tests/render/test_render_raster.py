@@ -196,3 +196,29 @@ def test_bad_shapes_raise(brick, camera_K):
         render_mesh(brick, R, t, camera_K, 640, 480, crop=(0, 0, 10))
     with pytest.raises(ValueError):
         RenderMesh(rm.vertices, rm.faces, vertex_colors=rm.vertex_colors[:10])
+
+
+def test_compiled_front_faces_and_given_projection_equal_tensor_ops(brick, brick_gt_pose, camera_K):
+    """The compiled front-facing table equals the plane test as tensor ops (but for faces seen edge-on, within
+    rounding of the plane), and ``rasterize`` given the vertices projected by ``camera_vertices`` returns the faces it
+    finds projecting them itself."""
+    from poserefine.render import camera_vertices, cpu_kernels
+
+    R, t = brick_gt_pose
+    rm = RenderMesh.from_mesh(brick)
+    Rb = torch.as_tensor(np.stack([R, R.T, np.eye(3)]), dtype=torch.float32)
+    tb = torch.as_tensor(np.stack([t, t + [0.01, -0.02, 0.03], [0.0, 0.0, 0.5]]), dtype=torch.float32)
+    normals, offsets = face_planes(rm.vertices, rm.faces)
+    fast = front_faces_from_pose(normals, offsets, Rb, tb)
+    origin = -(tb[:, None, :] @ Rb)[:, 0]
+    margin = origin @ normals.T - offsets
+    ref = margin > 0
+    edge_on = margin.abs() <= 1e-6 * (origin.norm(dim=1, keepdim=True) * normals.norm(dim=1) + offsets.abs())
+    assert cpu_kernels.AVAILABLE and 0.2 < float(ref.float().mean()) < 0.8
+    assert torch.equal(fast[~edge_on], ref[~edge_on]) and int(edge_on.sum()) < 10
+
+    K = torch.as_tensor(camera_K, dtype=torch.float32).expand(3, 3, 3)
+    given = rasterize(rm.vertices, rm.faces, Rb, tb, K, 640, 480, front=fast,
+                      projected=camera_vertices(Rb, tb, K, rm.vertices))
+    assert (given >= 0).sum() > 1000
+    assert torch.equal(given, rasterize(rm.vertices, rm.faces, Rb, tb, K, 640, 480, front=fast))

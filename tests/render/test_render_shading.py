@@ -176,3 +176,40 @@ def test_output_dtype_follows_pose(dtype, cube_mesh):
     K = torch.tensor([[300.0, 0, 32], [0, 300, 32], [0, 0, 1]])
     out = render_mesh(cube_mesh, torch.eye(3, dtype=dtype), torch.tensor([0, 0, 0.3], dtype=dtype), K, 64, 64)
     assert out.rgb.dtype == dtype and out.depth.dtype == dtype and out.soft_mask.dtype == dtype
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_camera_vertices_equal_geometry_and_gradcheck(brick, brick_gt_pose, camera_K, dtype):
+    """The compiled transform-and-project loop and its backward against ``geometry``'s tensor ops (autograd) on the
+    brick's vertices at two poses, one vertex behind the camera (the depth clamp), with gradients reaching R, t and
+    the vertices from all three outputs; and against finite differences in float64."""
+    from poserefine.render import camera_vertices
+
+    R, t = brick_gt_pose
+    rm = RenderMesh.from_mesh(brick)
+    verts = rm.vertices.to(dtype).clone()
+    verts[0] = torch.tensor([0.0, 0.0, -2.0], dtype=dtype)  # ends up behind the camera at the first pose
+    K = torch.tensor(camera_K, dtype=dtype)[None].expand(2, 3, 3)
+    gen = torch.Generator().manual_seed(3)
+    outs = []
+    for compiled in (False, True):
+        Rb = torch.tensor(np.stack([R, R.T]), dtype=dtype).requires_grad_()
+        tb = torch.tensor(np.stack([t, t + [0.01, 0.0, 0.05]]), dtype=dtype).requires_grad_()
+        v = verts.clone().requires_grad_()
+        cam, z, xy = camera_vertices(Rb, tb, K, v, compiled=compiled)
+        gen.manual_seed(1)
+        weights = [torch.randn(x.shape, generator=gen, dtype=torch.float64).to(dtype) for x in (cam, z, xy)]
+        sum((x * w).sum() for x, w in zip((cam, z, xy), weights)).backward()
+        outs.append([cam.detach(), z.detach(), xy.detach(), Rb.grad, tb.grad, v.grad])
+    assert float(outs[0][1][0, 0]) < 0
+    tol = 2e-6 if dtype == torch.float32 else 1e-12
+    for a, b in zip(*outs):
+        assert float((a - b).abs().max() / b.abs().max()) < tol
+
+    Rs = torch.tensor(np.stack([R, R.T])).requires_grad_()
+    ts = torch.tensor(np.stack([t, t + [0.01, 0.0, 0.05]])).requires_grad_()
+    vs = (0.05 * torch.randn(12, 3, generator=gen, dtype=torch.float64)).requires_grad_()
+    Ks = torch.tensor(camera_K)[None].expand(2, 3, 3)
+    assert torch.autograd.gradcheck(lambda a, b, c: camera_vertices(a, b, Ks, c, compiled=True), (Rs, ts, vs))
+    with pytest.raises(ValueError, match="K without grad"):
+        camera_vertices(Rs, ts, Ks.clone().requires_grad_(), vs, compiled=True)
