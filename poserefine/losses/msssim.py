@@ -62,8 +62,64 @@ def gaussian_window(size: int = WINDOW_SIZE, sigma: float = WINDOW_SIGMA, dtype=
     return g / g.sum()
 
 
-def _downsample(x: Tensor) -> Tensor:
-    """2x2 average pooling; an odd side first repeats its last row / column (no darkening zero padding)."""
+@blur.jit
+def _pool_loops(x, out):  # pragma: no cover - compiled
+    n_img, H, W = x.shape
+    for n in range(n_img):
+        for r in range(out.shape[1]):
+            r0, r1 = 2 * r, min(2 * r + 1, H - 1)  # an odd side repeats its last row / column
+            for c in range(out.shape[2]):
+                c0, c1 = 2 * c, min(2 * c + 1, W - 1)
+                out[n, r, c] = 0.25 * (x[n, r0, c0] + x[n, r0, c1] + x[n, r1, c0] + x[n, r1, c1])
+
+
+@blur.jit
+def _pool_adjoint_loops(grad, out):  # pragma: no cover - compiled
+    n_img, H, W = out.shape
+    for n in range(n_img):
+        for r in range(H):
+            for c in range(W):
+                out[n, r, c] = 0.0
+        for r in range(grad.shape[1]):
+            r0, r1 = 2 * r, min(2 * r + 1, H - 1)
+            for c in range(grad.shape[2]):
+                c0, c1 = 2 * c, min(2 * c + 1, W - 1)
+                v = 0.25 * grad[n, r, c]
+                out[n, r0, c0] += v
+                out[n, r0, c1] += v
+                out[n, r1, c0] += v
+                out[n, r1, c1] += v
+
+
+class _CompiledPool(torch.autograd.Function):
+    """:func:`_downsample` as one compiled loop each way (in place of padding, pooling and their two backwards)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        *lead, H, W = x.shape
+        flat = x.detach().reshape(-1, H, W).contiguous().numpy()
+        out = np.empty((flat.shape[0], (H + 1) // 2, (W + 1) // 2), flat.dtype)
+        _pool_loops(flat, out)
+        ctx.shape = x.shape
+        return torch.from_numpy(out).reshape(*lead, out.shape[1], out.shape[2])
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        *_, H, W = ctx.shape
+        g = grad.reshape(-1, grad.shape[-2], grad.shape[-1]).contiguous().numpy()
+        out = np.empty((g.shape[0], H, W), g.dtype)
+        _pool_adjoint_loops(g, out)
+        return torch.from_numpy(out).reshape(ctx.shape)
+
+
+def _downsample(x: Tensor, compiled: bool | None = None) -> Tensor:
+    """2x2 average pooling; an odd side first repeats its last row / column (no darkening zero padding).
+
+    ``compiled``: one compiled loop each way on CPU (None: whenever numba imports and ``x`` is a float CPU tensor),
+    or torch's padding and pooling (False); the same values to rounding.
+    """
+    if compiled if compiled is not None else blur.compiled_for(x):
+        return _CompiledPool.apply(x)
     h, w = x.shape[-2:]
     if h % 2 or w % 2:
         x = F.pad(x, (0, w % 2, 0, h % 2), mode="replicate")

@@ -197,3 +197,24 @@ def test_an_empty_support_is_the_blank_render():
     assert torch.equal(loss, ms_ssim_loss(sensor, y, torch.ones(1, 176, 176), pyramid, 5))
     loss.sum().backward()
     assert float(y.grad.abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 16, 12), (1, 3, 15, 9)])
+def test_compiled_pooling_equals_padding_and_pooling_with_gradients(shape):
+    """The 2 x 2 pooling between levels: the compiled loops against torch's replicate padding and average pooling,
+    even and odd sides, values and gradients, and against finite differences."""
+    from poserefine.losses.msssim import _downsample
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(shape, generator=gen, dtype=torch.float64)
+    w = torch.rand((shape[0], shape[1], (shape[2] + 1) // 2, (shape[3] + 1) // 2), generator=gen, dtype=torch.float64)
+    outs = []
+    for compiled in (False, True):
+        xi = x.clone().requires_grad_()
+        y = _downsample(xi, compiled=compiled)
+        (y * w).sum().backward()
+        outs.append((y.detach(), xi.grad))
+    assert outs[0][0].shape == w.shape
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-14)
+    assert torch.autograd.gradcheck(lambda v: _downsample(v, compiled=True), (x[:, :, :5, :7].clone().requires_grad_(),))
