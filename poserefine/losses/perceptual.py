@@ -101,7 +101,10 @@ def perceptual_input(images: Tensor, size: int | None) -> Tensor:
     if size is None or max(H, W) <= size:
         return images
     scale = size / max(H, W)
-    return F.interpolate(images, size=(max(1, round(H * scale)), max(1, round(W * scale))), mode="area")
+    h, w = max(1, round(H * scale)), max(1, round(W * scale))
+    if H % h == 0 and W % w == 0:  # whole blocks (256 to 64 px): the same means, and a backward 5x faster
+        return F.avg_pool2d(images, (H // h, W // w))
+    return F.interpolate(images, size=(h, w), mode="area")
 
 
 def sensor_features(net: AlexNetFeatures, sensor_rgb: Tensor, target_mask: Tensor,

@@ -2,6 +2,7 @@ import warnings
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from poserefine.io.weights import WeightsMissingWarning
 from poserefine.losses import AlexNetFeatures, PerceptualLoss, load_alexnet, perceptual_loss
@@ -78,6 +79,8 @@ def test_perceptual_input_averages_blocks_and_keeps_small_images():
     small = perceptual_input(x, 64)
     assert small.shape == (2, 3, 64, 48)
     assert torch.allclose(small, x.reshape(2, 3, 64, 2, 48, 2).mean((3, 5)), atol=1e-6)  # 2 x 2 block means
+    odd = torch.rand(1, 3, 100, 75)  # no whole blocks: area interpolation
+    assert torch.allclose(perceptual_input(odd, 64), F.interpolate(odd, size=(64, 48), mode="area"))
     assert perceptual_input(x, 128) is x and perceptual_input(x, None) is x
 
 
