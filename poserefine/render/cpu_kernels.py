@@ -232,7 +232,10 @@ def _product_band(seg, seg_batch, face_index, sigma, band, out):  # pragma: no c
     r2 = radius * radius
     floor = math.exp(-band * band)
     H, W = face_index.shape[1], face_index.shape[2]
-    log_q = np.zeros(face_index.shape)
+    # prod_k (1 - p_k) as a running product, not a sum of logs: a log per pair was a third of the loop. The factors
+    # are at least exp(-band^2) (1.2e-4 at band 3), so float64 underflows only under about 80 segments' full weight,
+    # where the soft value is 1 to rounding anyway.
+    q = np.ones(face_index.shape)
     for m in range(seg.shape[0]):
         b = seg_batch[m]
         ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
@@ -244,11 +247,11 @@ def _product_band(seg, seg_batch, face_index, sigma, band, out):  # pragma: no c
                 _, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
                 d2 = dx * dx + dy * dy
                 if d2 < r2:
-                    log_q[b, v, u] += math.log(1.0 + floor - math.exp(-d2 / sigma))
+                    q[b, v, u] *= 1.0 + floor - math.exp(-d2 / sigma)
     for b in range(face_index.shape[0]):
         for v in range(H):
             for u in range(W):
-                out[b, v, u] = 1.0 if face_index[b, v, u] >= 0 else -math.expm1(log_q[b, v, u])
+                out[b, v, u] = 1.0 if face_index[b, v, u] >= 0 else 1.0 - q[b, v, u]
 
 
 def product_band(

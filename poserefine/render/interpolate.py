@@ -174,8 +174,9 @@ class _CompiledFragments(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_bary: Tensor, g_depth: Tensor):
         n = ctx.args[3].shape[0]
-        gb = np.zeros((n, 3)) if g_bary is None else g_bary.double().contiguous().numpy()
-        gd = np.zeros(n) if g_depth is None else g_depth.double().contiguous().numpy()
+        # the loop reads float32 or float64 and computes in float64: no converted copies
+        gb = np.zeros((n, 3)) if g_bary is None else g_bary.contiguous().numpy()
+        gd = np.zeros(n) if g_depth is None else g_depth.contiguous().numpy()
         g_xy, g_z = cpu_kernels.fragment_weights_grad(*ctx.args, gb, gd)
         return torch.from_numpy(g_xy).to(ctx.dtype), torch.from_numpy(g_z).to(ctx.dtype), None, None, None, None
 

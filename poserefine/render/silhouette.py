@@ -350,8 +350,8 @@ class _CompiledBand(torch.autograd.Function):
     def forward(ctx, xy: Tensor, contour: Tensor, faces: Tensor, face_index: Tensor, sigma: float, band: float,
                 aggregate: str):
         seg_np, batch_np, ends = cpu_kernels.contour_segments(
-            contour.contiguous().numpy(), faces.contiguous().numpy(), xy.detach().double().contiguous().numpy()
-        )
+            contour.contiguous().numpy(), faces.contiguous().numpy(), xy.detach().contiguous().numpy()
+        )  # the loops read float32 or float64 and compute in float64: no converted copy of every vertex
         face_np = face_index.contiguous().numpy()
         dtype = torch.empty(0, dtype=xy.dtype).numpy().dtype
         if aggregate == "product":
@@ -366,7 +366,7 @@ class _CompiledBand(torch.autograd.Function):
     def backward(ctx, grad: Tensor):
         sigma, band, aggregate = ctx.opts
         batch_np, ends = ctx.segments
-        g = grad.double().contiguous().numpy()
+        g = grad.contiguous().numpy()  # read as float64 by the loops
         if aggregate == "product":
             g_seg = cpu_kernels.product_band_grad(*ctx.saved, sigma, band, ctx.soft, g)
         else:
