@@ -27,13 +27,15 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 
 A pixel belongs to an edge's band when its centre ``(u + 0.5, v + 0.5)`` is closer than ``radius`` to the segment,
 as in the tensor path; the band loops compute in float64. Single-threaded (the refiner batches its hypotheses into
-one call). Compiled once per machine (``cache=True``: a few seconds the first time, then loaded from
+one call), but for the product band: when torch may use two threads its two halves of the segments run side by side
+(:func:`split_in_two`; the same bits either way). Compiled once per machine (``cache=True``: a few seconds the first time, then loaded from
 ``__pycache__``). Tests check every loop against its tensor path and its backward with ``gradcheck``.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -48,7 +50,8 @@ except Exception:  # a broken numba install must not break rendering: the torch 
 __all__ = [
     "AVAILABLE", "serves", "camera_vertices", "camera_vertices_grad", "front_faces", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
     "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
-    "product_band_grad", "interpolate_rows", "interpolate_rows_grad", "scatter_planes", "gather_planes",
+    "product_band_grad", "split_in_two", "interpolate_rows", "interpolate_rows_grad", "scatter_planes",
+    "gather_planes",
 ]
 
 
@@ -227,50 +230,65 @@ def nearest_band_grad(
 
 
 @_jit
-def _product_band(seg, seg_batch, face_index, sigma, band, out):  # pragma: no cover - compiled
+def _product_factors(seg, seg_batch, face_index, sigma, band, ranges, q):  # pragma: no cover - compiled
+    # q *= (1 - p_k) for the segments of the [m0, m1) rows of ranges: a running product, not a sum of logs (a log per pair was a third
+    # of the loop). The factors are at least exp(-band^2) (1.2e-4 at band 3), so float64 underflows only under about
+    # 80 segments' full weight, where the soft value is 1 to rounding anyway.
     radius = band * math.sqrt(sigma)
     r2 = radius * radius
     floor = math.exp(-band * band)
     H, W = face_index.shape[1], face_index.shape[2]
-    # prod_k (1 - p_k) as a running product, not a sum of logs: a log per pair was a third of the loop. The factors
-    # are at least exp(-band^2) (1.2e-4 at band 3), so float64 underflows only under about 80 segments' full weight,
-    # where the soft value is 1 to rounding anyway.
-    q = np.ones(face_index.shape)
-    for m in range(seg.shape[0]):
-        b = seg_batch[m]
-        ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
-        for v in range(v0, v1):
-            py = v + 0.5 - ay
-            for u in range(u0, u1):
-                if face_index[b, v, u] >= 0:
-                    continue
-                _, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
-                d2 = dx * dx + dy * dy
-                if d2 < r2:
-                    q[b, v, u] *= 1.0 + floor - math.exp(-d2 / sigma)
+    for r in range(ranges.shape[0]):
+        for m in range(ranges[r, 0], ranges[r, 1]):
+            b = seg_batch[m]
+            ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
+            for v in range(v0, v1):
+                py = v + 0.5 - ay
+                for u in range(u0, u1):
+                    if face_index[b, v, u] >= 0:
+                        continue
+                    _, dx, dy = _closest_offset(u + 0.5 - ax, py, ex, ey, inv)
+                    d2 = dx * dx + dy * dy
+                    if d2 < r2:
+                        q[b, v, u] *= 1.0 + floor - math.exp(-d2 / sigma)
+
+
+@_jit
+def _product_finish(face_index, q_a, q_b, out):  # pragma: no cover - compiled
     for b in range(face_index.shape[0]):
-        for v in range(H):
-            for u in range(W):
-                out[b, v, u] = 1.0 if face_index[b, v, u] >= 0 else 1.0 - q[b, v, u]
+        for v in range(face_index.shape[1]):
+            for u in range(face_index.shape[2]):
+                out[b, v, u] = 1.0 if face_index[b, v, u] >= 0 else 1.0 - q_a[b, v, u] * q_b[b, v, u]
 
 
 def product_band(
     seg: np.ndarray, seg_batch: np.ndarray, face_index: np.ndarray, sigma: float, band: float, dtype
 ) -> np.ndarray:
     """DIB-R's ``"product"`` soft silhouette: 1 on covered pixels, ``1 - prod_k (1 - p_k)`` over the segments whose
-    band reaches a background pixel, ``p_k = exp(-d_k^2 / sigma) - exp(-band^2)``; arguments as :func:`nearest_band`."""
+    band reaches a background pixel, ``p_k = exp(-d_k^2 / sigma) - exp(-band^2)``; arguments as :func:`nearest_band`.
+
+    Each image's segments (``seg_batch`` is sorted) are multiplied up in two halves apart (:func:`split_in_two`), so
+    the value is the same bits whether they run one after the other or side by side, and in a batch or alone.
+    """
+    ends = np.searchsorted(seg_batch, np.arange(face_index.shape[0] + 1))
+    mid = (ends[:-1] + ends[1:]) // 2
+    first, second = np.stack([ends[:-1], mid], 1), np.stack([mid, ends[1:]], 1)
+    q_a, q_b = np.ones(face_index.shape), np.ones(face_index.shape)
+    opts = (float(sigma), float(band))
+    split_in_two(lambda: _product_factors(seg, seg_batch, face_index, *opts, first, q_a),
+                 lambda: _product_factors(seg, seg_batch, face_index, *opts, second, q_b), seg.shape[0])
     out = np.empty(face_index.shape, dtype=dtype)
-    _product_band(seg, seg_batch, face_index, float(sigma), float(band), out)
+    _product_finish(face_index, q_a, q_b, out)
     return out
 
 
 @_jit
-def _product_band_grad(seg, seg_batch, face_index, sigma, band, grad_log_q, out):  # pragma: no cover - compiled
+def _product_band_grad(seg, seg_batch, face_index, sigma, band, grad_log_q, m0, m1, out):  # pragma: no cover
     radius = band * math.sqrt(sigma)
     r2 = radius * radius
     floor = math.exp(-band * band)
     H, W = face_index.shape[1], face_index.shape[2]
-    for m in range(seg.shape[0]):
+    for m in range(m0, m1):
         b = seg_batch[m]
         ax, ay, ex, ey, inv, u0, u1, v0, v1 = _segment_reach(seg, m, radius, H, W)
         gax = gay = gbx = gby = 0.0
@@ -302,11 +320,47 @@ def product_band_grad(
     grad: np.ndarray,
 ) -> np.ndarray:
     """``(M, 2, 2)`` float64 gradient on the segment end points of ``sum(grad * soft)`` for :func:`product_band`'s
-    ``soft``: ``soft = 1 - exp(L)`` with ``L = sum_k log(1 - p_k)``, so ``dsoft / dL = soft - 1``."""
+    ``soft``: ``soft = 1 - exp(L)`` with ``L = sum_k log(1 - p_k)``, so ``dsoft / dL = soft - 1`` (each half of the
+    segments apart, as the forward)."""
     grad_log_q = grad.astype(np.float64) * (soft.astype(np.float64) - 1.0)
     out = np.zeros(seg.shape)
-    _product_band_grad(seg, seg_batch, face_index, float(sigma), float(band), grad_log_q, out)
+    half, n = seg.shape[0] // 2, seg.shape[0]
+    args = (seg, seg_batch, face_index, float(sigma), float(band), grad_log_q)
+    split_in_two(lambda: _product_band_grad(*args, 0, half, out), lambda: _product_band_grad(*args, half, n, out), n)
     return out
+
+
+# below this many segments a second thread costs more than it saves
+_MIN_SPLIT_SEGMENTS = 512
+_SECOND_THREAD = None
+
+
+def _forget_second_thread() -> None:
+    global _SECOND_THREAD
+    _SECOND_THREAD = None  # a forked child has no copy of the thread: its pool would wait for ever
+
+
+os.register_at_fork(after_in_child=_forget_second_thread)
+
+
+def split_in_two(first, second, size: int) -> None:
+    """Run two independent halves of a compiled loop (which release the GIL): side by side on a second thread when
+    torch may use more than one (``torch.get_num_threads()``) and the work is large enough, else one after the
+    other. The results must not depend on which."""
+    global _SECOND_THREAD
+    import torch
+
+    if size < _MIN_SPLIT_SEGMENTS or torch.get_num_threads() < 2:
+        first()
+        second()
+        return
+    if _SECOND_THREAD is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _SECOND_THREAD = ThreadPoolExecutor(1, thread_name_prefix="poserefine-band")
+    pending = _SECOND_THREAD.submit(second)
+    first()
+    pending.result()
 
 
 @_jit

@@ -259,3 +259,34 @@ def test_soft_mask_gradient_recovers_a_shift(brick, brick_gt_pose, camera_K):
             loss_after, _ = loss_grad(t0 + offset + step)
             assert loss_after < 0.8 * loss
             assert abs(float((offset + step)[axis])) < abs(float(offset[axis]))
+
+
+def test_the_product_band_is_the_same_bits_on_one_thread_and_two(brick, brick_gt_pose, camera_K):
+    """With two torch threads the product band's halves run side by side: values and gradients equal the one-thread
+    run's bit for bit, for a full-frame brick (over the size that is split) in a batch of two."""
+    from poserefine.render import cpu_kernels
+
+    R, t = brick_gt_pose
+    rm = RenderMesh.from_mesh(brick)
+    Rb = torch.tensor(np.stack([R, R @ cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]]), dtype=torch.float32)
+    tb = torch.tensor(np.stack([t, t + [0.005, 0.0, 0.02]]), dtype=torch.float32)
+    K = torch.tensor(camera_K, dtype=torch.float32)[None].expand(2, 3, 3)
+    vc = transform_points(Rb, tb, rm.vertices)
+    face_index = rasterize(rm.vertices, rm.faces, Rb, tb, K, 640, 480)
+    contour = contour_edges(front_facing(vc, rm.faces), rm.neighbors)
+    assert int(contour.sum()) > cpu_kernels._MIN_SPLIT_SEGMENTS
+    weights = torch.rand(2, 480, 640, generator=torch.Generator().manual_seed(0))
+    results = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            xy = project_points(vc, K).detach().requires_grad_(True)
+            soft = soft_silhouette(xy, rm.faces, contour, face_index, aggregate="product", compiled=True)
+            (soft * weights).sum().backward()
+            results.append((soft.detach(), xy.grad))
+    finally:
+        torch.set_num_threads(before)
+    assert ((results[0][0] > 0) & (results[0][0] < 1)).sum() > 5000
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+    assert cpu_kernels._SECOND_THREAD is not None  # the two-thread run did use the second thread
