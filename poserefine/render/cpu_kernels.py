@@ -28,8 +28,9 @@ pairs, about 15 per band pixel. These loops visit the same candidates without st
 A pixel belongs to an edge's band when its centre ``(u + 0.5, v + 0.5)`` is closer than ``radius`` to the segment,
 as in the tensor path; the band loops compute in float64. Single-threaded (the refiner batches its hypotheses into
 one call), but for the product band: when torch may use two threads its two halves of the segments run side by side
-(:func:`split_in_two`; the same bits either way). Compiled once per machine (``cache=True``: a few seconds the first time, then loaded from
-``__pycache__``). Tests check every loop against its tensor path and its backward with ``gradcheck``.
+(:func:`split_in_two`; the same bits either way). Compiled once per machine (``cache=True``: a few seconds the first
+time, then loaded from ``__pycache__``). Tests check every loop against its tensor path and its backward with
+``gradcheck``.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ except Exception:  # a broken numba install must not break rendering: the torch 
     AVAILABLE = False
 
 __all__ = [
-    "AVAILABLE", "serves", "camera_vertices", "camera_vertices_grad", "front_faces", "zbuffer", "covered_pixels", "fragment_weights", "fragment_weights_grad", "contour_table",
+    "AVAILABLE", "serves", "camera_vertices", "camera_vertices_grad", "front_faces", "zbuffer", "covered_pixels",
+    "fragment_weights", "fragment_weights_grad", "contour_table",
     "contour_segments", "scatter_segment_grad", "nearest_band", "nearest_band_grad", "product_band",
     "product_band_grad", "split_in_two", "interpolate_rows", "interpolate_rows_grad", "scatter_planes",
     "gather_planes",
@@ -231,9 +233,9 @@ def nearest_band_grad(
 
 @_jit
 def _product_factors(seg, seg_batch, face_index, sigma, band, ranges, q):  # pragma: no cover - compiled
-    # q *= (1 - p_k) for the segments of the [m0, m1) rows of ranges: a running product, not a sum of logs (a log per pair was a third
-    # of the loop). The factors are at least exp(-band^2) (1.2e-4 at band 3), so float64 underflows only under about
-    # 80 segments' full weight, where the soft value is 1 to rounding anyway.
+    # q *= (1 - p_k) for the segments of the [m0, m1) rows of ranges: a running product, not a sum of logs (a log
+    # per pair was a third of the loop). The factors are at least exp(-band^2) (1.2e-4 at band 3), so float64
+    # underflows only under about 80 segments' full weight, where the soft value is 1 to rounding anyway.
     radius = band * math.sqrt(sigma)
     r2 = radius * radius
     floor = math.exp(-band * band)

@@ -217,4 +217,5 @@ def test_compiled_pooling_equals_padding_and_pooling_with_gradients(shape):
     assert outs[0][0].shape == w.shape
     for a, b in zip(*outs):
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-14)
-    assert torch.autograd.gradcheck(lambda v: _downsample(v, compiled=True), (x[:, :, :5, :7].clone().requires_grad_(),))
+    small = x[:, :, :5, :7].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda v: _downsample(v, compiled=True), (small,))

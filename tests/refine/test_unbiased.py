@@ -73,14 +73,15 @@ def _drift(pose: Pose) -> tuple[float, float]:
 # Tolerances: 1 mm / 0.5 deg (the issue's) where met. Image terms alone hardly see depth: 2 mm at 0.55 m scale the
 # brick by 0.4 %, 0.4 px of its 100 px, so the silhouette alone keeps a sub-pixel mismatch between the rasterised
 # M^P's distance transform and the render's fall-off (measured 1.6 mm along z) and colour alone 2.7 mm along z. With
-# 2 mm depth noise the geometric term alone leaves the rotation in a flat valley whose end point is rounding: from the
-# truth and starts 1e-6..1e-4 rad off it the last pose ends 0.42-0.90 deg away (0.45-1.10 before the compiled vertex
-# projection, whose rounding differs in the last bit), so it gets 0.5 deg more with noise (0.25 for the others).
-# All terms: 0.6 deg, because where the loss is this flat the end point depends on rounding: the compiled MS-SSIM loops agree with the
-# matrix form to 6 digits in the loss and its gradient here, yet from starts 1e-6..1e-4 rad off the truth the runs end
-# 0.15-0.50 deg away with them and 0.11-0.25 deg with the matrix form (the paper's objective turns it 3.5 deg).
-# Colour alone: 3.5 mm, for the same reason along z: from the truth and starts 1e-6..1e-4 rad off it, the last pose
-# ends 2.56-3.30 mm away with kornia's conversion and 2.60-3.22 mm with the compiled L_ab (the same loss to 6e-8).
+# 2 mm depth noise the geometric term alone leaves the rotation in a flat valley whose end point is rounding: from
+# the truth and starts 1e-6..1e-4 rad off it the last pose ends 0.42-0.90 deg away (0.45-1.10 before the compiled
+# vertex projection, whose rounding differs in the last bit), so it gets 0.5 deg more with noise (0.25 for the
+# others). All terms: 0.6 deg, because where the loss is this flat the end point depends on rounding: the compiled
+# MS-SSIM loops agree with the matrix form to 6 digits in the loss and its gradient here, yet from starts 1e-6..1e-4
+# rad off the truth the runs end 0.15-0.50 deg away with them and 0.11-0.25 deg with the matrix form (the paper's
+# objective turns it 3.5 deg). Colour alone: 3.5 mm, for the same reason along z: from the truth and starts
+# 1e-6..1e-4 rad off it, the last pose ends 2.56-3.30 mm away with kornia's conversion and 2.60-3.22 mm with the
+# compiled L_ab (the same loss to 6e-8).
 @pytest.mark.parametrize("terms, max_mm, max_deg, noise_deg", [
     (("mask",), 2.0, 0.5, 0.25), (("geom",), 1.0, 0.5, 0.5), (("ab",), 3.5, 0.5, 0.25),
     (("mask", "ab", "ms_ssim", "geom"), 1.0, 0.6, 0.25)])
