@@ -8,13 +8,16 @@ the 2 / 1 ratio; then the seconds a fresh interpreter takes to import the batch 
 first). Last, the ceiling of this machine: the same instances split in two halves, each refined by its own
 ``--workers 1`` process, both at once: no pool, no scheduling, only two busy processes. When those two together are
 no faster than ``--workers 2``, the rest of the gap to 2x is the machine's (two virtual cores that slow each other
-down), not the pool's. Measure on an otherwise idle machine: the load average is printed.
+down), not the pool's. The median item's seconds with 1 and with 2 workers give the throughput of a batch long enough
+that start-up does not count (each worker's first item pays the first calls of the compiled loops). Measure on an
+otherwise idle machine: the load average is printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,6 +38,14 @@ def batch_seconds(init_csv: Path, workers: int, iters: int, out: Path) -> float:
     start = time.perf_counter()
     subprocess.run(_batch_command(init_csv, workers, iters, out), check=True, capture_output=True)
     return time.perf_counter() - start
+
+
+def item_seconds(out: Path) -> list[float]:
+    """The refinement seconds of each item of a finished batch (its ``instances.csv``)."""
+    import csv
+
+    with open(out / "instances.csv", newline="") as f:
+        return [float(row["seconds"]) for row in csv.DictReader(f)]
 
 
 def two_halves_seconds(halves: list[Path], iters: int, out: Path) -> float:
@@ -76,6 +87,11 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         print(f"2 workers / 1 worker: {rates[2] / rates[1]:.2f}x; a fresh interpreter importing the batch code: "
               f"{imports:.1f} s ({os.cpu_count()} CPUs)")
+        # the median item leaves out each worker's first, which pays the first calls of the compiled loops: what a
+        # batch long enough for the start-up not to count gets
+        medians = {w: statistics.median(item_seconds(Path(tmp) / f"w{w}")) for w in (1, 2)}
+        print(f"median item: {medians[1]:.2f} s with 1 worker, {medians[2]:.2f} s with 2 (each worker's first item: "
+              f"start-up); a long batch: {2 * medians[1] / medians[2]:.2f}x with 2 workers")
         load = os.getloadavg()[0]
         seconds = two_halves_seconds(halves, args.iters, Path(tmp))
         print(f"ceiling, two --workers 1 processes with half the instances each, at once: {seconds:6.1f} s, "
