@@ -7,15 +7,37 @@ A part that can run without its weights (a randomly initialised backbone, a swit
 from __future__ import annotations
 
 import os
+import socket
 import warnings
 from pathlib import Path
 from typing import Callable, TypeVar
 
 import torch
 
-__all__ = ["WeightsMissingWarning", "load_weights"]
+__all__ = ["WeightsMissingWarning", "load_weights", "DOWNLOAD_TIMEOUT_S"]
 
 T = TypeVar("T")
+
+# torch hub's download has no timeout of its own: behind a firewall that drops packets one attempt waited for the
+# operating system's (minutes), and every Refiner built tried again
+DOWNLOAD_TIMEOUT_S = 30.0
+_FAILED_DOWNLOADS: dict[str, Exception] = {}  # url -> why it failed, so a process tries each url once
+
+
+def _download(url: str) -> dict:
+    """torch hub's cache or download of ``url``, at most once per process when it fails, within
+    :data:`DOWNLOAD_TIMEOUT_S` seconds a network operation."""
+    if url in _FAILED_DOWNLOADS:
+        raise _FAILED_DOWNLOADS[url].with_traceback(None)
+    before = socket.getdefaulttimeout()
+    socket.setdefaulttimeout(DOWNLOAD_TIMEOUT_S)  # urllib's sockets take it; restored at once
+    try:
+        return torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=False)
+    except Exception as exc:
+        _FAILED_DOWNLOADS[url] = exc
+        raise
+    finally:
+        socket.setdefaulttimeout(before)
 
 
 class WeightsMissingWarning(UserWarning):
@@ -35,7 +57,8 @@ def load_weights(
     unavailable: str | None = None,
 ) -> T | None:
     """``use(state_dict)`` of the weights in ``weights`` (a file), else in ``$env_var``, else torch hub's cache /
-    download of ``url``; None, with one :class:`WeightsMissingWarning`, when any step fails.
+    download of ``url`` (tried once per process, :data:`DOWNLOAD_TIMEOUT_S` per network operation); None, with one
+    :class:`WeightsMissingWarning`, when any step fails.
 
     Args:
         use: takes the loaded state dict (CPU tensors) and returns the result; it raises when the weights do not fit.
@@ -52,7 +75,7 @@ def load_weights(
         if path is not None:
             state = torch.load(Path(path), map_location="cpu", weights_only=True)
         elif allow_download:
-            state = torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=False)
+            state = _download(url)
         else:
             raise FileNotFoundError(f"no {what} weights file given")
         return use(state)

@@ -36,3 +36,29 @@ def test_missing_unfit_or_unavailable_weights_warn_once_and_give_none(tmp_path, 
         assert _load(tmp_path / "c.pth") is None  # `use` raised: the weights do not fit
     with pytest.warns(WeightsMissingWarning, match="tiny nets have none"):
         assert _load(tmp_path / "c.pth", unavailable="tiny nets have none") is None
+
+
+def test_a_failed_download_is_tried_once_per_process_within_a_timeout(monkeypatch):
+    """Offline, each load still warns and gives None, but only the first one asks the network, with a socket timeout
+    in force during the attempt and the process's own restored after it."""
+    import socket
+    from urllib.error import URLError
+
+    from poserefine.io import weights
+
+    monkeypatch.delenv("POSEREFINE_TEST_WEIGHTS", raising=False)
+    monkeypatch.setattr(weights, "_FAILED_DOWNLOADS", {})
+    calls = []
+
+    def offline(url, **kw):
+        calls.append(socket.getdefaulttimeout())
+        raise URLError("Name or service not known")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", offline)
+    before = socket.getdefaulttimeout()
+    for _ in range(3):
+        with pytest.warns(WeightsMissingWarning, match="URLError.*Name or service not known"):
+            assert load_weights(lambda state: state, URL, None, "POSEREFINE_TEST_WEIGHTS", True, what="Net",
+                                consequence="net off", parameter="net_weights") is None
+    assert calls == [weights.DOWNLOAD_TIMEOUT_S]
+    assert socket.getdefaulttimeout() == before
