@@ -13,7 +13,9 @@ On each of the sample's three objects (the foam brick's mesh has 16k faces) from
 - ``fixed``: exactly ``--iters`` constant steps of RAdam + Lookahead (the loop before the schedule);
 - ``icp``: Open3D point-to-plane ICP (``poserefine.refine.icp``).
 
-It prints seconds per frame, the ratios to ICP, ms per iteration per stage, and for each configuration ADD(-S)
+Refiner and ICP are timed alike: the first call per object and configuration is a warm-up, printed as ``cold``
+(for the first object it includes the process's first calls: Open3D's set-up, the compiled loops' loading); the
+seconds per frame (``warm``) are the mean over every start after it. It prints seconds per frame, the ratios to ICP, ms per iteration per stage, and for each configuration ADD(-S)
 recall at 0.1 / 0.02 d and the median errors, so a faster configuration cannot hide a less accurate one. All terms
 but the perceptual one (no ImageNet weights here); ``--perceptual`` adds it on a randomly initialised AlexNet of the
 same architecture, for timing only. Note the machine's load (printed): other busy processes change every figure.
@@ -50,6 +52,13 @@ def random_alexnet() -> PerceptualLoss:
     return loss
 
 
+def timed(call) -> float:
+    """Seconds one call takes."""
+    t0 = time.perf_counter()
+    call()
+    return time.perf_counter() - t0
+
+
 def accuracy(poses, gt, mesh, symmetric: bool) -> str:
     s = scores(poses, gt, mesh.vertices.astype(np.float64), mesh.diameter, symmetric)
     return (f"ADD(-S) <0.1d {s['add_s_recall_0.1d']:4.0%} <0.02d {s['add_s_recall_0.02d']:4.0%}, median "
@@ -79,13 +88,17 @@ def main() -> None:
         inst = next(i for i in ds.instances(1, 1) if i.obj_id == obj_id)
         mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
         starts = [perturb_pose(gt, np.random.default_rng(1000 + s), *LEVELS["small"]) for s in range(args.n)]
+        # ICP is timed exactly as the refiner: one warm-up call from the first start (timed: "cold"), then the mean
+        # over every start ("warm"); Open3D's first call in a process pays its own set-up
+        icp_cold = timed(lambda: icp_refine(frame, mesh, starts[0], mask))
         t0 = time.perf_counter()
         icp = [icp_refine(frame, mesh, p, mask) for p in starts]
         icp_s = (time.perf_counter() - t0) / args.n
-        print(f"\nobj {obj_id} ({mesh.num_faces} faces): icp {icp_s:6.2f} s/frame; {accuracy(icp, gt, mesh, ds.is_symmetric(obj_id))}")
+        print(f"\nobj {obj_id} ({mesh.num_faces} faces): icp {icp_s:6.3f} s/frame warm, {icp_cold:6.3f} s cold; "
+              f"{accuracy(icp, gt, mesh, ds.is_symmetric(obj_id))}")
         for name, extra in configs.items():
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, **extra), perceptual)
-            refiner.refine(frame, mesh, starts[0], mask)  # warm-up (caches, first-call costs)
+            cold = timed(lambda: refiner.refine(frame, mesh, starts[0], mask))  # warm-up (caches, first calls)
             results, stages = [], {}
             t0 = time.perf_counter()
             for p in starts:
@@ -100,7 +113,7 @@ def main() -> None:
                     stages[stage] = stages.get(stage, 0.0) + sec
             per_iter = ", ".join(f"{k} {1e3 * v / poses:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
             fine = sum(sum(e["stage"] == "fine" for e in r.iterations) for r in results)
-            print(f"  {name:8s} {seconds:6.2f} s/frame ({seconds / icp_s:5.1f}x ICP), {steps / args.n:5.1f} poses of the returned start ({fine / args.n:.0f} full-size), {poses / args.n:.0f} of all starts; "
+            print(f"  {name:8s} {seconds:6.2f} s/frame warm ({seconds / icp_s:5.1f}x ICP), {cold:6.2f} s cold; {steps / args.n:5.1f} poses of the returned start ({fine / args.n:.0f} full-size), {poses / args.n:.0f} of all starts; "
                   f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
             print(f"           ms per evaluated pose: {per_iter}", flush=True)
 

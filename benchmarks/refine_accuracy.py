@@ -1,14 +1,28 @@
 """Accuracy of the refiner on the bundled sample from seeded perturbed initial poses, against point-to-plane ICP.
 
 Usage: python benchmarks/refine_accuracy.py [--n 20] [--iters 200] [--levels small,medium,large]
-       [--variants full,unbiased,occlusion_only,soft_target_only,no_geom,mask_geom,icp] [--obj 8,14,21]
+       [--variants default,paper,k1,paper_k1,fixed,k1_single,occlusion_only_k1,soft_target_only_k1,
+                   paper_k1_no_geom,paper_k1_mask_geom,icp] [--obj 8,14,21]
 
-``full``, ``no_geom`` and ``mask_geom`` use the paper's objective, ``unbiased`` the unbiased one, ``occlusion_only`` and
-``soft_target_only`` one of its two changes each (benchmarks/objectives.py), ``unbiased_fixed`` the unbiased one
-with RAdam + Lookahead for exactly ``--iters`` constant steps (the refiner's loop before the converge schedule; the
-others use the default Adam + converge schedule, ``--iters`` the cap), ``unbiased_single`` the default without its
-coarse stage (the full-size window throughout); all use every term but the perceptual
-one (appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``).
+Each variant is named by its settings; all use every term but the perceptual one (no ImageNet weights here;
+appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``) and ``--iters``
+as the cap:
+
+- ``default``: ``Refiner`` at its defaults (the unbiased objective, Adam + the converge schedule with its coarse
+  128 px stage, 4 starts derived from each initial pose refined together, the lowest loss wins);
+- ``paper``: the same with Self6D's objective (``objective="paper"``);
+- ``k1``: ``default`` from the initial pose alone (``hypotheses=1``); ``paper_k1``: ``paper`` from it alone;
+- ``fixed``: the unbiased objective from the initial pose alone with RAdam + Lookahead for exactly ``--iters``
+  constant steps (the refiner's loop before the converge schedule);
+- ``k1_single``: ``k1`` without its coarse stage (the full-size window throughout);
+- ``occlusion_only_k1``, ``soft_target_only_k1``: ``k1`` with one of the unbiased objective's two changes each
+  (benchmarks/objectives.py);
+- ``paper_k1_no_geom``: ``paper_k1`` without L_geom; ``paper_k1_mask_geom``: ``paper_k1`` with L_mask and L_geom
+  only;
+- ``icp``: Open3D point-to-plane ICP (``poserefine.refine.icp``) from the same starts.
+
+Logs written before December 22, 2026 (docs/evidence/speed/accuracy_*.log and older) used other names for the one-start variants (``OLD_NAMES``: ``unbiased`` was ``k1``,
+``full`` was ``paper_k1``, and so on); those names still run, printed under their new name.
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
 large 30-60 / 4-8. Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d and
@@ -39,16 +53,22 @@ LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)),
 FIXED = {"optimizer": "radam_lookahead", "schedule": None, "hypotheses": 1}
 ONE_START = {"hypotheses": 1}  # the default from the initial pose alone
 SINGLE = {"coarse_crop_size": None, "hypotheses": 1}  # that in the full-size window throughout (no coarse stage)
-VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields])
-    "full": (LossWeights(perceptual=0.0), "paper"),
-    "unbiased": (LossWeights(perceptual=0.0), "unbiased"),
-    "occlusion_only": (LossWeights(perceptual=0.0), CANDIDATES["occlusion_only"]),
-    "soft_target_only": (LossWeights(perceptual=0.0), CANDIDATES["soft_target_only"]),
-    "unbiased_fixed": (LossWeights(perceptual=0.0), "unbiased", FIXED),
-    "unbiased_single": (LossWeights(perceptual=0.0), "unbiased", SINGLE),
-    "no_geom": (LossWeights(perceptual=0.0, geom=0.0), "paper"),
-    "mask_geom": (LossWeights().only("mask", "geom"), "paper"),
+VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields]); the name says what differs from the defaults
+    "default": (LossWeights(perceptual=0.0), "unbiased"),
+    "paper": (LossWeights(perceptual=0.0), "paper"),
+    "k1": (LossWeights(perceptual=0.0), "unbiased", ONE_START),
+    "paper_k1": (LossWeights(perceptual=0.0), "paper", ONE_START),
+    "fixed": (LossWeights(perceptual=0.0), "unbiased", FIXED),
+    "k1_single": (LossWeights(perceptual=0.0), "unbiased", SINGLE),
+    "occlusion_only_k1": (LossWeights(perceptual=0.0), CANDIDATES["occlusion_only"], ONE_START),
+    "soft_target_only_k1": (LossWeights(perceptual=0.0), CANDIDATES["soft_target_only"], ONE_START),
+    "paper_k1_no_geom": (LossWeights(perceptual=0.0, geom=0.0), "paper", ONE_START),
+    "paper_k1_mask_geom": (LossWeights().only("mask", "geom"), "paper", ONE_START),
 }
+# the names older logs in docs/evidence use (they all ran from the initial pose alone)
+OLD_NAMES = {"full": "paper_k1", "unbiased": "k1", "occlusion_only": "occlusion_only_k1",
+             "soft_target_only": "soft_target_only_k1", "unbiased_fixed": "fixed", "unbiased_single": "k1_single",
+             "no_geom": "paper_k1_no_geom", "mask_geom": "paper_k1_mask_geom"}
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 
 
@@ -69,7 +89,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--levels", default="small,medium,large")
-    ap.add_argument("--variants", default="full,no_geom,mask_geom,icp")
+    ap.add_argument("--variants", default="default,paper,k1,icp", help=f"of {','.join([*VARIANTS, 'icp'])}")
     ap.add_argument("--obj", default="8,14,21", help="object ids of the sample frame")
     ap.add_argument("--lr-rot", type=float, default=RefineConfig.lr_rot)
     ap.add_argument("--lr-trans", type=float, default=RefineConfig.lr_trans)
@@ -94,7 +114,7 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
     rot, trans = LEVELS[level]
     inits = [perturb_pose(inst.pose, np.random.default_rng(1000 + s), rot, trans) for s in range(args.n)]
     out = {"init": scores(inits, inst.pose, pts, mesh.diameter, sym)}
-    for variant in ["init"] + args.variants.split(","):
+    for variant in ["init"] + [OLD_NAMES.get(v, v) for v in args.variants.split(",")]:
         start = time.perf_counter()
         if variant == "icp":
             poses = [icp_refine(frame, mesh, p, mask) for p in inits]
@@ -102,7 +122,10 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
             weights, objective, *extra = VARIANTS[variant]
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=objective, lr_rot=args.lr_rot,
                                            lr_trans=args.lr_trans, **(extra[0] if extra else {})))
-            results = refiner.refine_hypotheses(frame, mesh, inits, mask=mask)
+            if refiner.config.hypotheses > 1:  # each initial pose with the starts derived from it, as `refine` does
+                results = [refiner.refine(frame, mesh, p, mask=mask) for p in inits]
+            else:  # one start each: refined side by side, the same results as one at a time (tests/refine)
+                results = refiner.refine_hypotheses(frame, mesh, inits, mask=mask)
             poses = [r.pose for r in results]
             steps = float(np.mean([len(r.iterations) - 1 for r in results]))
         if variant != "init":
@@ -111,7 +134,7 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
             if variant != "icp":
                 out[variant]["mean_steps"] = steps
         row = out[variant]
-        print(f"[{level}] obj {obj_id:2d} {variant:9s} ADD(-S)<0.1/0.05/0.02d {row['add_s_recall_0.1d']:5.0%} "
+        print(f"[{level}] obj {obj_id:2d} {variant:18s} ADD(-S)<0.1/0.05/0.02d {row['add_s_recall_0.1d']:5.0%} "
               f"{row['add_s_recall_0.05d']:5.0%} {row['add_s_recall_0.02d']:5.0%}  median rot {row['median_rot_deg']:5.2f} deg "
               f"trans {row['median_trans_mm']:6.2f} mm" + (f"  {row['mean_steps']:.0f} steps" if "mean_steps" in row else ""),
               flush=True)

@@ -31,6 +31,7 @@ from objectives import CANDIDATES  # benchmarks/objectives.py
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 CONFIGS = {"mask": ("mask",), "ab": ("ab",), "ms_ssim": ("ms_ssim",), "geom": ("geom",),
            "full": ("mask", "ab", "ms_ssim", "geom")}
+APPEARANCE_TERMS = {"ab", "ms_ssim", "perceptual"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,9 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     for objective in args.objectives.split(","):
         for name in args.only.split(","):
             weights = LossWeights().only(*CONFIGS[name])
-            # appearance="on": a single appearance term on a flat mesh is what is being measured
+            # a configuration of appearance terms alone forces them on (on the geometry-only meshes "auto" would
+            # switch off everything being measured); every other one runs as a user's would ("auto")
+            appearance = "on" if set(CONFIGS[name]) <= APPEARANCE_TERMS else "auto"
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=CANDIDATES[objective],
-                                           appearance="on", coarse_crop_size=args.coarse_size or None))
+                                           appearance=appearance, coarse_crop_size=args.coarse_size or None))
             for inst in instances:
                 start = time.perf_counter()
                 res = refiner.refine(frame, ds.mesh(inst.obj_id), inst.pose, mask=ds.load_mask_visib(inst),
