@@ -9,7 +9,6 @@ import click
 from poserefine.io.files import check_output_dir
 from poserefine.losses.objective import OBJECTIVES
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
-from poserefine.runs.report import summary_lines
 
 from .common import DEVICE, IterationBar, handle_errors, refinement_threads
 
@@ -31,17 +30,15 @@ def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Pa
     2 cm (seed 0), with the frame's visible mask as M^P, and compare initial and refined poses with the ground truth.
 
     Writes OUT/init.csv and, like `poserefine refine`, refined.csv, refined.json, iterations.csv, curves.png and
-    overlay.png, plus the evaluation tables init_eval.md and refined_eval.md.
+    overlay.png, plus the evaluation tables init_eval.md and refined_eval.md and the printed summary summary.txt.
     """
     refinement_threads()
     check_output_dir(out_dir)
     case = prepare_demo(out_dir, sample)
     click.echo(f"sample: {case.dataset.root} (scene 1, image 1, obj {DEMO_OBJ_ID}); initial pose = ground truth "
-               f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}")
+               f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}; at most {iters} steps")
     with IterationBar(iters + 1) as bar:
         outcome = refine_demo(case, out_dir, iters, alexnet_weights, device, on_iteration=bar, objective=objective)
-    for line in summary_lines(outcome.result):
+    for line in outcome.summary():
         click.echo(line)
-    for table in outcome.tables:
-        click.echo(table)
     click.echo(f"wrote {', '.join(str(p) for p in outcome.paths.values())}")

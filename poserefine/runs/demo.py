@@ -14,6 +14,7 @@ import numpy as np
 
 from ..io.bop import BopDataset
 from ..io.bop_files import PoseEstimate, write_results_csv
+from ..io.files import atomic_write_text
 from ..errors import InputError
 from ..geometry.pose import Pose, perturb_pose
 
@@ -73,13 +74,20 @@ class DemoOutcome:
     paths: dict[str, Path]
     tables: list[str]
 
+    def summary(self) -> list[str]:
+        """What the demo prints and keeps in ``summary.txt``: the refinement's summary, then the two tables."""
+        from .report import summary_lines
+
+        return [*summary_lines(self.result), *self.tables]
+
 
 def refine_demo(case: DemoCase, out_dir: str | Path, iters: int = 200, alexnet_weights: str | Path | None = None,
                 device: str = "cpu", on_iteration: Callable[[int], None] | None = None,
                 objective: str = "unbiased") -> DemoOutcome:
     """Refine the demo's object from ``case.init`` (L_self under ``objective``, the visible mask as M^P, ground truth for the
     logged errors) and write, like ``poserefine refine``, ``refined.csv``, ``refined.json``, ``iterations.csv``,
-    ``curves.png`` and ``overlay.png``, plus the evaluation tables ``init_eval.md`` and ``refined_eval.md``."""
+    ``curves.png`` and ``overlay.png``, plus the evaluation tables ``init_eval.md`` and ``refined_eval.md`` and the
+    printed summary ``summary.txt`` (:meth:`DemoOutcome.summary`; the README's demo figures come from it)."""
     from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
     from ..losses import LossWeights, PerceptualLoss
     from ..refine import GroundTruth, RefineConfig, Refiner
@@ -103,4 +111,6 @@ def refine_demo(case: DemoCase, out_dir: str | Path, iters: int = 200, alexnet_w
         res = evaluate(ds, ests, obj_ids=[DEMO_OBJ_ID])
         tables.append(format_table(summarize(res), title=name))
         write_evaluation(res, csv_path, title=name)
-    return DemoOutcome(result, paths, tables)
+    outcome = DemoOutcome(result, paths, tables)
+    paths["summary.txt"] = atomic_write_text(out_dir / "summary.txt", "\n".join(outcome.summary()) + "\n")
+    return outcome
