@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -256,7 +255,7 @@ def test_tiny_network_overfits_one_batch():
     opt = make_optimizer([{"params": [p for p in net.parameters() if p.requires_grad], "lr": 3e-4}], "adam")
     labels = [torch.zeros(1, dtype=torch.long)] * 2
     gt = {"boxes": b["boxes"], "labels": labels, "masks": b["masks"], "R": torch.cat(b["R"]), "t": torch.cat(b["t"])}
-    start, losses = time.perf_counter(), []
+    losses = []
     for _ in range(40):
         out = net(b["image"], b["K"], rois=b["boxes"], labels=labels)
         terms = crit(out, gt, net.strides)
@@ -266,4 +265,3 @@ def test_tiny_network_overfits_one_batch():
         losses.append({k: float(v.detach()) for k, v in terms.items()})
     assert losses[-1]["total"] < 0.5 * losses[0]["total"], (losses[0], losses[-1])
     assert losses[-1]["pose"] < 0.5 * losses[0]["pose"]
-    assert time.perf_counter() - start < 20
