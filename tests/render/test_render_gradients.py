@@ -3,6 +3,8 @@ differences in float64."""
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import pytest
 import torch
@@ -16,9 +18,10 @@ def _erode(mask: torch.Tensor, r: int) -> torch.Tensor:
     return -F.max_pool2d(-mask.double()[:, None], 2 * r + 1, 1, r)[:, 0] > 0.5
 
 
-def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0, **render_kw):
-    """Loss = weighted rgb + depth on pixels >= 3 px inside the silhouette (rasterization is piecewise constant; at
-    the silhouette rgb/depth jump, which finite differences cannot see) + squared soft-mask error to a target."""
+def _pose_loss(mesh, R0, t0, K, box, size, seed=0, **render_kw) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Loss of the 6 pose increments (rotation vector, rad, then t, m) = weighted rgb + depth on pixels >= 3 px inside
+    the silhouette (rasterization is piecewise constant; at the silhouette rgb/depth jump, which finite differences
+    cannot see) + squared soft-mask error to a target."""
     R0, t0 = torch.as_tensor(R0), torch.as_tensor(t0)
     gen = torch.Generator().manual_seed(seed)
     base = render_mesh(mesh, R0, t0, K, 640, 480, crop=box, size=size, **render_kw)
@@ -34,9 +37,21 @@ def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0, **render_kw):
         out = render_mesh(mesh, R, t0 + params[3:], K, 640, 480, crop=box, size=size, **render_kw)
         return (w_rgb * out.rgb).sum() + 10.0 * (w_depth * out.depth).sum() + ((out.soft_mask - target) ** 2).sum()
 
+    return loss
+
+
+def _pose_gradient(loss: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """The autograd gradient of ``loss`` at the zero increment."""
     params = torch.zeros(6, dtype=torch.float64, requires_grad=True)
     loss(params).backward()
-    analytic = params.grad.clone()
+    return params.grad.clone()
+
+
+def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0, rtol=0.05, **render_kw):
+    """The autograd gradient of :func:`_pose_loss` against central finite differences (each component above 5 % of
+    its group's largest within ``rtol``); returns the autograd gradient."""
+    loss = _pose_loss(mesh, R0, t0, K, box, size, seed, **render_kw)
+    analytic = _pose_gradient(loss)
     steps = [2e-5] * 3 + [1e-5] * 3  # rad, m: about 0.01-0.02 px of motion
     fd = torch.zeros(6, dtype=torch.float64)
     with torch.no_grad():
@@ -51,7 +66,7 @@ def _check_pose_gradients(mesh, R0, t0, K, box, size, seed=0, **render_kw):
         for i in range(6)[group]:
             if analytic[i].abs() > 0.05 * scale:
                 rel = float((fd[i] - analytic[i]).abs() / analytic[i].abs())
-                assert rel < 0.05, (i, float(analytic[i]), float(fd[i]))
+                assert rel < rtol, (i, float(analytic[i]), float(fd[i]))
                 checked += 1
     assert checked >= 4
     return analytic
@@ -99,14 +114,22 @@ def test_vertex_gradients_are_consistent_with_pose_gradients(brick, brick_gt_pos
     assert torch.allclose(verts.grad.sum(0), R.T @ t.grad, rtol=1e-8, atol=1e-8)
 
 
-@pytest.mark.parametrize("backend", ["open3d", "torch", "compiled"])
+BACKENDS = ("open3d", "torch", "compiled")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_gradients_do_not_depend_on_backend(backend, brick, brick_gt_pose, camera_K):
-    R, t0 = (torch.tensor(x) for x in brick_gt_pose)
-    box = _box_around(brick, R, t0, camera_K)
-    grads = []
-    for be in ("open3d", backend):
-        t = t0.clone().requires_grad_(True)
-        out = render_mesh(brick, R, t, camera_K, 640, 480, crop=box, size=64, backend=be)
-        (out.rgb.sum() + out.depth.sum() + out.soft_mask.sum()).backward()
-        grads.append(t.grad)
-    assert torch.allclose(grads[0], grads[1], rtol=2e-3)
+    """Each backend's pose gradient (rotation and translation) matches central finite differences of its own render
+    in float64, the reference no backward pass takes part in, and the autograd gradient of the next backend in
+    ``BACKENDS`` (cyclically: no case compares a backend with itself)."""
+    R, t = brick_gt_pose
+    box = _box_around(brick, R, t, camera_K)
+    # measured (this sample, 96 px window): |FD - autograd| / |autograd| at most 0.41 % on every backend (t_x), so
+    # 1 % is asserted rather than the 5 % of the other finite-difference tests
+    grad = _check_pose_gradients(brick, R, t, camera_K, box, 96, backend=backend, rtol=0.01)
+    other = BACKENDS[(BACKENDS.index(backend) + 1) % len(BACKENDS)]
+    grad_other = _pose_gradient(_pose_loss(brick, R, t, camera_K, box, 96, backend=other))
+    # measured: torch and compiled agree exactly; Open3D's ray casts differ from them by at most 0.38 % (the small
+    # rotation-z component, 9.4 against 155 for rotation-y) and 0.012 % on t
+    assert torch.allclose(grad, grad_other, rtol=0.01, atol=0.0), (backend, other, grad, grad_other)
+    assert torch.allclose(grad[3:], grad_other[3:], rtol=1e-3, atol=0.0), (backend, other, grad, grad_other)
