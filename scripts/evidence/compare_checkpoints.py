@@ -1,7 +1,12 @@
 """Paired held-out comparison of two checkpoints on the same frames (one object per frame): ADD(-S) recall at 0.1 d,
 median errors, and how many instances each one alone gets right (a sign test on the discordant pairs).
 
-    python scripts/evidence/compare_checkpoints.py DATA SPLIT N_FRAMES BEFORE.pt AFTER.pt OUT.json
+    python scripts/evidence/compare_checkpoints.py DATA SPLIT N_FRAMES BEFORE.pt AFTER.pt OUT.json [--out-root DIR]
+
+The two checkpoints are recorded as ``$OUT/...`` when they lie under ``--out-root`` (``run.sh`` passes its ``OUT``),
+repository-relative inside the repository, else as given (``recorded_paths.py``). ``per_frame_correct`` holds, per
+frame in order, ``1`` where that network's pose is correct, so a choice made on some of the frames can be tested on
+the others without rerunning the networks.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import numpy as np
 import torch
 
 from evidence_common import add_score_threshold, first_detection, open_stage1
+from recorded_paths import add_out_root, recorded_path
 from poserefine.eval.metrics import add_or_adds_error, is_correct_add, rotation_error_deg, translation_error
 
 
@@ -40,8 +46,9 @@ def sign_test_p(k: int, m: int) -> float:
     return min(1.0, 2 * sum(math.comb(m, j) for j in range(min(k, m - k) + 1)) / 2 ** m) if m else 1.0
 
 
-def side(checkpoint: str, rows: list[dict]) -> dict:
-    return {"checkpoint": checkpoint, "add_recall": float(np.mean([x["correct"] for x in rows])),
+def side(checkpoint: str, rows: list[dict], out_root: str | None = None) -> dict:
+    return {"checkpoint": recorded_path(checkpoint, out_root),
+            "add_recall": float(np.mean([x["correct"] for x in rows])),
             "rot_err_deg_median": float(np.nanmedian([x["rot"] for x in rows])),
             "trans_err_cm_median": float(np.nanmedian([x["trans_cm"] for x in rows]))}
 
@@ -55,6 +62,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("after")
     ap.add_argument("out")
     add_score_threshold(ap)
+    add_out_root(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     a = per_instance(args.root, args.split, args.n_frames, args.before, args.score_threshold)
@@ -62,8 +70,11 @@ def main(argv: list[str] | None = None) -> dict:
     only_a = sum(x["correct"] and not y["correct"] for x, y in zip(a, b))
     only_b = sum(y["correct"] and not x["correct"] for x, y in zip(a, b))
     summary = {
-        "frames": len(a), "before": side(args.before, a), "after": side(args.after, b),
+        "frames": len(a),
+        "before": side(args.before, a, args.out_root), "after": side(args.after, b, args.out_root),
         "correct_only_before": only_a, "correct_only_after": only_b, "sign_test_p": sign_test_p(only_b, only_a + only_b),
+        "per_frame_correct": {k: "".join("1" if x["correct"] else "0" for x in rows) for k, rows in
+                              (("before", a), ("after", b))},
     }
     print(json.dumps(summary, indent=1))
     with open(args.out, "w") as f:

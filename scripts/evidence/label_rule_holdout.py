@@ -2,7 +2,7 @@
 pass's cache, reading only the cache (no refinement, no network).
 
     python scripts/evidence/label_rule_holdout.py CACHE [--folds 2] [--repeats 1] [--seed 0] [--min-precision 0.9]
-        [--relative-geom 1.5,2,3] [--out OUT.md]
+        [--relative-geom 1.5,2,3] [--out OUT.md] [--out-root DIR]
 
 ``CACHE`` is a pseudo-label cache (``OUT/pseudo_labels`` of ``finetune --teacher refine``): the instances are those
 of its ``pseudo_labels.csv`` (every detection of the last merge), their records ``instances/<key>.json``; ground truth
@@ -29,7 +29,8 @@ it: the highest precision.
 
 Output: a markdown report (printed, and written to ``--out``): per repeat and fold the chosen rule and its training
 and held-out figures, the out-of-fold totals (each instance is held out once per repeat) against the fixed rules
-(the default, and ``--label-keep-flagged --label-loss-quantile 0.5``) on the same held-out parts.
+(the default, and ``--label-keep-flagged --label-loss-quantile 0.5``) on the same held-out parts. It starts with the
+command; paths under ``--out-root`` (run.sh's ``OUT``) are recorded as ``$OUT/...`` (``recorded_paths.py``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,6 @@ import argparse
 import csv
 import json
 import math
-import shlex
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -46,6 +46,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from recorded_paths import add_out_root, recorded_command, recorded_path
 
 from poserefine.io.bop import BopDataset
 from poserefine.runs.batch import DatasetSpec
@@ -206,7 +208,7 @@ def report(result: dict, pass_score: float, args: argparse.Namespace, command: s
     rows, every = result["rows"], result["all"]
     lines = [f"# Held-out choice of the pseudo-label rule (precision >= {_pct(args.min_precision)}"
              + (", with the relative surface-distance prototype" if args.relative_geom.strip() else "")
-             + f"): {args.cache}", "", "```bash", command, "```", "",
+             + f"): {recorded_path(args.cache, args.out_root)}", "", "```bash", command, "```", "",
              f"{every.instances} detections, {every.correct_total} of their refined poses correct (ADD(-S) < 0.1 d, "
              f"{_pct(every.correct_total / every.instances)}). {args.folds}-fold cross-validation over frames, "
              f"{args.repeats} seeded split(s) (seed {args.seed}"
@@ -258,6 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="comma-separated factors r: add the prototype flag 'surface distance <= r x median'")
     p.add_argument("--dataset-root", help="the dataset's root when it moved since the pass")
     p.add_argument("--out", help="write the markdown report here too")
+    add_out_root(p)
     args = p.parse_args(argv)
     if args.folds < 2:
         p.error("--folds must be >= 2")
@@ -265,8 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     records, ds, pass_score = load_cache(Path(args.cache), args.dataset_root)
     result = cross_validate(records, ds, pass_score, args.folds, args.repeats, args.seed, args.min_precision,
                             relative)
-    command = "python scripts/evidence/label_rule_holdout.py " + " ".join(
-        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+    command = recorded_command("scripts/evidence/label_rule_holdout.py", sys.argv[1:] if argv is None else argv,
+                               args.out_root, {args.cache, args.out, args.dataset_root} - {None})
     text = report(result, pass_score, args, command)
     print(text, end="")
     if args.out:

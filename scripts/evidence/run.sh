@@ -3,10 +3,16 @@
 # renders of the LineMOD "can" (obj 5, the mesh shipped in samples/lmo-unlabeled), then self-supervised fine-tuning on
 # unlabeled frames of a differently rendered target domain. Run from the repository root with the project's venv.
 # OUT (default /tmp/poserefine-evidence) gets the data and the runs; the CSVs and PNGs in docs/evidence/network/ were
-# copied from it, and the JSON files there are written by the measurement scripts below.
+# copied from it, and the JSON files there are written by the measurement scripts below, which record the checkpoints
+# as $OUT/... (--out-root "$OUT"), as laid out here. Last, teacher_600.sh (issue 18 at reduced scale) under
+# $OUT/teacher_600. DRY_RUN=1 prints the commands instead of running them and writes nothing.
 set -euo pipefail
 OUT=${OUT:-/tmp/poserefine-evidence}
 DATA=$OUT/data/can
+if [ -n "${DRY_RUN:-}" ]; then
+    poserefine() { echo "poserefine $*"; }
+    python() { echo "python $*"; }
+fi
 # LineMOD's camera at 256 x 192 (0.4 x the 640 x 480 intrinsics), tabletop-like views: elevation -10..80 deg, all
 # azimuths, in-plane +-45 deg, 0.5-1.0 m.
 SYNTH=(poserefine synth --dataset samples/lmo-unlabeled --objects 5 --out "$DATA" --width 256 --height 192
@@ -66,7 +72,7 @@ OMP_NUM_THREADS=1 poserefine batch "$DATA" --split test_target_narrow --init-mod
 # the 300-frame network of above on the 300 frames it trained on (their labels read only here); the 300-frame run
 # again with the geometric extent (the default now; stopped by hand after epoch 2)
 python scripts/evidence/compare_checkpoints.py "$DATA" train_target_narrow 300 "$OUT/stage1_narrow/model.pt" \
-    "$OUT/stage2_narrow/model.pt" docs/evidence/network/stage2_narrow_300_trainframes.json
+    "$OUT/stage2_narrow/model.pt" docs/evidence/network/stage2_narrow_300_trainframes.json --out-root "$OUT"
 poserefine finetune "$DATA" --split train_target_narrow --model "$OUT/stage1_narrow/model.pt" \
     --eval-split test_target_narrow --epochs 4 --max-eval-images 100 --disable perceptual --score-threshold 0.05 \
     --out "$OUT/stage2_narrow_extent"
@@ -89,6 +95,10 @@ OMP_NUM_THREADS=1 poserefine finetune "$DATA" --split train_target_narrow_2400 -
     --train branches --out "$OUT/stage2_narrow_2400_branches"
 # paired check on 500 further held-out frames, and on 300 of the frames it trained on (their labels used only here)
 python scripts/evidence/compare_checkpoints.py "$DATA" test_target_narrow_500 500 "$OUT/stage1_narrow/model.pt" \
-    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_heldout500.json
+    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_heldout500.json --out-root "$OUT"
 python scripts/evidence/compare_checkpoints.py "$DATA" train_target_narrow_2400 300 "$OUT/stage1_narrow/model.pt" \
-    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_trainframes300.json
+    "$OUT/stage2_narrow_2400/model.pt" docs/evidence/network/stage2_narrow_2400_trainframes300.json --out-root "$OUT"
+
+# Issue 18 at reduced scale (docs/evidence/network/teacher_600/): 600 unlabeled and 200 held-out frames, under
+# $OUT/teacher_600
+OUT=$OUT bash scripts/evidence/teacher_600.sh

@@ -2,7 +2,8 @@
 # Issue 18: stage 2 with the refiner as teacher (pseudo-labels) against the paper's direct L_self, on the setup of the
 # stage-2 runs of docs/network.md (the same stage-1 network, the same unlabeled target frames, the same held-out
 # frames). Run from the repository root with the project's venv on PATH; every size and path is a variable below
-# (override any from the environment). OUT gets the runs, the paired comparisons (*.json) and timings.txt.
+# (override any from the environment). OUT gets the runs, the paired comparisons (*.json) and timings.txt. The
+# reduced-scale runs of docs/evidence/network/teacher_600/ are scripts/evidence/teacher_600.sh.
 #
 #   1. the pseudo-label pass alone (--labels-only, REFINE_WORKERS processes): teacher detections refined, the
 #      confidence rule, OUT/pseudo_labels/quality.md against the split's ground truth (read for that table only);
@@ -12,9 +13,10 @@
 #      scripts/evidence/compare_checkpoints.py.
 set -euo pipefail
 
-OUT=${OUT:-/tmp/poserefine-evidence/teacher}
-DATA=${DATA:-/tmp/poserefine-evidence/data/can}                    # BOP root with the splits below
-STAGE1=${STAGE1:-/tmp/poserefine-evidence/stage1_narrow/model.pt}  # the stage-1 network (teacher and start)
+ROOT=${ROOT:-/tmp/poserefine-evidence}       # run.sh's OUT: the JSON files record paths under it as $OUT/...
+OUT=${OUT:-$ROOT/teacher}
+DATA=${DATA:-$ROOT/data/can}                                       # BOP root with the splits below
+STAGE1=${STAGE1:-$ROOT/stage1_narrow/model.pt}                     # the stage-1 network (teacher and start)
 UNLABELED=${UNLABELED:-train_target_narrow_2400}                   # fine-tuning frames (labels never read for training)
 EVAL=${EVAL:-test_target_narrow}                                   # evaluated before training and after every epoch
 MAX_EVAL=${MAX_EVAL:-100}                                          # images of EVAL per evaluation
@@ -58,7 +60,8 @@ TEACHER=(--teacher refine --pseudo-labels "$OUT/pseudo_labels" --refine-workers 
 timed pseudo_labels "${COMMON[@]}" --lr "$LR_TEACHER" "${TEACHER[@]}" --labels-only --out "$OUT/stage2_teacher"
 cat "$OUT/pseudo_labels/quality.md"
 # the label rule chosen on one half of the frames and scored on the other (from the cache only)
-python scripts/evidence/label_rule_holdout.py "$OUT/pseudo_labels" --repeats 5 --out "$OUT/label_rule_holdout.md"
+python scripts/evidence/label_rule_holdout.py "$OUT/pseudo_labels" --repeats 5 --out "$OUT/label_rule_holdout.md" \
+    --out-root "$ROOT"
 
 # 2. fine-tuning on the pseudo-labels (the cache is reused: no refinement)
 timed stage2_teacher "${COMMON[@]}" --lr "$LR_TEACHER" "${TEACHER[@]}" --out "$OUT/stage2_teacher"
@@ -69,8 +72,8 @@ timed stage2_direct "${COMMON[@]}" --lr "$LR_DIRECT" --out "$OUT/stage2_direct"
 # 4. paired comparisons on the held-out frames
 for run in teacher direct; do
     python scripts/evidence/compare_checkpoints.py "$DATA" "$HELDOUT" "$N_HELDOUT" "$STAGE1" \
-        "$OUT/stage2_$run/model.pt" "$OUT/heldout_stage1_vs_$run.json" --score-threshold "$SCORE"
+        "$OUT/stage2_$run/model.pt" "$OUT/heldout_stage1_vs_$run.json" --score-threshold "$SCORE" --out-root "$ROOT"
 done
 python scripts/evidence/compare_checkpoints.py "$DATA" "$HELDOUT" "$N_HELDOUT" "$OUT/stage2_direct/model.pt" \
-    "$OUT/stage2_teacher/model.pt" "$OUT/heldout_direct_vs_teacher.json" --score-threshold "$SCORE"
+    "$OUT/stage2_teacher/model.pt" "$OUT/heldout_direct_vs_teacher.json" --score-threshold "$SCORE" --out-root "$ROOT"
 cat "$TIMINGS"
