@@ -103,3 +103,13 @@ def test_the_report_starts_with_the_command(holdout, tmp_path, capsys):
     assert text == capsys.readouterr().out
     assert f"python scripts/evidence/label_rule_holdout.py {cache} --out {out}" in text.splitlines()[3]
     assert "| chosen on the training part (cross-validated) |" in text and "40 detections, 29 of" in text
+
+
+def test_the_report_names_paths_under_out_root_as_run_sh_does(holdout, tmp_path, capsys):
+    cache, _ = fake_cache(tmp_path)
+    out = tmp_path / "holdout" / "report.md"
+    assert holdout.main([str(cache), "--out", str(out), "--out-root", str(tmp_path)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0].endswith("): $OUT/pseudo_labels")
+    assert lines[3] == 'python scripts/evidence/label_rule_holdout.py "$OUT/pseudo_labels" --out "$OUT/holdout/report.md"'
+    assert str(tmp_path) not in out.read_text()
