@@ -39,6 +39,76 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+_LOCAL_HOSTS = {"localhost", "::1", "0.0.0.0", ""}
+
+
+def _is_local(host: object) -> bool:
+    """Whether ``host`` (an address's first element, or getaddrinfo's host) names this machine."""
+    if host is None:
+        return True
+    if isinstance(host, bytes):
+        host = host.decode(errors="replace")
+    return isinstance(host, str) and (host in _LOCAL_HOSTS or host.startswith("127."))
+
+
+@pytest.fixture(autouse=True)
+def no_network(monkeypatch):
+    """No test may touch the network: a name lookup of, or an IP connection to, any host but this machine raises in
+    the test and fails it, also where the code catches the error (the weights loaders fall back to a warning).
+    Unix sockets and loopback (multiprocessing, torch.distributed's local rendezvous) stay open. Each test starts
+    with an empty failed-download cache, so that every test that would download is caught, not only the first.
+    Subprocesses are not covered."""
+    import socket
+
+    from poserefine.io import weights
+
+    attempts: list[str] = []
+    connect, connect_ex, getaddrinfo = socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo
+
+    def refuse(what: str) -> OSError:
+        attempts.append(what)
+        return OSError(f"network access blocked in tests ({what})")
+
+    def guarded(real):
+        def call(self, address, *args):
+            if self.family in (socket.AF_INET, socket.AF_INET6) and not _is_local(address[0]):
+                raise refuse(f"connect to {address!r}")
+            return real(self, address, *args)
+        return call
+
+    def guarded_getaddrinfo(host, *args, **kw):
+        if not _is_local(host):
+            attempts.append(f"name lookup of {host!r}")
+            raise socket.gaierror(socket.EAI_NONAME, f"network access blocked in tests (name lookup of {host!r})")
+        return getaddrinfo(host, *args, **kw)
+
+    monkeypatch.setattr(socket.socket, "connect", guarded(connect))
+    monkeypatch.setattr(socket.socket, "connect_ex", guarded(connect_ex))
+    monkeypatch.setattr(socket, "getaddrinfo", guarded_getaddrinfo)
+    monkeypatch.setattr(weights, "_FAILED_DOWNLOADS", {})
+    yield
+    if attempts:
+        pytest.fail(f"the test touched the network: {'; '.join(attempts)}", pytrace=False)
+
+
+@pytest.fixture
+def hub_offline(monkeypatch):
+    """No pretrained weights, as on a machine without internet, torch hub's cache or a weights file in the
+    environment: torch hub's download fails without reaching the network, and the weights loaders take their
+    offline path (a warning, the part off)."""
+    from urllib.error import URLError
+
+    import torch
+
+    monkeypatch.delenv("POSEREFINE_ALEXNET", raising=False)
+    monkeypatch.delenv("POSEREFINE_RESNET_WEIGHTS", raising=False)
+
+    def offline(url: str, *args, **kw):
+        raise URLError(f"offline (tests): {url}")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", offline)
+
+
 def make_folder(tmp_path: Path, with_camera: bool = True, with_models: bool = True, name: str = "frame_000007") -> Path:
     """A plain folder of frames (``rgb/NAME.png``, ``depth/NAME.png``, optionally ``camera.json`` and ``models/``) made
     from the sample's RGB-D frame."""

@@ -102,9 +102,12 @@ def test_render_guesses_units_with_a_warning(tmp_path, poses):
     assert "units not given" in res.output
 
 
-def test_demo_runs_end_to_end(tmp_path):
+def test_demo_runs_end_to_end(tmp_path, hub_offline):
+    """The demo as the README runs it, on a machine without the ImageNet AlexNet weights (torch hub's download fails
+    without reaching the network): the perceptual term is off, with a note, and every output is written."""
     res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path), "--iters", "2"])
     assert res.exit_code == 0, res.output
+    assert "perceptual term off: no ImageNet AlexNet weights" in res.output
     assert "initial pose" in res.output and "refined pose" in res.output
     for name in ("init.csv", "refined.csv", "overlay.png", "curves.png", "init_eval.md", "refined_eval.md"):
         assert (tmp_path / name).exists(), name
