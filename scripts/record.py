@@ -27,7 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def git(*args: str) -> str:
-    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    """Git's output, trailing newline removed (leading blanks kept: porcelain status lines start with one)."""
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.rstrip("\n")
 
 
 def header(command: list[str]) -> list[str]:
