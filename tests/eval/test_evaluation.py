@@ -126,8 +126,10 @@ RING_R_M = RING_R * 1e-3  # metres
 # every point by d, and d < h keeps each point's nearest neighbour its own copy: ADD = ADD-S = d.
 PRISM_CASES = [
     ("3 symmetry steps", 3 * STEP, 0.0, 2 * RING_R_M * math.sin(1.5 * STEP), 0.0),
-    ("3.25 steps", 3.25 * STEP, 0.0, 2 * RING_R_M * math.sin(1.625 * STEP), 2 * RING_R_M * math.sin(math.pi * 0.25 / RING_N)),
-    ("0.7 steps", 0.7 * STEP, 0.0, 2 * RING_R_M * math.sin(0.35 * STEP), 2 * RING_R_M * math.sin(math.pi * 0.3 / RING_N)),
+    ("3.25 steps", 3.25 * STEP, 0.0, 2 * RING_R_M * math.sin(1.625 * STEP),
+     2 * RING_R_M * math.sin(math.pi * 0.25 / RING_N)),
+    ("0.7 steps", 0.7 * STEP, 0.0, 2 * RING_R_M * math.sin(0.35 * STEP),
+     2 * RING_R_M * math.sin(math.pi * 0.3 / RING_N)),
     ("5 mm along the axis", 0.0, 5.0, 5e-3, 5e-3),
     ("2 steps and 5 mm along the axis", 2 * STEP, 5.0, math.hypot(5e-3, 2 * RING_R_M * math.sin(STEP)), 5e-3),
 ]
