@@ -162,8 +162,10 @@ def test_bad_schedule_names_the_input():
 
 
 def test_adam_with_the_schedule_converges_early_near_the_truth(case):
-    """On the real frame, from 10-20 deg / 1-3 cm: it stops before the cap and ends as close as 200 constant steps
-    of the default optimiser."""
+    """On the real frame, from 10-20 deg / 1-3 cm: Adam with the converge schedule (and its coarse stage) stops
+    before the cap, and its best pose is as close to the ground truth, within 0.1 deg and 0.1 mm, as that of 200
+    constant steps of RAdam + Lookahead from the same start: Self6D's optimiser, ``optim.make_optimizer``'s default
+    and the refiner's loop before the schedule (``fixed`` in benchmarks/refine_accuracy.py). One start each."""
     frame, mesh, inst, mask = case
     gt = GroundTruth(inst.pose, True)
     init = perturb_pose(inst.pose, np.random.default_rng(1001), (10, 20), (0.01, 0.03))
@@ -171,7 +173,15 @@ def test_adam_with_the_schedule_converges_early_near_the_truth(case):
     fast = Refiner(RefineConfig(iters=200, weights=weights, optimizer="adam", schedule=StepSchedule(), hypotheses=1))
     res = fast.refine(frame, mesh, init, mask, gt)
     assert res.status == "converged" and len(res.iterations) < 150
-    best = res.iterations[res.best_iter]
+    fixed = Refiner(RefineConfig(iters=200, weights=weights, optimizer="radam_lookahead", schedule=None, hypotheses=1))
+    ref = fixed.refine(frame, mesh, init, mask, gt)
+    assert ref.status == "completed" and len(ref.iterations) == 201
+    best, ref_best = res.iterations[res.best_iter], ref.iterations[ref.best_iter]
+    # measured (seed 1001): scheduled 127 steps, best 1.183 deg / 0.457 mm; constant 200 steps, best 1.183 deg /
+    # 0.460 mm (200 constant Adam steps: 1.168 deg / 0.487 mm). Over seeds 1002-1003 the scheduled run was at most
+    # 0.033 deg and 0.038 mm further: 0.1 deg / 0.1 mm is the margin
+    assert best["rot_err_deg"] <= ref_best["rot_err_deg"] + 0.1, (best, ref_best)
+    assert best["trans_err_mm"] <= ref_best["trans_err_mm"] + 0.1, (best, ref_best)
     assert best["trans_err_mm"] < 1.5 and best["rot_err_deg"] < 2.0
 
 
