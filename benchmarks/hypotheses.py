@@ -1,14 +1,19 @@
 """Several starts per initial pose (``RefineConfig.hypotheses``) at the large level, against ICP, with the confidence.
 
 Usage: python benchmarks/hypotheses.py [--n 20] [--k 1,4,8] [--level large] [--obj 8,14,21] [--out results.json]
-       [--cost]
+       [--cost] [--seed 1000]
 
-From the same ``--n`` seeded starts of each sample object (large: 30-60 deg, 4-8 cm), it prints per ``K`` ADD(-S)
+From the same ``--n`` seeded starts of each sample object (large: 30-60 deg, 4-8 cm; xlarge, only here: 60-90 deg,
+8-12 cm), start ``s`` drawn with ``np.random.default_rng(seed + s)`` (``--seed`` 1000, the default, gives the starts of
+``benchmarks/refine_accuracy.py`` and of the committed runs; another seed gives starts no threshold was chosen on),
+it prints per ``K`` ADD(-S)
 recall at 0.1 / 0.02 d, the median errors, seconds per frame, and how well the confidence's flag
 (:mod:`poserefine.refine.confidence`) tells the failures (ADD(-S) >= 0.1 d): precision (flagged results that are
 wrong) and recall (wrong results that are flagged); Open3D ICP from the same starts in the same run. ``--out``
 writes every result's errors and confidence numbers (to choose the flag's thresholds). ``--cost`` also times the
-``K`` starts refined together against ``K`` separate runs of the same starts. Notes the machine's load.
+``K`` starts refined together against ``K`` separate runs of the same starts. Its first lines give the commit (and
+whether the tree is dirty), the date, the machine's load, the command line and the flag's thresholds; ``--out`` also
+writes them, under ``"_meta"``.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -28,11 +36,28 @@ from poserefine.geometry.pose import perturb_pose
 from poserefine.io.bop import BopDataset
 from poserefine.losses import LossWeights
 from poserefine.refine import RefineConfig, Refiner
+from poserefine.refine import confidence
 from poserefine.refine.icp import icp_refine
 
-from refine_accuracy import LEVELS, scores  # benchmarks/refine_accuracy.py
+from refine_accuracy import LEVELS as ACCURACY_LEVELS, scores  # benchmarks/refine_accuracy.py
 
-SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "samples" / "ycbv-real"
+LEVELS = {**ACCURACY_LEVELS, "xlarge": ((60, 90), (0.08, 0.12))}  # degrees, metres
+
+
+def provenance() -> dict:
+    """The commit (short hash, and the paths that differ from it), the date, the load average and the command line."""
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, check=True).stdout
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+    dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    return {"commit": git("rev-parse", "--short", "HEAD").strip() or "unknown", "dirty": dirty,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %z"), "load_average": os.getloadavg(), "cpus": os.cpu_count(),
+            "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+            "MIN_IOU": confidence.MIN_IOU, "MAX_GEOM_DIAMETERS": confidence.MAX_GEOM_DIAMETERS}
 
 
 def flag_quality(flagged: list[bool], wrong: list[bool]) -> str:
@@ -50,19 +75,29 @@ def main() -> None:
     ap.add_argument("--obj", default="8,14,21")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--cost", action="store_true", help="also time K together against K separate runs")
+    ap.add_argument("--seed", type=int, default=1000, help="start s is drawn with default_rng(seed + s)")
     args = ap.parse_args()
+    t_start = time.perf_counter()
+    meta = provenance()
+    dirty = f"dirty: {', '.join(meta['dirty'])}" if meta["dirty"] else "clean"
+    print(f"commit {meta['commit']} (tree {dirty}), {meta['date']}, load average "
+          f"{' '.join(f'{v:.2f}' for v in meta['load_average'])}")
+    print(f"command: {meta['command']}")
+    print(f"flag: IoU < {meta['MIN_IOU']} or surface distance > {meta['MAX_GEOM_DIAMETERS']} diameters; starts "
+          f"default_rng({args.seed} + s), s < {args.n}", flush=True)
     warnings.simplefilter("ignore")
     torch.set_num_threads(1)
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
     print(f"load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs), 1 torch thread, {args.n} starts per object "
           f"at the {args.level} level")
-    report: dict = {}
+    report: dict = {"_meta": {**meta, "seed": args.seed, "n": args.n, "level": args.level,
+                              "level_range": LEVELS[args.level]}}
     for obj_id in (int(o) for o in args.obj.split(",")):
         inst = next(i for i in ds.instances(1, 1) if i.obj_id == obj_id)
         mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
         pts, sym = mesh.vertices.astype(np.float64), ds.is_symmetric(obj_id)
-        starts = [perturb_pose(gt, np.random.default_rng(1000 + s), *LEVELS[args.level]) for s in range(args.n)]
+        starts = [perturb_pose(gt, np.random.default_rng(args.seed + s), *LEVELS[args.level]) for s in range(args.n)]
 
         def summary(poses) -> str:
             sc = scores(poses, gt, pts, mesh.diameter, sym)
@@ -84,6 +119,8 @@ def main() -> None:
                   f"{flag_quality(flagged, wrong)}", flush=True)
             report[f"obj{obj_id}/K{k}"] = {"seconds_per_frame": seconds, "runs": [
                 {"add_d": e, "diameter": mesh.diameter, **r.confidence.as_dict()} for e, r in zip(errors, results)]}
+            if args.out:  # after each K, so that a run cut short keeps what it measured
+                args.out.write_text(json.dumps(report, indent=1))
         if args.cost:
             k = max(int(v) for v in args.k.split(","))
             refiner = Refiner(RefineConfig(hypotheses=k, weights=LossWeights(perceptual=0.0)))
@@ -98,6 +135,7 @@ def main() -> None:
                   "separate runs", flush=True)
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
+    print(f"\ntotal {time.perf_counter() - t_start:.0f} s wall, load average now {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
