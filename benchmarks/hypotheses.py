@@ -104,11 +104,14 @@ def main() -> None:
             return (f"<0.1d {sc['add_s_recall_0.1d']:4.0%} <0.02d {sc['add_s_recall_0.02d']:4.0%}, median "
                     f"{sc['median_rot_deg']:5.2f} deg {sc['median_trans_mm']:6.2f} mm")
 
+        # ICP and the refiner are timed alike: one untimed warm-up call from the first start, then every start
+        icp_refine(frame, mesh, starts[0], mask)
         t0 = time.perf_counter()
         icp = [icp_refine(frame, mesh, p, mask) for p in starts]
         print(f"\nobj {obj_id}: icp {(time.perf_counter() - t0) / args.n:5.2f} s/frame; {summary(icp)}", flush=True)
         for k in (int(v) for v in args.k.split(",")):
             refiner = Refiner(RefineConfig(hypotheses=k, weights=LossWeights(perceptual=0.0)))
+            refiner.refine(frame, mesh, starts[0], mask)
             t0 = time.perf_counter()
             results = [refiner.refine(frame, mesh, p, mask) for p in starts]
             seconds = (time.perf_counter() - t0) / args.n
