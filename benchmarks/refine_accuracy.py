@@ -98,6 +98,8 @@ def main() -> None:
     warnings.simplefilter("ignore")
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
+    print("levels (rotation deg, translation m): " + "; ".join(f"{k} {r[0]}-{r[1]} / {t[0]}-{t[1]}"
+                                                              for k, (r, t) in LEVELS.items()), flush=True)
     report = {}
     for level in args.levels.split(","):
         for obj_id in (int(v) for v in args.obj.split(",")):
