@@ -54,10 +54,13 @@ def main(argv: list[str]) -> int:
     with tmp.open("w") as out:
         out.write("\n".join(header(command)) + "\n")
         out.flush()
-        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
-        for line in proc.stdout:  # tee: progress stays visible while the log fills
+        # bytes, split at newlines only: text mode would also split at the carriage returns of a progress bar
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        for raw in proc.stdout:  # tee: progress stays visible while the log fills
+            line = raw.decode("utf-8", errors="replace")
             sys.stdout.write(line)
-            out.write(line.rsplit("\r", 1)[-1])  # a progress bar's redraws: only its last state
+            sys.stdout.flush()
+            out.write(line.rsplit("\r", 1)[-1])  # a progress bar's redraws: only what was left on the line
         code = proc.wait()
         load = os.getloadavg()[0]
         out.write(f"# exit: {code}, wall {time.perf_counter() - start:.1f} s, load at the end {load:.2f}\n")
