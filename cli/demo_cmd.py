@@ -8,7 +8,7 @@ import click
 
 from poserefine.io.files import check_output_dir
 from poserefine.losses.objective import OBJECTIVES
-from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_TRANS_M, prepare_demo, refine_demo
+from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_SEED, DEMO_TRANS_M, prepare_demo, refine_demo
 
 from .common import DEVICE, IterationBar, handle_errors, refinement_threads
 
@@ -36,7 +36,8 @@ def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Pa
     check_output_dir(out_dir)
     case = prepare_demo(out_dir, sample)
     click.echo(f"sample: {case.dataset.root} (scene 1, image 1, obj {DEMO_OBJ_ID}); initial pose = ground truth "
-               f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm -> {case.init_csv}; at most {iters} steps")
+               f"perturbed by {DEMO_ROT_DEG:g} deg / {DEMO_TRANS_M * 100:g} cm (seed {DEMO_SEED}) -> {case.init_csv}; "
+               f"at most {iters} steps")
     with IterationBar(iters + 1) as bar:
         outcome = refine_demo(case, out_dir, iters, alexnet_weights, device, on_iteration=bar, objective=objective)
     for line in outcome.summary():

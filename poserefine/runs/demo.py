@@ -21,7 +21,7 @@ from ..geometry.pose import Pose, perturb_pose
 if TYPE_CHECKING:  # the refiner loads torch: only refine_demo needs it
     from ..refine import RefineResult
 
-__all__ = ["DEMO_OBJ_ID", "DEMO_ROT_DEG", "DEMO_TRANS_M", "DemoCase", "DemoOutcome", "demo_initial_pose",
+__all__ = ["DEMO_OBJ_ID", "DEMO_ROT_DEG", "DEMO_SEED", "DEMO_TRANS_M", "DemoCase", "DemoOutcome", "demo_initial_pose",
            "prepare_demo", "refine_demo"]
 
 DEMO_OBJ_ID = 21  # the foam brick: the one textured model of the sample
