@@ -4,7 +4,7 @@ Usage (from the repository root, with the project's venv on PATH or named):
 
     .venv/bin/python scripts/record.py docs/evidence/readme/demo.log -- .venv/bin/poserefine demo --out /tmp/demo
 
-The log gets a header (``# command:``, ``# commit:`` and the tracked files with uncommitted changes, if any, ``# date:``, ``# load:`` the 1-minute load average and the CPU count, ``# threads:`` the OpenMP
+The log gets a header (``# command:``, ``# commit:`` and the tracked files with uncommitted changes, if any, ``# date:``, ``# load:`` the load averages, the CPU count and model, ``# threads:`` the OpenMP
 setting), then the command's stdout and stderr as they came, then a footer with the exit code, the wall time and the
 load at the end. The log is written under a temporary name and moved into place only when the command succeeded, so
 a failed or interrupted rerun leaves the earlier evidence untouched. Exit code: the command's.
@@ -31,6 +31,17 @@ def git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.rstrip("\n")
 
 
+def cpu_model() -> str:
+    """The processor's name as Linux reports it (machines "of one kind" differ: a speed is only comparable on one)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "processor unknown"
+
+
 def header(command: list[str]) -> list[str]:
     """The provenance lines of a log: what ran, at which commit, when, on how busy a machine."""
     changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
@@ -39,7 +50,7 @@ def header(command: list[str]) -> list[str]:
     return [f"# command: {shlex.join(command)}",
             f"# commit: {git('rev-parse', '--short=12', 'HEAD')}{dirty}",
             f"# date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-            f"# load: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} ({os.cpu_count()} CPUs)",
+            f"# load: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} ({os.cpu_count()} CPUs, {cpu_model()})",
             f"# threads: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"]
 
 
