@@ -4,10 +4,11 @@ Usage (from the repository root, with the project's venv on PATH or named):
 
     .venv/bin/python scripts/record.py docs/evidence/readme/demo.log -- .venv/bin/poserefine demo --out /tmp/demo
 
-The log gets a header (``# command:``, ``# commit:`` and the tracked files with uncommitted changes, if any, ``# date:``, ``# load:`` the load averages, the CPU count and model, ``# threads:`` the OpenMP
-setting), then the command's stdout and stderr as they came, then a footer with the exit code, the wall time and the
-load at the end. The log is written under a temporary name and moved into place only when the command succeeded, so
-a failed or interrupted rerun leaves the earlier evidence untouched. Exit code: the command's.
+The log gets a header (``# command:``; ``# commit:`` and the tracked files with uncommitted changes, if any;
+``# date:``; ``# load:`` the load averages, the CPU count and model; ``# threads:`` the OpenMP setting), then the
+command's stdout and stderr as they came, then a footer with the exit code, the wall time and the load at the end.
+The log is written under a temporary name and moved into place only when the command succeeded, so a failed or
+interrupted rerun leaves the earlier evidence untouched. Exit code: the command's.
 
 Every figure README.md quotes comes from such a log (``tests/test_readme.py`` checks it); ``scripts/readme_evidence.sh``
 reruns all of them back to back.
