@@ -36,7 +36,9 @@ for step in "${STEPS[@]}"; do
     speed)  # seconds per frame in one process, refiner and ICP timed alike (a warm-up call, then the mean)
         "${RECORD[@]}" $E/speed.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default
         "${RECORD[@]}" $E/speed_perceptual.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default \
-            --obj 21 --perceptual ;;
+            --obj 21 --perceptual
+        # a second run: the spread from one run to the next on this machine
+        "${RECORD[@]}" $E/speed_run2.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default ;;
     *) echo "unknown step $step (demo accuracy stay rgb speed)" >&2; exit 2 ;;
     esac
 done

@@ -1,6 +1,7 @@
 """The refine, render and demo commands on the bundled sample (few iterations: the loop itself is tested elsewhere)."""
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -10,7 +11,7 @@ from click.testing import CliRunner
 from poserefine.io.bop_files import PoseEstimate, read_results_csv, write_results_csv
 from poserefine.cli.main import cli
 from poserefine.runs.demo import demo_initial_pose
-from tests.conftest import FOAM_BRICK, YCBV
+from tests.conftest import FOAM_BRICK, REPO, YCBV
 
 SCENE = YCBV / "test" / "000001"
 K_TEXT = "1066.778,1067.487,312.9869,241.3109"
@@ -102,12 +103,38 @@ def test_render_guesses_units_with_a_warning(tmp_path, poses):
     assert "units not given" in res.output
 
 
-def test_demo_runs_end_to_end(tmp_path, hub_offline):
+DEMO_LOG = REPO / "docs" / "evidence" / "readme" / "demo.log"
+
+
+def demo_figures(text: str) -> dict[str, list[float]]:
+    """The numbers of the demo's result lines (its stop, loss, confidence, errors; not its seconds), by line."""
+    out = {}
+    for line in text.splitlines():
+        key = next((k for k in ("status:", "L_self:", "confidence:", "errors vs ground truth:") if line.startswith(k)),
+                   None)
+        if key:
+            out[key] = [float(v) for v in re.findall(r"\d+(?:\.\d+)?", re.sub(r", [\d.]+ s$", "", line))]
+    return out
+
+
+def test_demo_reproduces_the_log_the_readme_quotes(tmp_path, hub_offline):
     """The demo as the README runs it, on a machine without the ImageNet AlexNet weights (torch hub's download fails
-    without reaching the network): the perceptual term is off, with a note, and every output is written."""
-    res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path), "--iters", "2"])
+    without reaching the network): the perceptual term is off, with a note, every output is written, and its figures
+    are those of docs/evidence/readme/demo.log (scripts/readme_evidence.sh demo), whose numbers the README quotes;
+    to rounding, so that a CPU whose last bits differ still passes and a changed refinement does not."""
+    res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     assert "perceptual term off: no ImageNet AlexNet weights" in res.output
     assert "initial pose" in res.output and "refined pose" in res.output
-    for name in ("init.csv", "refined.csv", "overlay.png", "curves.png", "init_eval.md", "refined_eval.md"):
+    for name in ("init.csv", "refined.csv", "overlay.png", "curves.png", "init_eval.md", "refined_eval.md",
+                 "summary.txt"):
         assert (tmp_path / name).exists(), name
+    summary = (tmp_path / "summary.txt").read_text()
+    assert summary.splitlines()[-1] in res.output  # the printed summary is the file's
+    now, logged = demo_figures(summary), demo_figures(DEMO_LOG.read_text())
+    assert now.keys() == logged.keys() == {"status:", "L_self:", "confidence:", "errors vs ground truth:"}, now
+    for key, values in logged.items():
+        assert len(now[key]) == len(values), (key, now[key], values)
+        # the status line's iterations within 3, every other figure within 0.05 + 1 % (deg, mm, loss, IoU)
+        assert all(abs(a - b) <= (3 if key == "status:" else 0.05 + 0.01 * abs(b))
+                   for a, b in zip(now[key], values)), (key, now[key], values)
