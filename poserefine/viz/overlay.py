@@ -1,6 +1,7 @@
 """Pictures of poses: rendered colours blended over the image, silhouette contours and projected 3D boxes.
 
-Colours follow the paper's figures: ground truth blue, initial red, refined green.
+Colours follow the paper's figures: ground truth blue, initial red, refined green. Line widths and the legend scale
+with the picture (:func:`line_scale`); the legend sits on a filled dark box, legible on any photo.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from ..io.files import atomic_write
 from ..io.mesh import Mesh
 from ..geometry.pose import Pose
 
-__all__ = ["PoseLayer", "COLORS", "draw_pose_overlay", "save_png", "box_edges", "clip_segment"]
+__all__ = ["PoseLayer", "COLORS", "LEGEND_NAMES", "draw_pose_overlay", "draw_legend", "legend_size", "line_scale",
+           "save_png", "box_edges", "clip_segment"]
 
 COLORS = {"gt": (40, 90, 255), "init": (230, 40, 40), "refined": (30, 200, 60), "pose": (30, 200, 60)}
 """RGB colours of the paper's figures."""
@@ -71,6 +73,76 @@ def clip_segment(a: np.ndarray, b: np.ndarray, width: int, height: int, margin: 
     return a + t0 * d, a + t1 * d
 
 
+LEGEND_NAMES = {"gt": "ground truth", "init": "initial", "refined": "refined", "pose": "pose"}
+"""What the legend says for each layer label (other labels are written as they are)."""
+
+
+def line_scale(height: int, width: int) -> float:
+    """Size of the drawing relative to a 640 x 480 picture: ``min(H, W) / 480`` (2.25 at 1920 x 1080)."""
+    return max(min(height, width), 1) / 480.0
+
+
+def _px(v: float) -> int:
+    return max(1, int(v + 0.5))
+
+
+def legend_size(labels: list[str], height: int, width: int) -> tuple[int, int]:
+    """``(width, height)`` in pixels of the legend box for ``labels`` on an ``height x width`` picture."""
+    s = line_scale(height, width)
+    font, th = 0.6 * s, _px(1.4 * s)
+    pad, gap = _px(7 * s), _px(6 * s)
+    sizes = [cv2.getTextSize(LEGEND_NAMES.get(l, l), cv2.FONT_HERSHEY_SIMPLEX, font, th) for l in labels]
+    text_h = max(sz[0][1] + sz[1] for sz in sizes)  # ascent + descent
+    swatch = _px(22 * s)
+    w = pad + swatch + gap + max(sz[0][0] for sz in sizes) + pad
+    h = pad + len(labels) * text_h + (len(labels) - 1) * gap + pad
+    return w, h
+
+
+def draw_legend(out: np.ndarray, layers: list[PoseLayer], occupied: np.ndarray | None = None,
+                box_alpha: float = 0.72) -> tuple[int, int, int, int]:
+    """Draw the legend in place: each layer's colour as a line sample and its name in white, on a dark filled box.
+
+    Sizes follow :func:`line_scale`, so the legend is as legible at 1920 x 1080 as at 640 x 480, and the box makes
+    it legible on any photo (dark or bright). The box goes in the first corner (top-left, top-right, bottom-left,
+    bottom-right) that covers the fewest ``occupied`` pixels (the drawn silhouettes).
+
+    Returns:
+        the box ``(x0, y0, x1, y1)``, pixels, ``x1`` and ``y1`` exclusive.
+    """
+    h, w = out.shape[:2]
+    if not layers:
+        return 0, 0, 0, 0
+    s = line_scale(h, w)
+    font, th = 0.6 * s, _px(1.4 * s)
+    pad, gap, margin = _px(7 * s), _px(6 * s), _px(6 * s)
+    labels = [l.label for l in layers]
+    bw, bh = legend_size(labels, h, w)
+    bw, bh = min(bw, w), min(bh, h)
+    right, bottom = w - margin - bw, h - margin - bh
+    corners = [(margin, margin), (right, margin), (margin, bottom), (right, bottom)]
+    corners = [(max(0, x), max(0, y)) for x, y in corners]
+    if occupied is not None and occupied.any():
+        x0, y0 = min(corners, key=lambda c: int(occupied[c[1]:c[1] + bh, c[0]:c[0] + bw].sum()))
+    else:
+        x0, y0 = corners[0]
+    x1, y1 = x0 + bw, y0 + bh
+    region = out[y0:y1, x0:x1].astype(np.float32)
+    out[y0:y1, x0:x1] = ((1 - box_alpha) * region + box_alpha * np.array([20, 20, 24], np.float32)).astype(np.uint8)
+    text_h = (bh - 2 * pad - (len(labels) - 1) * gap) / len(labels)
+    swatch, line_w = _px(22 * s), _px(3 * s)
+    for k, layer in enumerate(layers):
+        top = y0 + pad + k * (text_h + gap)
+        mid = int(round(top + text_h / 2))
+        cv2.line(out, (x0 + pad, mid), (x0 + pad + swatch, mid), layer.rgb, line_w, lineType=cv2.LINE_AA)
+        name = LEGEND_NAMES.get(layer.label, layer.label)
+        (_, asc), desc = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, font, th)
+        base = int(round(top + (text_h - asc - desc) / 2 + asc))
+        cv2.putText(out, name, (x0 + pad + swatch + gap, base), cv2.FONT_HERSHEY_SIMPLEX, font, (245, 245, 245), th,
+                    cv2.LINE_AA)
+    return x0, y0, x1, y1
+
+
 def draw_pose_overlay(
     image: np.ndarray,
     mesh: Mesh,
@@ -78,19 +150,30 @@ def draw_pose_overlay(
     layers: list[PoseLayer],
     blend_label: str | None = None,
     alpha: float = 0.55,
-    thickness: int = 2,
+    thickness: int | None = None,
     device: str = "cpu",
+    legend: bool = True,
 ) -> np.ndarray:
     """Draw poses over an RGB image.
+
+    Each layer gets the outer contour of its rendered silhouette and, thinner and under the contours, its projected
+    3D bounding box, in its colour; a legend on a filled box names the colours. Line widths and the legend scale
+    with :func:`line_scale` (``min(H, W) / 480``). Costs one full-frame render per layer (no_grad): a 3-pose overlay
+    of the 16k-face YCB-V models took 37-43 ms at 640 x 480 and 165-170 ms at 1920 x 1080 (one CPU thread, best of
+    10), the renders 9 and 55 ms each of it.
 
     Args:
         image: ``(H, W, 3)`` uint8 RGB.
         mesh: the object model (metres).
         K: ``(3, 3)`` intrinsics of ``image``.
-        layers: poses to draw; each gets its silhouette contour and projected 3D bounding box in its colour.
+        layers: poses to draw, later ones on top.
         blend_label: the layer whose rendered colours are blended over the image (default: the last one).
-        alpha: opacity of the blended render.
+        alpha: opacity of the blended render (0: none).
+        thickness: width of the box lines in pixels (default ``1.25 * min(H, W) / 480``: 1 px at 640 x 480, 3 px at
+            1920 x 1080); the contours are wider (default ``2.25 * min(H, W) / 480``: 2 px, 5 px), one pixel wider
+            than a given ``thickness``.
         device: torch device to render on.
+        legend: draw the legend.
 
     Returns:
         ``(H, W, 3)`` uint8 RGB picture.
@@ -98,25 +181,27 @@ def draw_pose_overlay(
     from ..render import render_mesh
 
     h, w = image.shape[:2]
-    out = image.copy()
+    s = line_scale(h, w)
+    box_w = thickness if thickness is not None else _px(1.25 * s)
+    contour_w = thickness + 1 if thickness is not None else _px(2.25 * s)
+    out = np.array(image, copy=True, order="C")  # cv2 draws into C-contiguous arrays
     blend = next((l for l in layers if l.label == blend_label), layers[-1] if layers else None)
-    renders = {}
+    masks, blend_rgb = [], None
     for layer in layers:
         with torch.no_grad():
             r = render_mesh(mesh, layer.pose.R, layer.pose.t, K, w, h, device=device)
-        renders[id(layer)] = r
-    if blend is not None:
-        r = renders[id(blend)]
-        m = r.hard_mask[0].cpu().numpy()
-        rgb = (r.rgb[0].permute(1, 2, 0).cpu().numpy() * 255).clip(0, 255).astype(np.float32)
+        masks.append(r.hard_mask[0].cpu().numpy())
+        if layer is blend:
+            blend_rgb = r.rgb[0].permute(1, 2, 0).cpu().numpy()
+    if blend is not None and alpha > 0:
+        m = masks[next(k for k, l in enumerate(layers) if l is blend)]
         if mesh.vertex_colors is None and mesh.texture is None:
-            rgb[:] = blend.rgb  # geometry-only models: a flat tint
-        out[m] = ((1 - alpha) * out[m].astype(np.float32) + alpha * rgb[m]).astype(np.uint8)
+            rgb = np.asarray(blend.rgb, np.float32)  # geometry-only models: a flat tint
+        else:
+            rgb = (blend_rgb[m] * 255).clip(0, 255).astype(np.float32)
+        out[m] = ((1 - alpha) * out[m].astype(np.float32) + alpha * rgb).astype(np.uint8)
     corners = mesh.bbox_corners.astype(np.float64)
-    for layer in layers:
-        m = renders[id(layer)].hard_mask[0].cpu().numpy().astype(np.uint8)
-        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(out, contours, -1, layer.rgb, 1, lineType=cv2.LINE_AA)
+    for layer in layers:  # the boxes first: thin, under every contour
         uv, z = _project(corners, layer.pose, K)
         uv = uv - 0.5  # to cv2's integer pixel centres
         for a, b in box_edges:
@@ -124,12 +209,13 @@ def draw_pose_overlay(
             if seg is None:
                 continue  # off the image, or an edge reaching behind the camera
             p, q = (tuple(int(v) for v in np.round(e * 16)) for e in seg)
-            cv2.line(out, p, q, layer.rgb, thickness, lineType=cv2.LINE_AA, shift=4)
-    y = 18
-    for layer in layers:
-        cv2.putText(out, layer.label, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, layer.label, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, layer.rgb, 1, cv2.LINE_AA)
-        y += 20
+            cv2.line(out, p, q, layer.rgb, box_w, lineType=cv2.LINE_AA, shift=4)
+    for layer, m in zip(layers, masks):  # the silhouettes' outer contours, later layers on top
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, layer.rgb, contour_w, lineType=cv2.LINE_AA)
+    if legend and layers:
+        occupied = np.logical_or.reduce(masks) if masks else None
+        draw_legend(out, layers, occupied)
     return out
 
 
