@@ -13,7 +13,8 @@ from poserefine.refine import RefineConfig
 from poserefine.losses.objective import OBJECTIVES
 from poserefine.refine.hypotheses import MAX_HYPOTHESES
 from poserefine.refine.optim import OPTIMIZERS
-from poserefine.refine.refiner import APPEARANCE_MODES, StepSchedule
+from poserefine.refine.config import APPEARANCE_MODES
+from poserefine.refine.schedule import StepSchedule
 
 from .common import DEVICE
 

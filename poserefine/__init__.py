@@ -38,10 +38,10 @@ _EXPORTS = {
     "SelfLoss": "losses.self_loss",
     # refine
     "Refiner": "refine.refiner",
-    "RefineConfig": "refine.refiner",
-    "RefineResult": "refine.refiner",
-    "StepSchedule": "refine.refiner",
-    "GroundTruth": "refine.refiner",
+    "RefineConfig": "refine.config",
+    "RefineResult": "refine.result",
+    "StepSchedule": "refine.schedule",
+    "GroundTruth": "refine.result",
     "icp_refine": "refine.icp",
     # eval
     "evaluate": "eval.evaluation",

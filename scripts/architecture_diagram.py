@@ -28,10 +28,10 @@ STEPS = [
      "render.renderer,\nrender.raster,\nrender.silhouette"),
     ("Loss terms", "L_mask, L_ab,\nL_ms-ssim, L_perceptual,\nL_geom\n-> L_self\n(per hypothesis)",
      "losses.self_loss,\nlosses.mask, .color,\n.msssim, .perceptual,\n.geometric"),
-    ("Optimiser step", "RAdam + Lookahead\non an axis-angle\nincrement and t;\nbest pose so far\nis kept",
-     "refine.refiner,\nrefine.optim,\ngeometry.rotations"),
+    ("Optimiser step", "Adam on an axis-angle\nincrement and t,\nthe step schedule;\nbest pose so far\nis kept",
+     "refine.refiner,\nrefine.schedule,\nrefine.optim"),
     ("Result and logs", "best pose, status,\nloss terms per\niteration;\nrefined.csv/.json,\ncurves, overlay",
-     "refine.refiner\n(RefineResult),\nruns.report,\nviz.curves, .overlay"),
+     "refine.result,\nruns.report,\nviz.curves, .overlay"),
 ]
 
 # who drives the path, and what else the package holds

@@ -11,12 +11,13 @@ from poserefine.errors import InputError
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.losses import LossWeights
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
-from poserefine.refine.refiner import COARSE_MIN_GEOM_POINTS, _Hypothesis
+from poserefine.refine.config import COARSE_MIN_GEOM_POINTS
+from poserefine.refine.start_state import StartState
 
 
 def _feed(losses, schedule, stage="fine"):
     pose = Pose(np.eye(3), np.array([0.0, 0.0, 1.0]))
-    h = _Hypothesis("initial pose", pose, np.ones((2, 2), bool), "given", [], "completed", pose, stage=stage)
+    h = StartState("initial pose", pose, np.ones((2, 2), bool), "given", [], "completed", pose, stage=stage)
     scales = []
     for it, loss in enumerate(losses):
         if not h.running:
@@ -94,16 +95,19 @@ def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(ca
                        geom_max_points=1200, hypotheses=1)
     refiner = Refiner(cfg)
     loss, _ = refiner._loss_for(mesh)
-    hyp = _Hypothesis("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
-    stages, _ = refiner._stages(frame, [hyp], mask[None], loss, None, None)
+    hyp = StartState("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
+    def windows(r: Refiner) -> dict:
+        return {stage.name: stage.window for stage in r._stages(frame, mesh, [hyp], mask[None], loss, None)}
+
+    stages = windows(refiner)
     assert cfg.coarse_geom_max_points == 300
     assert stages["fine"].cache.geom_max_points == 1200 and stages["coarse"].cache.geom_max_points == 300
     assert len(stages["fine"].cache.clouds[0].points) == 1200  # the object has more observed points than either cap
     assert len(stages["coarse"].cache.clouds[0].points) == 300
     low = Refiner(dataclasses.replace(cfg, geom_max_points=400))
-    assert low._stages(frame, [hyp], mask[None], loss, None, None)[0]["coarse"].cache.geom_max_points == COARSE_MIN_GEOM_POINTS
+    assert windows(low)["coarse"].cache.geom_max_points == COARSE_MIN_GEOM_POINTS
     tiny = Refiner(dataclasses.replace(cfg, geom_max_points=100))
-    assert tiny._stages(frame, [hyp], mask[None], loss, None, None)[0]["coarse"].cache.geom_max_points == 100
+    assert windows(tiny)["coarse"].cache.geom_max_points == 100
 
 
 def test_the_coarse_window_leaves_the_perceptual_term_to_the_full_size_one(case, tmp_path):

@@ -1,0 +1,99 @@
+"""The state of one start (initial pose) through the refinement loop: its log, its best pose, and how it follows the
+step schedule from the coarse to the full-size window. Poses are model-to-camera, metres."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.pose import Pose
+from .confidence import Confidence
+from .result import RefineResult, Status
+from .schedule import StepSchedule
+from .stages import COARSE, FINE
+from .window import Box
+
+__all__ = ["StartState"]
+
+
+@dataclass
+class StartState:
+    """One start's state through the loop (the optimised parameters themselves are batched tensors): its target,
+    its log, its best pose, where it is in the :class:`~.schedule.StepSchedule` and in which stage's window."""
+
+    label: str  # names the initial pose in errors
+    init_pose: Pose
+    target_mask: np.ndarray
+    mask_source: str
+    notes: list[str]
+    message: str
+    pose: Pose  # the pose of the current iteration
+    status: Status = "completed"
+    running: bool = True
+    best_loss: float = math.inf
+    best_iter: int = 0
+    best_pose: Pose | None = None
+    log: list[dict] = field(default_factory=list)
+    step_scale: float = 1.0  # on top of the optimiser's learning rates (StepSchedule)
+    window_mean: float = math.inf  # mean loss of the last full schedule window
+    stage: str = FINE  # which comparison stage (.stages): COARSE first when the settings have one
+    plateaus: int = 0  # schedule windows that ended without progress
+
+    def __post_init__(self) -> None:
+        if self.best_pose is None:
+            self.best_pose = self.init_pose  # returned when no evaluated pose beats infinity (all losses NaN)
+
+    def stop(self, why: Status, message: str) -> None:
+        self.status, self.message, self.running = why, message, False
+
+    def record(self, entry: dict) -> None:
+        """Log one evaluated pose and keep it when its loss is the best so far."""
+        self.log.append(entry)
+        if entry["total"] < self.best_loss:
+            self.best_loss, self.best_iter, self.best_pose = entry["total"], entry["iter"], self.pose
+
+    def follow_schedule(self, schedule: StepSchedule, it: int) -> None:
+        """At the end of each window: shrink the step after a plateau; stop (or keep the smallest step) once
+        converged."""
+        n = schedule.patience
+        if not self.running or len(self.log) % n:
+            return
+        mean = sum(e["total"] for e in self.log[-n:]) / n
+        previous, self.window_mean = self.window_mean, mean
+        if not math.isfinite(previous) or mean < previous - schedule.min_improvement * abs(previous):
+            return
+        self.step_scale *= schedule.decay
+        self.plateaus += 1
+        if self.stage == COARSE and self.plateaus >= schedule.coarse_plateaus:
+            self.move_to_full_size()
+            return
+        if self.step_scale >= schedule.min_scale:
+            return
+        if schedule.stop:
+            self.stop("converged", f"at iteration {it} the mean loss stopped falling at the smallest step")
+        else:
+            self.step_scale = schedule.min_scale
+
+    def move_to_full_size(self) -> None:
+        """Leave the coarse window; the full-size window's loss is another function, so the schedule's window mean
+        and the best pose start afresh there."""
+        self.stage, self.window_mean, self.best_loss = FINE, math.inf, math.inf
+
+    def result(self, box: Box, active_terms: tuple[str, ...], seconds: float, timings: dict[str, float],
+               confidence: Confidence | None) -> RefineResult:
+        if not self.log:
+            raise InputError(self.label, self.message)
+        return RefineResult(
+            pose=self.best_pose, init_pose=self.init_pose, status=self.status, message=self.message,
+            best_iter=self.best_iter, best_loss=self.best_loss, iterations=self.log, mask_source=self.mask_source,
+            active_terms=active_terms, notes=self.notes, seconds=seconds, crop_box=box, target_mask=self.target_mask,
+            timings=timings, confidence=confidence,
+        )
+
+    def recent_loss(self, n: int = 4) -> float:
+        """Mean loss of the last ``n`` evaluated poses in the current window (fewer just after a move)."""
+        recent = [e["total"] for e in self.log[-n:] if e["stage"] == self.stage]
+        return sum(recent) / len(recent) if recent else math.inf
