@@ -112,7 +112,7 @@ def main() -> None:
                 for stage, sec in r.timings.items():
                     stages[stage] = stages.get(stage, 0.0) + sec
             per_iter = ", ".join(f"{k} {1e3 * v / poses:.1f}" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
-            fine = sum(sum(e["stage"] == "fine" for e in r.iterations) for r in results)
+            fine = sum(sum(e.stage == "fine" for e in r.iterations) for r in results)
             print(f"  {name:8s} {seconds:6.2f} s/frame warm ({seconds / icp_s:5.1f}x ICP), {cold:6.2f} s cold; {steps / args.n:5.1f} poses of the returned start ({fine / args.n:.0f} full-size), {poses / args.n:.0f} of all starts; "
                   f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
             print(f"           ms per evaluated pose: {per_iter}", flush=True)

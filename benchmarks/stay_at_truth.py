@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                 start = time.perf_counter()
                 res = refiner.refine(frame, ds.mesh(inst.obj_id), inst.pose, mask=ds.load_mask_visib(inst),
                                      gt=GroundTruth(inst.pose, ds.is_symmetric(inst.obj_id)))
-                report(objective, name, inst, res.pose, res.iterations[-1], res.best_iter, time.perf_counter() - start)
+                report(objective, name, inst, res.pose, res.iterations[-1].row(), res.best_iter, time.perf_counter() - start)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

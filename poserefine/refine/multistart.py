@@ -39,7 +39,7 @@ class StartOutcome:
     @classmethod
     def of(cls, result: RefineResult, start: Pose) -> "StartOutcome":
         return cls(start, result.pose, result.best_loss, result.status, len(result.iterations) - 1,
-                   result.iterations[-1]["stage"])
+                   result.iterations[-1].stage)
 
     def as_json(self) -> dict:
         """The outputs' form: poses as :func:`~poserefine.io.pose_file.pose_to_json` writes them."""

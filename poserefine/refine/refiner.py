@@ -45,7 +45,7 @@ from .hypotheses import spread_hypotheses
 from .masks import fallback_mask
 from .multistart import best_of, prune_starts
 from .optim import make_optimizer, scale_last_step
-from .result import GroundTruth, RefineResult, ground_truth_errors
+from .result import GroundTruth, IterationRecord, RefineResult, ground_truth_errors
 from .schedule import StepSchedule
 from .stages import COARSE, FINE, Stage, StagedComparison
 from .start_state import StartState
@@ -275,7 +275,7 @@ class Refiner:
         R, t = _pose_tensors([s.best_pose for s in starts], rmesh.device)
         with torch.no_grad():
             out = render_window(window, rmesh, R, t, self.config.silhouette_aggregate)
-        geom = [s.log[s.best_iter].get("geom") if s.log else None for s in starts]
+        geom = [s.log[s.best_iter].terms.get("geom") if s.log else None for s in starts]
         return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
 
     def _stages(self, frame: Frame, mesh: Mesh, starts: list[StartState], init_masks: np.ndarray | list[np.ndarray],
@@ -388,11 +388,10 @@ class Refiner:
             if not math.isfinite(float(values[k])):
                 h.stop("diverged", f"iteration {it}: the loss is not finite")
                 continue
-            entry = {"iter": it, "stage": h.stage, "total": float(values[k]),
-                     **{name: float(v[k]) for name, v in term_values.items() if not math.isnan(v[k])}}
-            if pose_errors is not None:
-                entry.update(pose_errors(h.pose))
-            h.record(entry)
+            errors = {} if pose_errors is None else pose_errors(h.pose)
+            h.record(IterationRecord(it, h.stage, float(values[k]),
+                                     {name: float(v[k]) for name, v in term_values.items() if not math.isnan(v[k])},
+                                     **errors))
             if schedule is not None:
                 h.follow_schedule(schedule, it)
 

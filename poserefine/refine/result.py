@@ -16,7 +16,7 @@ from .confidence import Confidence
 if TYPE_CHECKING:
     from .multistart import StartOutcome
 
-__all__ = ["GroundTruth", "RefineResult", "Status", "ground_truth_errors"]
+__all__ = ["ERROR_COLUMNS", "GroundTruth", "IterationRecord", "RefineResult", "Status", "ground_truth_errors"]
 
 Status = Literal["completed", "converged", "pruned", "diverged", "empty-render", "out-of-frame"]
 
@@ -27,6 +27,50 @@ class GroundTruth:
 
     pose: Pose
     symmetric: bool = False
+
+
+ERROR_COLUMNS = ("rot_err_deg", "trans_err_mm", "add_mm")
+"""The logged errors against ground truth: rotation degrees, translation and ADD(-S) millimetres."""
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One evaluated pose of a refinement, as ``iterations.csv`` writes it (:meth:`row`).
+
+    Attributes:
+        iter: the iteration (0: the start).
+        stage: the comparison stage it was evaluated in (``coarse`` or ``fine``, :mod:`.stages`).
+        total: L_self, weighted, in that stage's window.
+        terms: each term computed there, unweighted, by name (``mask``, ``ab``, ``ms_ssim``, ``perceptual``,
+            ``geom``; a term the stage does not have is absent).
+        rot_err_deg, trans_err_mm, add_mm: with ground truth, the pose's errors (None without).
+    """
+
+    iter: int
+    stage: str
+    total: float
+    terms: dict[str, float] = field(default_factory=dict)
+    rot_err_deg: float | None = None
+    trans_err_mm: float | None = None
+    add_mm: float | None = None
+
+    @property
+    def has_errors(self) -> bool:
+        return self.rot_err_deg is not None
+
+    def error(self, name: str) -> float:
+        """One of :data:`ERROR_COLUMNS` (the record must have errors)."""
+        value = getattr(self, name) if name in ERROR_COLUMNS else None
+        if value is None:
+            raise KeyError(f"iteration {self.iter} has no {name!r}")
+        return value
+
+    def row(self) -> dict[str, float | int | str]:
+        """The ``iterations.csv`` columns: ``iter, stage, total, <terms>[, rot_err_deg, trans_err_mm, add_mm]``."""
+        row: dict[str, float | int | str] = {"iter": self.iter, "stage": self.stage, "total": self.total, **self.terms}
+        if self.has_errors:
+            row.update({name: getattr(self, name) for name in ERROR_COLUMNS})
+        return row
 
 
 @dataclass
@@ -41,8 +85,7 @@ class RefineResult:
         message: a human sentence about the status.
         best_iter: iteration whose pose is returned (0 = the initial pose).
         best_loss: its total loss.
-        iterations: one dict per evaluated pose: ``iter``, ``total``, each active term, and with ground truth
-            ``rot_err_deg``, ``trans_err_mm``, ``add_mm``.
+        iterations: one :class:`IterationRecord` per evaluated pose.
         mask_source: ``given``, ``depth-fallback`` or ``init-render``.
         active_terms: the loss terms that contributed.
         notes: warnings for the user (terms switched off and why).
@@ -64,7 +107,7 @@ class RefineResult:
     message: str
     best_iter: int
     best_loss: float
-    iterations: list[dict]
+    iterations: list[IterationRecord]
     mask_source: str
     active_terms: tuple[str, ...]
     notes: list[str]

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.pose import Pose
 from .confidence import Confidence
-from .result import RefineResult, Status
+from .result import IterationRecord, RefineResult, Status
 from .schedule import StepSchedule
 from .stages import COARSE, FINE
 from .window import Box
@@ -36,7 +36,7 @@ class StartState:
     best_loss: float = math.inf
     best_iter: int = 0
     best_pose: Pose | None = None
-    log: list[dict] = field(default_factory=list)
+    log: list[IterationRecord] = field(default_factory=list)
     step_scale: float = 1.0  # on top of the optimiser's learning rates (StepSchedule)
     window_mean: float = math.inf  # mean loss of the last full schedule window
     stage: str = FINE  # which comparison stage (.stages): COARSE first when the settings have one
@@ -49,11 +49,11 @@ class StartState:
     def stop(self, why: Status, message: str) -> None:
         self.status, self.message, self.running = why, message, False
 
-    def record(self, entry: dict) -> None:
+    def record(self, entry: IterationRecord) -> None:
         """Log one evaluated pose and keep it when its loss is the best so far."""
         self.log.append(entry)
-        if entry["total"] < self.best_loss:
-            self.best_loss, self.best_iter, self.best_pose = entry["total"], entry["iter"], self.pose
+        if entry.total < self.best_loss:
+            self.best_loss, self.best_iter, self.best_pose = entry.total, entry.iter, self.pose
 
     def follow_schedule(self, schedule: StepSchedule, it: int) -> None:
         """At the end of each window: shrink the step after a plateau; stop (or keep the smallest step) once
@@ -61,7 +61,7 @@ class StartState:
         n = schedule.patience
         if not self.running or len(self.log) % n:
             return
-        mean = sum(e["total"] for e in self.log[-n:]) / n
+        mean = sum(e.total for e in self.log[-n:]) / n
         previous, self.window_mean = self.window_mean, mean
         if not math.isfinite(previous) or mean < previous - schedule.min_improvement * abs(previous):
             return
@@ -95,5 +95,5 @@ class StartState:
 
     def recent_loss(self, n: int = 4) -> float:
         """Mean loss of the last ``n`` evaluated poses in the current window (fewer just after a move)."""
-        recent = [e["total"] for e in self.log[-n:] if e["stage"] == self.stage]
+        recent = [e.total for e in self.log[-n:] if e.stage == self.stage]
         return sum(recent) / len(recent) if recent else math.inf

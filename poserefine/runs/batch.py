@@ -413,11 +413,12 @@ def refine_item(job: tuple[BatchSettings, BatchItem]) -> InstanceRecord:
                   "refined": _errors(result.pose, gt_pose, points, item.symmetric)}
     return InstanceRecord(
         **item.instance_id(), status=result.status, message=result.message, init=result.init_pose, refined=result.pose,
-        best_iter=result.best_iter, best_loss=result.best_loss, init_loss=result.iterations[0]["total"],
+        best_iter=result.best_iter, best_loss=result.best_loss, init_loss=result.iterations[0].total,
         iterations_run=len(result.iterations) - 1, mask_source=result.mask_source, mask_file=mask_note,
         active_terms=list(result.active_terms), notes=[*notes, *result.notes],
         gt_idx=None if gt_pose is None else item.gt_idx, errors=errors,
-        iterations=result.iterations if settings.log_iterations else None, seconds=time.perf_counter() - start,
+        iterations=[rec.row() for rec in result.iterations] if settings.log_iterations else None,
+        seconds=time.perf_counter() - start,
         confidence=None if result.confidence is None else result.confidence.as_dict(),
         hypotheses=[h.as_json() for h in result.hypotheses] or None,
     )

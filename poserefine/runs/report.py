@@ -17,28 +17,31 @@ from ..io.mesh import Mesh
 from ..io.pose_file import pose_to_json
 from ..geometry.pose import Pose
 from ..refine import RefineResult
+from ..refine.result import ERROR_COLUMNS, IterationRecord
 from ..viz.curves import plot_refine_curves
 from ..viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
 __all__ = ["write_iterations_csv", "write_refine_outputs", "summary_lines", "REFINE_OUTPUTS"]
 
 
-def write_iterations_csv(path: str | Path, iterations: list[dict]) -> Path:
-    """One row per evaluated pose, columns ``iter, total, <terms>, [rot_err_deg, trans_err_mm, add_mm]``."""
+def write_iterations_csv(path: str | Path, iterations: list[IterationRecord]) -> Path:
+    """One row per evaluated pose (:meth:`~poserefine.refine.result.IterationRecord.row`), columns
+    ``iter, stage, total, <terms>, [rot_err_deg, trans_err_mm, add_mm]``."""
+    rows = [rec.row() for rec in iterations]
     keys: list[str] = []
-    for rec in iterations:
-        keys += [k for k in rec if k not in keys]
+    for row in rows:
+        keys += [k for k in row if k not in keys]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
-    for rec in iterations:
-        w.writerow(rec)
+    for row in rows:
+        w.writerow(row)
     return atomic_write_text(path, buf.getvalue())
 
 
-def _stage_note(first: dict, best: dict) -> str:
+def _stage_note(first: IterationRecord, best: IterationRecord) -> str:
     """Says so when the two losses are those of different windows (the coarse stage's and the full-size one)."""
-    a, b = first.get("stage"), best.get("stage")
+    a, b = first.stage, best.stage
     return "" if a == b else f" (the first in the {a} window, the best in the {b} one)"
 
 
@@ -48,7 +51,7 @@ def summary_lines(result: RefineResult, input_notes: Sequence[str] = ()) -> list
     lines = [
         f"status: {result.status} ({result.message}); best iteration {result.best_iter}, {result.seconds:.1f} s",
         f"M^P: {result.mask_source}; loss terms: {', '.join(result.active_terms)}",
-        f"L_self: {first['total']:.4f} -> {best['total']:.4f}" + _stage_note(first, best),
+        f"L_self: {first.total:.4f} -> {best.total:.4f}" + _stage_note(first, best),
     ]
     if result.confidence is not None:
         c = result.confidence
@@ -58,9 +61,9 @@ def summary_lines(result: RefineResult, input_notes: Sequence[str] = ()) -> list
     init = result.init_errors
     if init:
         lines.append(
-            f"errors vs ground truth: rotation {init['rot_err_deg']:.2f} -> {best['rot_err_deg']:.2f} deg, "
-            f"translation {init['trans_err_mm']:.1f} -> {best['trans_err_mm']:.1f} mm, "
-            f"ADD(-S) {init['add_mm']:.1f} -> {best['add_mm']:.1f} mm"
+            f"errors vs ground truth: rotation {init['rot_err_deg']:.2f} -> {best.error('rot_err_deg'):.2f} deg, "
+            f"translation {init['trans_err_mm']:.1f} -> {best.error('trans_err_mm'):.1f} mm, "
+            f"ADD(-S) {init['add_mm']:.1f} -> {best.error('add_mm'):.1f} mm"
         )
     lines += [f"note: {n}" for n in [*input_notes, *result.notes]]
     return lines
@@ -113,15 +116,16 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
     if result.hypotheses:
         doc["hypotheses"] = [h.as_json() for h in result.hypotheses]
     if result.init_errors:
-        doc["errors"] = {k: {"init": result.init_errors[k], "refined": result.iterations[result.best_iter][k]}
-                         for k in ("rot_err_deg", "trans_err_mm", "add_mm")}
+        best = result.iterations[result.best_iter]
+        doc["errors"] = {k: {"init": result.init_errors[k], "refined": best.error(k)} for k in ERROR_COLUMNS}
     atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
     write_iterations_csv(paths["iterations.csv"], result.iterations)
     title = f"obj {obj_id}: {result.status}"
     if result.hypotheses:  # the curves are the winning start's, which need not begin at the given pose
         winner = next(k for k, h in enumerate(result.hypotheses) if h.end is result.pose)
         title += f" (start {winner} of {len(result.hypotheses)}, the lowest loss)"
-    plot_refine_curves(paths["curves.png"], result.iterations, title=title, best_iter=result.best_iter)
+    plot_refine_curves(paths["curves.png"], [rec.row() for rec in result.iterations], title=title,
+                       best_iter=result.best_iter)
     layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
         PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
     save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))

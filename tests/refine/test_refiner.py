@@ -19,8 +19,8 @@ def test_short_run_lowers_loss_and_pose_error(case):
     res = Refiner(RefineConfig(hypotheses=1, iters=40, weights=FAST)).refine(frame, mesh, init, mask, GroundTruth(inst.pose, True))
     first, best = res.iterations[0], res.iterations[res.best_iter]
     assert res.status == "completed" and len(res.iterations) == 41
-    assert best["total"] < 0.8 * first["total"]
-    assert best["trans_err_mm"] < 0.6 * first["trans_err_mm"]
+    assert best.total < 0.8 * first.total
+    assert best.trans_err_mm < 0.6 * first.trans_err_mm
     assert set(res.active_terms) == {"mask", "ab", "ms_ssim", "geom"}
     assert res.mask_source == "given"
     assert {"render", "backward", "loss_geom"} <= set(res.timings)
@@ -33,7 +33,7 @@ def test_deterministic_for_a_seed(case):
     a = Refiner(cfg).refine(frame, mesh, init, mask)
     b = Refiner(cfg).refine(frame, mesh, init, mask)
     assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t)
-    assert [r["total"] for r in a.iterations] == [r["total"] for r in b.iterations]
+    assert [r.total for r in a.iterations] == [r.total for r in b.iterations]
 
 
 def test_batch_equals_separate_runs(case):
@@ -44,7 +44,7 @@ def test_batch_equals_separate_runs(case):
     for init, res in zip(inits, batch):
         single = Refiner(cfg).refine(frame, mesh, init, mask)
         assert np.allclose(single.pose.t, res.pose.t, atol=1e-6)
-        assert single.iterations[-1]["total"] == pytest.approx(res.iterations[-1]["total"], rel=1e-4)
+        assert single.iterations[-1].total == pytest.approx(res.iterations[-1].total, rel=1e-4)
 
 
 def test_rgb_only_turns_geometry_off_and_says_so(case):
@@ -96,11 +96,11 @@ def test_nearest_aggregation_is_passed_to_the_renderer(case):
     b = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), objective="paper", aggregate="nearest")).refine(
         frame, mesh, inst.pose, mask)
     # the nearest-edge band is narrower on this 16k-face mesh, so the background half of L_mask is lower
-    assert b.iterations[0]["mask"] < a.iterations[0]["mask"]
+    assert b.iterations[0].terms["mask"] < a.iterations[0].terms["mask"]
     # the unbiased objective renders with the nearest edge whatever aggregate says (its soft target assumes it)
     c = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), aggregate="product")).refine(frame, mesh, inst.pose, mask)
     d = Refiner(RefineConfig(hypotheses=1, iters=0, weights=FAST.only("mask"), aggregate="nearest")).refine(frame, mesh, inst.pose, mask)
-    assert c.iterations[0]["mask"] == d.iterations[0]["mask"]
+    assert c.iterations[0].terms["mask"] == d.iterations[0].terms["mask"]
 
 
 def test_geom_extent_drops_mask_pixels_on_a_far_background(case):
@@ -115,5 +115,5 @@ def test_geom_extent_drops_mask_pixels_on_a_far_background(case):
     for extent in (None, 1.0):
         res = Refiner(RefineConfig(hypotheses=1, iters=1, weights=LossWeights().only("geom"), geom_extent=extent)).refine(
             far, mesh, inst.pose, spilled)
-        geom[extent] = res.iterations[0]["geom"]  # at the true pose
+        geom[extent] = res.iterations[0].terms["geom"]  # at the true pose
     assert geom[None] > 0.05 and geom[1.0] < 0.01, geom

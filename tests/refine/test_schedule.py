@@ -12,6 +12,7 @@ from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.losses import LossWeights
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
 from poserefine.refine.config import COARSE_MIN_GEOM_POINTS
+from poserefine.refine.result import IterationRecord
 from poserefine.refine.start_state import StartState
 
 
@@ -22,7 +23,7 @@ def _feed(losses, schedule, stage="fine"):
     for it, loss in enumerate(losses):
         if not h.running:
             break
-        h.record({"iter": it, "total": loss})
+        h.record(IterationRecord(it, h.stage, loss))
         h.follow_schedule(schedule, it)
         scales.append(h.step_scale)
     return h, scales
@@ -80,11 +81,11 @@ def test_the_last_two_schedule_windows_are_always_at_full_size(case):
                        schedule=StepSchedule(patience=4), hypotheses=1)
     assert cfg.last_coarse_iter == 12
     res = Refiner(cfg).refine(frame, mesh, init, mask)
-    assert [e["stage"] for e in res.iterations] == ["coarse"] * 13 + ["fine"] * 8
+    assert [e.stage for e in res.iterations] == ["coarse"] * 13 + ["fine"] * 8
     assert res.best_iter > 12
     short = dataclasses.replace(cfg, iters=8)
     assert short.coarse_size_used is None
-    assert {e["stage"] for e in Refiner(short).refine(frame, mesh, init, mask).iterations} == {"fine"}
+    assert {e.stage for e in Refiner(short).refine(frame, mesh, init, mask).iterations} == {"fine"}
 
 
 def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(case):
@@ -126,11 +127,11 @@ def test_the_coarse_window_leaves_the_perceptual_term_to_the_full_size_one(case,
     cfg = RefineConfig(iters=20, crop_size=176, coarse_crop_size=88, schedule=StepSchedule(patience=4), hypotheses=1)
     for both in (False, True):
         res = Refiner(dataclasses.replace(cfg, coarse_perceptual=both), perceptual).refine(frame, mesh, init, mask)
-        stages = {e["stage"] for e in res.iterations}
+        stages = {e.stage for e in res.iterations}
         assert stages == {"coarse", "fine"} and "perceptual" in res.active_terms
         for e in res.iterations:
-            assert ("perceptual" in e) == (both or e["stage"] == "fine"), e
-            assert "ms_ssim" in e and "geom" in e
+            assert ("perceptual" in e.terms) == (both or e.stage == "fine"), e
+            assert "ms_ssim" in e.terms and "geom" in e.terms
     with pytest.raises(InputError, match="perceptual_size"):
         RefineConfig(perceptual_size=20)
 
@@ -151,13 +152,13 @@ def test_hypotheses_in_different_stages_equal_separate_runs(case):
                        schedule=StepSchedule(patience=3, decay=0.5, coarse_plateaus=2, min_improvement=0.02),
                        hypotheses=1)
     batch = Refiner(cfg).refine_hypotheses(frame, mesh, inits, mask)
-    switches = [next(e["iter"] for e in r.iterations if e["stage"] == "fine") for r in batch]
+    switches = [next(e.iter for e in r.iterations if e.stage == "fine") for r in batch]
     assert len(set(switches)) == 2, switches  # the two move on at different iterations
     for init, res in zip(inits, batch):
         single = Refiner(cfg).refine(frame, mesh, init, mask)
-        assert [e["stage"] for e in single.iterations] == [e["stage"] for e in res.iterations]
+        assert [e.stage for e in single.iterations] == [e.stage for e in res.iterations]
         assert np.allclose(single.pose.t, res.pose.t, atol=1e-6)
-        assert single.iterations[-1]["total"] == pytest.approx(res.iterations[-1]["total"], rel=1e-4)
+        assert single.iterations[-1].total == pytest.approx(res.iterations[-1].total, rel=1e-4)
 
 
 def test_bad_schedule_names_the_input():
@@ -184,9 +185,9 @@ def test_adam_with_the_schedule_converges_early_near_the_truth(case):
     # measured (seed 1001): scheduled 127 steps, best 1.183 deg / 0.457 mm; constant 200 steps, best 1.183 deg /
     # 0.460 mm (200 constant Adam steps: 1.168 deg / 0.487 mm). Over seeds 1002-1003 the scheduled run was at most
     # 0.033 deg and 0.038 mm further: 0.1 deg / 0.1 mm is the margin
-    assert best["rot_err_deg"] <= ref_best["rot_err_deg"] + 0.1, (best, ref_best)
-    assert best["trans_err_mm"] <= ref_best["trans_err_mm"] + 0.1, (best, ref_best)
-    assert best["trans_err_mm"] < 1.5 and best["rot_err_deg"] < 2.0
+    assert best.rot_err_deg <= ref_best.rot_err_deg + 0.1, (best, ref_best)
+    assert best.trans_err_mm <= ref_best.trans_err_mm + 0.1, (best, ref_best)
+    assert best.trans_err_mm < 1.5 and best.rot_err_deg < 2.0
 
 
 def test_the_warmup_ramps_the_step_up_to_full_size():

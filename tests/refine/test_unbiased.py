@@ -89,7 +89,7 @@ def test_unbiased_objective_stays_at_the_truth_of_an_occluded_object(scene, bric
     for noise in (0.0, 0.002):
         result = _refine(scene, terms, "unbiased", noise=noise, mesh=brick)
         last = result.iterations[-1]  # the last pose, not only the best one, stays
-        for mm, deg in (_drift(result.pose), (last["trans_err_mm"], last["rot_err_deg"])):
+        for mm, deg in (_drift(result.pose), (last.trans_err_mm, last.rot_err_deg)):
             assert mm < max_mm and deg < max_deg + (noise_deg if noise else 0.0), (terms, noise, mm, deg)
 
 

@@ -122,7 +122,7 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
     res = refiner.refine(frame, mesh, inst.pose, mask)
     size = 176 if coarse is None else coarse
     sigma = None if coarse is None else DIBR_SIGMA_PX2 * (coarse / 176) ** 2
-    assert res.iterations[0]["stage"] == ("fine" if coarse is None else "coarse")
+    assert res.iterations[0].stage == ("fine" if coarse is None else "coarse")
     rmesh = cached_render_mesh(mesh, torch.device("cpu"))
     R = torch.as_tensor(inst.pose.R, dtype=torch.float32)[None]
     t = torch.as_tensor(inst.pose.t, dtype=torch.float32)[None]
@@ -134,8 +134,8 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
     timings: dict[str, float] = {}
     total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", timings=timings)
     assert out.rgb.shape == (1, 3, size, size) and {"render", "loss_mask", "loss_geom"} <= set(timings)
-    assert float(total[0]) == res.iterations[0]["total"]
-    assert {k: float(v[0]) for k, v in terms.items()} == {k: res.iterations[0][k] for k in terms}
+    assert float(total[0]) == res.iterations[0].total
+    assert {k: float(v[0]) for k, v in terms.items()} == res.iterations[0].terms
 
 
 def test_a_window_without_depth_drops_the_geometric_term(case):
