@@ -74,6 +74,24 @@ def _worker_context(fn: Callable):
     return ctx
 
 
+def _run_here(tasks: Sequence[T], fn: Callable[[T], R], on_result: Callable[[T, R | BaseException], None],
+              threads: int, initializer: Callable[[], None] | None) -> None:
+    """:func:`run_tasks` with one worker: in this process, in order, with ``threads`` torch threads meanwhile."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        if initializer is not None:
+            initializer()
+        for task in tasks:
+            try:
+                result = fn(task)
+            except Exception as exc:  # noqa: BLE001 - reported per item, the batch goes on
+                result = exc
+            on_result(task, result)
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_tasks(
     tasks: Sequence[T],
     fn: Callable[[T], R],
@@ -93,19 +111,7 @@ def run_tasks(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if workers == 1:
-        before = torch.get_num_threads()
-        torch.set_num_threads(threads)
-        try:
-            if initializer is not None:
-                initializer()
-            for task in tasks:
-                try:
-                    result = fn(task)
-                except Exception as exc:  # noqa: BLE001 - reported per item, the batch goes on
-                    result = exc
-                on_result(task, result)
-        finally:
-            torch.set_num_threads(before)
+        _run_here(tasks, fn, on_result, threads, initializer)
         return
 
     queue = deque(tasks)
