@@ -7,7 +7,7 @@ from typing import Callable, Iterable
 
 import torch
 
-__all__ = ["Lookahead", "OPTIMIZERS", "make_optimizer", "scale_last_step"]
+__all__ = ["Lookahead", "OPTIMIZERS", "PoseAdam", "make_optimizer", "make_pose_optimizer", "scale_last_step"]
 
 
 class Lookahead(torch.optim.Optimizer):
@@ -67,6 +67,51 @@ class Lookahead(torch.optim.Optimizer):
         self._steps = state["steps"]
 
 
+class PoseAdam:
+    """Adam as ``torch.optim.Adam`` computes it on the CPU (its single-tensor path: the same operations in the same
+    order, so the same bits; tested), for the refiner's few pose parameters, without ``torch.optim``: the first
+    ``torch.optim.Optimizer`` a process builds imports ``torch._dynamo``, 1.4 s on this CPU, which every
+    ``poserefine refine`` call paid.
+
+    Args:
+        param_groups: dicts with ``params`` and their ``lr``.
+        betas, eps: as torch's Adam (its defaults); no weight decay, no AMSGrad.
+    """
+
+    def __init__(self, param_groups: Iterable[dict], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.param_groups = [dict(group, params=list(group["params"])) for group in param_groups]
+        self.betas, self.eps = betas, eps
+        self.state: dict[torch.Tensor, dict] = {}
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for group in self.param_groups:
+            for p in group["params"]:
+                if set_to_none:
+                    p.grad = None
+                elif p.grad is not None:
+                    p.grad.zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state.get(p)
+                if state is None:
+                    zeros = dict(memory_format=torch.preserve_format)
+                    state = self.state[p] = {"step": 0.0, "exp_avg": torch.zeros_like(p, **zeros),
+                                             "exp_avg_sq": torch.zeros_like(p, **zeros)}
+                state["step"] += 1.0
+                exp_avg, exp_avg_sq, grad = state["exp_avg"], state["exp_avg_sq"], p.grad
+                exp_avg.lerp_(grad, 1 - beta1)
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                step_size = group["lr"] / (1 - beta1 ** state["step"])
+                denom = (exp_avg_sq.sqrt() / (1 - beta2 ** state["step"]) ** 0.5).add_(self.eps)
+                p.addcdiv_(exp_avg, denom, value=-step_size)
+
+
 # name -> the optimiser over the parameter groups (each group carries its own ``lr``)
 OPTIMIZERS: dict[str, Callable[[list[dict]], torch.optim.Optimizer]] = {
     "adam": lambda groups: torch.optim.Adam(groups),
@@ -83,8 +128,16 @@ def make_optimizer(param_groups: Iterable[dict], name: str = "radam_lookahead") 
     return OPTIMIZERS[name](list(param_groups))
 
 
+def make_pose_optimizer(param_groups: Iterable[dict], name: str) -> torch.optim.Optimizer | PoseAdam:
+    """The refiner's optimiser: :class:`PoseAdam` for ``"adam"`` (the same steps as torch's, without importing
+    ``torch._dynamo``), else :func:`make_optimizer`'s."""
+    if name == "adam":
+        return PoseAdam(param_groups)
+    return make_optimizer(param_groups, name)
+
+
 @torch.no_grad()
-def scale_last_step(opt: torch.optim.Optimizer, param: torch.Tensor, before: torch.Tensor, scale: torch.Tensor) -> None:
+def scale_last_step(opt: torch.optim.Optimizer | PoseAdam, param: torch.Tensor, before: torch.Tensor, scale: torch.Tensor) -> None:
     """Scale the step ``opt`` just took on each row of ``param``: ``param = before + scale * (param - before)``.
 
     A per-row step size on top of the optimiser's (row k: hypothesis k of a batched refinement); ``scale`` 0 keeps a

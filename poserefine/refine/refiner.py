@@ -35,7 +35,7 @@ from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import LossWeights, PerceptualLoss, SelfLoss
-from ..losses.objective import make_self_loss, resolve_objective
+from ..losses.objective import make_self_loss
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
 from ..render.silhouette import DIBR_SIGMA_PX2
@@ -44,7 +44,7 @@ from .config import APPEARANCE_TERMS, RefineConfig
 from .hypotheses import spread_hypotheses
 from .masks import fallback_mask
 from .multistart import best_of, prune_starts
-from .optim import make_optimizer, scale_last_step
+from .optim import PoseAdam, make_pose_optimizer, scale_last_step
 from .result import GroundTruth, IterationRecord, RefineResult, ground_truth_errors
 from .schedule import StepSchedule
 from .stages import COARSE, FINE, Stage, StagedComparison
@@ -245,10 +245,10 @@ class Refiner:
         cfg = self.config
         starts = self._start_states(frame, mesh, prepared, mask, mask_source)
         loss, notes = self._loss_for(mesh)
-        tolerance = resolve_objective(cfg.objective).occlusion_tolerance(mesh.diameter)
         stages = self._stages(frame, mesh, starts,
-                              prepared.init_masks if window_masks is None else window_masks, loss, tolerance)
+                              prepared.init_masks if window_masks is None else window_masks, loss)
         window = stages[0].window
+        tolerance = window.occlusion_tolerance  # the loss's objective's, for this object
         active_terms = loss.active_terms(window.sensor_depth is not None)
         if cfg.weights.perceptual > 0 and "perceptual" not in active_terms and loss is self.loss:
             notes.append("perceptual term off: no ImageNet AlexNet weights")
@@ -274,23 +274,24 @@ class Refiner:
             return [None] * len(starts)
         R, t = _pose_tensors([s.best_pose for s in starts], rmesh.device)
         with torch.no_grad():
-            out = render_window(window, rmesh, R, t, self.config.silhouette_aggregate)
+            out = render_window(window, rmesh, R, t)  # with the window's (the objective's) aggregation
         geom = [s.log[s.best_iter].terms.get("geom") if s.log else None for s in starts]
         return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
 
     def _stages(self, frame: Frame, mesh: Mesh, starts: list[StartState], init_masks: np.ndarray | list[np.ndarray],
-                loss: SelfLoss, tolerance: float | None) -> list[Stage]:
+                loss: SelfLoss) -> list[Stage]:
         """The full-size stage (compared with ``loss``) and, with a coarse size and a schedule, the same boxes at the
         coarse size (with :meth:`_coarse_loss`), where every start then begins; the coarse blur is the full-size one
-        scaled to the coarse pixels, so the silhouette is the same in the image."""
+        scaled to the coarse pixels, so the silhouette is the same in the image. Each window takes the render's
+        aggregation and the object's occlusion tolerance from its loss's objective."""
         cfg = self.config
         extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
 
         def stage(name: str, size: int, sigma: float | None, stage_loss: SelfLoss, points: int | None = None) -> Stage:
             return Stage(name, ComparisonWindow.from_frame(
                 frame, [s.target_mask for s in starts], init_masks, size, cfg.crop_scale, stage_loss, cfg.seed,
-                geom_max_extent=extent, device=cfg.device, occlusion_tolerance=tolerance, silhouette_sigma=sigma,
-                geom_max_points=points), stage_loss)
+                geom_max_extent=extent, device=cfg.device, silhouette_sigma=sigma, geom_max_points=points,
+                diameter=mesh.diameter, aggregate=cfg.aggregate), stage_loss)
 
         stages = [stage(FINE, cfg.crop_size, cfg.sigma, loss)]
         coarse = cfg.coarse_size_used
@@ -338,9 +339,10 @@ class Refiner:
         torch.manual_seed(cfg.seed)
         w = torch.zeros(len(hyps), 3, dtype=torch.float32, device=rmesh.device, requires_grad=True)
         t = t_init.clone().requires_grad_(True)
-        opt = make_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}], cfg.optimizer)
+        opt = make_pose_optimizer([{"params": [w], "lr": cfg.lr_rot}, {"params": [t], "lr": cfg.lr_trans}],
+                                  cfg.optimizer)
         timings: dict[str, float] = {}
-        running = StagedComparison(hyps, stages, rmesh, cfg.seed, cfg.silhouette_aggregate)
+        running = StagedComparison(hyps, stages, rmesh, cfg.seed)  # each stage's window has its aggregation
         for it in range(cfg.iters + 1):
             R = rotvec_to_matrix(w) @ R0
             self._check_poses(hyps, R, t, frame, it)
@@ -395,7 +397,7 @@ class Refiner:
             if schedule is not None:
                 h.follow_schedule(schedule, it)
 
-    def _update(self, hyps: list[StartState], opt: torch.optim.Optimizer, w: Tensor, t: Tensor, total: Tensor,
+    def _update(self, hyps: list[StartState], opt: torch.optim.Optimizer | PoseAdam, w: Tensor, t: Tensor, total: Tensor,
                 it: int, timings: dict[str, float]) -> None:
         """Backward the running hypotheses' losses, cap each gradient, step; stopped ones keep their parameters."""
         t0 = time.perf_counter()

@@ -90,3 +90,42 @@ def test_scale_last_step_scales_each_row_and_keeps_lookahead_consistent(name):
             assert torch.equal(opt.slow_weights(p), p.detach())  # the next sync starts from the scaled position
     assert torch.equal(p.detach()[2], torch.zeros(2))  # scale 0 never moves
     assert torch.allclose(p.detach()[0], free.detach()[0])  # scale 1 is the optimiser's own step
+
+
+def test_pose_adam_takes_torch_adams_steps_bit_for_bit():
+    from poserefine.refine.optim import PoseAdam
+
+    gen = torch.Generator().manual_seed(0)
+    ours = [torch.randn(4, 3, generator=gen).requires_grad_(), torch.randn(4, 3, generator=gen).requires_grad_()]
+    theirs = [p.detach().clone().requires_grad_() for p in ours]
+    groups = lambda ps: [{"params": [ps[0]], "lr": 0.03}, {"params": [ps[1]], "lr": 0.002}]  # noqa: E731
+    a, b = PoseAdam(groups(ours)), torch.optim.Adam(groups(theirs))
+    for step in range(60):
+        grads = [torch.randn(4, 3, generator=gen) * 10.0 ** (step % 5 - 2) for _ in ours]
+        for opt, params in ((a, ours), (b, theirs)):
+            opt.zero_grad()
+            for p, g in zip(params, grads):
+                p.grad = g.clone()
+            opt.step()
+        assert all(torch.equal(p, q) for p, q in zip(ours, theirs)), step
+    a.zero_grad()
+    assert all(p.grad is None for p in ours)
+
+
+def test_the_refine_path_does_not_import_torch_dynamo():
+    """torch.optim's first optimiser imports torch._dynamo (1.4 s); the default refinement uses none."""
+    import subprocess
+    import sys
+
+    code = ("import sys, warnings; warnings.simplefilter('ignore')\n"
+            "from poserefine import BopDataset, LossWeights, RefineConfig, Refiner\n"
+            "from tests.conftest import YCBV\n"
+            "ds = BopDataset(YCBV, symmetric_obj_ids=(14, 21)); inst = ds.instances(1, 1)[2]\n"
+            "Refiner(RefineConfig(iters=3, weights=LossWeights(perceptual=0.0))).refine(\n"
+            "    ds.load_frame(1, 1), ds.mesh(inst.obj_id), inst.pose, ds.load_mask_visib(inst))\n"
+            "print('torch._dynamo' in sys.modules)\n")
+    from tests.conftest import REPO
+
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
