@@ -8,7 +8,9 @@ same fall-off (:func:`poserefine.losses.mask.soft_target_mask`), and with depth,
 shows covered by something in front leave every term (:mod:`poserefine.losses.occlusion`).
 
 The refiner and stage-2 fine-tuning both build their loss with :func:`make_self_loss`, so an objective means the same
-thing everywhere.
+thing everywhere. The loss keeps its objective (``SelfLoss.objective``), and a comparison window prepared with it
+takes the render's silhouette aggregation and the object's occlusion tolerance from it
+(:class:`poserefine.refine.window.ComparisonWindow`), so a caller applies the objective once: by building the loss.
 """
 
 from __future__ import annotations
@@ -79,8 +81,11 @@ def make_self_loss(
     perceptual_size: int | None = None,
 ) -> SelfLoss:
     """The L_self module of ``objective`` (see :class:`poserefine.losses.SelfLoss` for the other arguments;
-    ``silhouette_sigma`` None: the renderer's DIB-R default)."""
+    ``silhouette_sigma`` None: the renderer's DIB-R default); it keeps the :class:`Objective` as
+    ``loss.objective``."""
     obj = resolve_objective(objective)
-    return SelfLoss(weights, perceptual, geom_max_points, geom_max_distance, soft_mask_target=obj.soft_mask_target,
+    loss = SelfLoss(weights, perceptual, geom_max_points, geom_max_distance, soft_mask_target=obj.soft_mask_target,
                     silhouette_sigma=DIBR_SIGMA_PX2 if silhouette_sigma is None else silhouette_sigma,
                     perceptual_size=perceptual_size)
+    loss.objective = obj  # the windows it prepares take the render's aggregation and the occlusion tolerance from it
+    return loss

@@ -4,49 +4,64 @@ The colour terms compare the sensor crop, masked by M^P, with the rendered crop;
 soft silhouette with M^P; the geometric term compares back-projected sensor depth inside M^P with back-projected
 rendered depth inside the rendered mask. Every term can be switched off; the geometric one is off without depth and
 the perceptual one without AlexNet weights.
+
+The terms are those registered in :data:`.terms.TERMS` (name, default weight, needs, sensor-side preparation,
+function): :class:`LossWeights` has a field per term, :meth:`SelfLoss.prepare` caches each active term's sensor side
+and :meth:`SelfLoss.forward` computes them in the registry's order and sums them weighted in that order.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, make_dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
 
-from .color import ab_loss, rgb_to_ab
-from .geometric import SensorCloud, geom_loss, sensor_clouds
-from .mask import mask_loss, soft_target_mask
 from .occlusion import occluded_pixels
-from .msssim import ReferencePyramid, levels_that_fit, ms_ssim_loss, reference_pyramid
 from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
-from .perceptual import MIN_INPUT_SIZE, PerceptualLoss, sensor_features
+from .perceptual import MIN_INPUT_SIZE, PerceptualLoss
+from .terms import TERMS, LossTerm, SensorSide, TermInputs
 
-__all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache"]
+if TYPE_CHECKING:  # objective builds on this module
+    from .objective import Objective
 
-LOSS_TERMS = ("mask", "ab", "ms_ssim", "perceptual", "geom")
+__all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache", "weights_class"]
+
+LOSS_TERMS: tuple[str, ...] = tuple(t.name for t in TERMS)
+"""The terms' names in the paper's order (:data:`.terms.TERMS`)."""
 
 
-@dataclass
-class LossWeights:
-    """Balance factors (the paper's alpha = 0.2, beta = 1.0, gamma = 0.15, eta = 100); 0 switches a term off."""
+def _without(self, *terms: str):
+    """A copy with the named terms switched off."""
+    names = tuple(t.name for t in self.terms)
+    unknown = set(terms) - set(names)
+    if unknown:
+        raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {names}")
+    return type(self)(**{f.name: 0.0 if f.name in terms else getattr(self, f.name) for f in fields(self)})
 
-    mask: float = 1.0
-    ab: float = 0.2
-    ms_ssim: float = 1.0
-    perceptual: float = 0.15
-    geom: float = 100.0
 
-    def without(self, *terms: str) -> "LossWeights":
-        """A copy with the named terms switched off."""
-        unknown = set(terms) - set(LOSS_TERMS)
-        if unknown:
-            raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {LOSS_TERMS}")
-        return LossWeights(**{f.name: 0.0 if f.name in terms else getattr(self, f.name) for f in fields(self)})
+def _only(self, *terms: str):
+    """A copy with every term but the named ones switched off."""
+    return self.without(*[t.name for t in self.terms if t.name not in terms])
 
-    def only(self, *terms: str) -> "LossWeights":
-        """A copy with every term but the named ones switched off."""
-        return self.without(*[t for t in LOSS_TERMS if t not in terms])
+
+def weights_class(terms: tuple[LossTerm, ...], name: str = "LossWeights", module: str = __name__) -> type:
+    """A dataclass of one float field per term of ``terms`` (its default the term's weight), with ``without`` /
+    ``only`` and ``terms`` (the registry a :class:`SelfLoss` of such weights computes): :class:`LossWeights` is the
+    one of :data:`.terms.TERMS`; a class of other terms (a test's) needs no change anywhere else."""
+    cls = make_dataclass(name, [(t.name, float, field(default=t.weight)) for t in terms],
+                         namespace={"terms": tuple(terms), "without": _without, "only": _only})
+    cls.__module__ = module
+    cls.__doc__ = ("Balance factors of L_self's terms, 0 switches a term off; the defaults are "
+                   + ", ".join(f"{t.name} = {t.weight:g}" for t in terms) + " (fields: the terms' names, in order).")
+    return cls
+
+
+LossWeights = weights_class(TERMS)
+"""The weights of :data:`.terms.TERMS` (Self6D's alpha = 0.2 for ab, beta = 1.0 for ms_ssim, gamma = 0.15 for
+perceptual, eta = 100 for geom; mask 1): ``LossWeights(perceptual=0.0)``, ``.without("geom")``, ``.only("mask")``."""
 
 
 @dataclass
@@ -69,32 +84,36 @@ class LossInputs:
 
 @dataclass
 class SensorCache:
-    """Sensor-side quantities that stay fixed while a pose is optimised: computed once by :meth:`SelfLoss.prepare`."""
+    """Sensor-side quantities that stay fixed while a pose is optimised: computed once by :meth:`SelfLoss.prepare`.
 
-    ab: Tensor | None = None
-    pyramid: ReferencePyramid | None = None
-    clouds: list[SensorCloud] | None = None
-    features: list[Tensor] | None = None
-    soft_target: Tensor | None = None
+    Attributes:
+        prepared: each active term's ``prepare`` of the sensor side, by name (None: the term prepares nothing here).
+        terms: the terms it was prepared for (their ``select``).
+        occlusion_tolerance: metres of the occlusion test in this window (None: none, or no depth).
+        geom_max_points: L_geom's cap on each cloud in this window.
+    """
+
+    prepared: dict[str, Any] = field(default_factory=dict)
+    terms: tuple[LossTerm, ...] = TERMS
     occlusion_tolerance: float | None = None
     geom_max_points: int | None = None
 
+    def __getitem__(self, term: str) -> Any:
+        """The prepared entry of ``term`` (None when it has none: switched off, or nothing to prepare)."""
+        return self.prepared.get(term)
+
+    # the five entries under their names from before the registry (a new term's is read as cache["name"])
+    ab = property(lambda self: self["ab"], doc="Lab a, b of the sensor crop (L_ab).")
+    pyramid = property(lambda self: self["ms_ssim"], doc="MS-SSIM's pyramid of I^S * M^P (L_ms-ssim).")
+    clouds = property(lambda self: self["geom"], doc="Each image's sensor cloud (L_geom).")
+    features = property(lambda self: self["perceptual"], doc="AlexNet features of I^S * M^P (L_perceptual).")
+    soft_target = property(lambda self: self["mask"], doc="The soft target of L_mask (None: hard M^P).")
+
     def select(self, rows: list[int]) -> "SensorCache":
         """The cache of the images ``rows`` of the batch (each image's entries are its own)."""
-        idx = torch.as_tensor(rows, dtype=torch.long)
-
-        def pick(x: Tensor | None) -> Tensor | None:
-            return None if x is None else x[idx.to(x.device)]
-
-        return SensorCache(
-            ab=pick(self.ab),
-            pyramid=None if self.pyramid is None else self.pyramid.select(idx.to(self.pyramid.images[0].device)),
-            clouds=None if self.clouds is None else [self.clouds[k] for k in rows],
-            features=None if self.features is None else [pick(f) for f in self.features],
-            soft_target=pick(self.soft_target),
-            occlusion_tolerance=self.occlusion_tolerance,
-            geom_max_points=self.geom_max_points,
-        )
+        select = {t.name: t.select for t in self.terms}
+        return SensorCache({k: None if v is None else select[k](v, rows) for k, v in self.prepared.items()},
+                           self.terms, self.occlusion_tolerance, self.geom_max_points)
 
 
 class SelfLoss(nn.Module):
@@ -116,7 +135,15 @@ class SelfLoss(nn.Module):
             override it per call (per object).
         perceptual_size: L_perceptual compares both images area-averaged to at most this many pixels a side
             (:func:`~.perceptual.perceptual_input`); None: at the window's resolution.
+
+    Attributes:
+        objective: the :class:`~.objective.Objective` :func:`~.objective.make_self_loss` built this loss for (its
+            soft target is then the objective's); None for a loss built directly (its options are its objective).
+            A comparison window takes the render's silhouette aggregation and, per object, the occlusion tolerance
+            from it (:meth:`silhouette_aggregate`, :meth:`occlusion_tolerance_for`).
     """
+
+    objective: Objective | None = None
 
     def __init__(
         self,
@@ -137,7 +164,7 @@ class SelfLoss(nn.Module):
                              f"{perceptual_size}")
         self.weights = weights or LossWeights()
         self.perceptual = perceptual
-        if self.weights.perceptual > 0 and self.perceptual is None:
+        if getattr(self.weights, "perceptual", 0.0) > 0 and self.perceptual is None:
             self.perceptual = PerceptualLoss()
         self.geom_max_points = geom_max_points
         self.geom_max_distance = geom_max_distance
@@ -148,18 +175,27 @@ class SelfLoss(nn.Module):
         self.occlusion_tolerance = occlusion_tolerance
         self.perceptual_size = perceptual_size
 
+    def silhouette_aggregate(self, requested: str) -> str:
+        """The renderer's soft-silhouette aggregation to compare with this loss, given the one asked for."""
+        return requested if self.objective is None else self.objective.silhouette_aggregate(requested)
+
+    def occlusion_tolerance_for(self, diameter: float) -> float | None:
+        """The occlusion tolerance (metres) for an object of ``diameter`` metres: the objective's (None: not
+        occlusion-aware), or without an objective the module's own."""
+        return self.occlusion_tolerance if self.objective is None else self.objective.occlusion_tolerance(diameter)
+
+    @property
+    def terms(self) -> tuple[LossTerm, ...]:
+        """The registered terms this loss weighs (those of its weights' class: :data:`.terms.TERMS`)."""
+        return self.weights.terms
+
+    def _active(self, has_depth: bool) -> tuple[LossTerm, ...]:
+        return tuple(t for t in self.terms if getattr(self.weights, t.name) > 0 and (has_depth or not t.needs_depth)
+                     and t.available(self))
+
     def active_terms(self, has_depth: bool) -> tuple[str, ...]:
         """The terms that contribute, given whether sensor depth is available."""
-        out = []
-        for term in LOSS_TERMS:
-            if getattr(self.weights, term) <= 0:
-                continue
-            if term == "geom" and not has_depth:
-                continue
-            if term == "perceptual" and (self.perceptual is None or not self.perceptual.available):
-                continue
-            out.append(term)
-        return tuple(out)
+        return tuple(t.name for t in self._active(has_depth))
 
     @torch.no_grad()
     def prepare(self, sensor_rgb: Tensor, target_mask: Tensor, sensor_depth: Tensor | None, K: Tensor, seed: int = 0,
@@ -179,20 +215,9 @@ class SelfLoss(nn.Module):
         cap = self.geom_max_points if geom_max_points is None else geom_max_points
         extent = self.geom_max_extent if geom_max_extent is None else geom_max_extent
         tolerance = self.occlusion_tolerance if occlusion_tolerance is None else occlusion_tolerance
-        active = self.active_terms(sensor_depth is not None)
-        masked = sensor_rgb * target_mask.to(sensor_rgb.dtype)[:, None]
-        return SensorCache(
-            ab=rgb_to_ab(sensor_rgb) if "ab" in active else None,
-            pyramid=(reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:])))
-                     if "ms_ssim" in active else None),
-            clouds=sensor_clouds(sensor_depth, target_mask, K, cap, seed, extent) if "geom" in active else None,
-            features=(sensor_features(self.perceptual.net, sensor_rgb, target_mask, self.perceptual_size)
-                      if "perceptual" in active else None),
-            soft_target=soft_target_mask(target_mask, sigma, self.silhouette_band)
-            if "mask" in active and self.soft_mask_target else None,
-            occlusion_tolerance=tolerance if sensor_depth is not None else None,
-            geom_max_points=cap,
-        )
+        side = SensorSide(self, sensor_rgb, target_mask, sensor_depth, K, seed, sigma, cap, extent)
+        prepared = {t.name: t.prepare(side) for t in self._active(sensor_depth is not None) if t.prepare is not None}
+        return SensorCache(prepared, self.terms, tolerance if sensor_depth is not None else None, cap)
 
     def forward(
         self,
@@ -221,30 +246,14 @@ class SelfLoss(nn.Module):
             raise ValueError("geom_max_extent and occlusion_tolerance are fixed by the cache: pass them to prepare")
         has_depth = x.sensor_depth is not None and x.rendered_depth is not None
         x, occluded = self._without_occluded(x, cache.occlusion_tolerance)
+        cap = cache.geom_max_points or self.geom_max_points
         terms: dict[str, Tensor] = {}
-        for term in self.active_terms(has_depth):
+        for term in self._active(has_depth):
             start = time.perf_counter()
-            if term == "mask":
-                terms[term] = mask_loss(x.rendered_soft_mask, x.target_mask, soft_target=cache.soft_target, ignore=occluded)
-            elif term == "ab":
-                terms[term] = ab_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.ab,
-                                      None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
-            elif term == "ms_ssim":
-                terms[term] = ms_ssim_loss(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.pyramid,
-                                           len(cache.pyramid.images),
-                                           None if x.rendered_hard_mask is None else x.rendered_hard_mask.bool())
-            elif term == "perceptual":
-                terms[term] = self.perceptual(x.sensor_rgb, x.rendered_rgb, x.target_mask, cache.features,
-                                              self.perceptual_size)
-            elif term == "geom":
-                if cache.clouds is None:  # geom_loss would cut its own clouds, without the cache's extent
-                    raise ValueError("the cache was prepared without sensor depth: the geometric term needs its clouds")
-                terms[term] = geom_loss(
-                    x.sensor_depth, x.target_mask, x.rendered_depth, x.rendered_hard_mask, x.K,
-                    cache.geom_max_points or self.geom_max_points, self.geom_max_distance, seed, cache.clouds,
-                )
+            terms[term.name] = term.compute(TermInputs(self, x, cache[term.name], occluded, seed, cap))
             if timings is not None:
-                timings[f"loss_{term}"] = timings.get(f"loss_{term}", 0.0) + time.perf_counter() - start
+                key = f"loss_{term.name}"
+                timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
         if not terms:
             raise ValueError("every loss term is switched off")
         total = sum(getattr(self.weights, k) * v for k, v in terms.items())

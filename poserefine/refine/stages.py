@@ -52,10 +52,11 @@ class StagedComparison:
         stages: the full-size stage first, then the coarse one if any.
         rmesh: the object.
         seed: L_geom's point subsample seed, the same at every iteration.
-        aggregate: the renderer's soft-silhouette aggregation.
+        aggregate: the renderer's soft-silhouette aggregation (None: each stage window's, its loss's objective's).
     """
 
-    def __init__(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, seed: int, aggregate: str):
+    def __init__(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, seed: int,
+                 aggregate: str | None = None):
         self.starts, self.stages, self.rmesh, self.seed, self.aggregate = starts, stages, rmesh, seed, aggregate
         self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
 

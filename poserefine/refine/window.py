@@ -1,8 +1,8 @@
 """The render-and-compare step shared by single-frame refinement and stage-2 fine-tuning.
 
 Chain: target mask M^P -> crop box -> sensor RGB / depth / M^P resampled into the window, the window's K, the loss's
-sensor cache (all once: :class:`ComparisonWindow`) -> per pose batch: render in the window and evaluate L_self
-(:func:`compare`).
+sensor cache, and from the loss's objective the render's silhouette aggregation and the object's occlusion tolerance
+(all once: :class:`ComparisonWindow`) -> per pose batch: render in the window and evaluate L_self (:func:`compare`).
 
 Crop box (one rule for both users, :func:`window_box`): a square of side ``crop_scale`` x the larger side of the union
 of M^P's box and, when given, the initial silhouette's box, centred on that union (the official Self6D crop,
@@ -143,6 +143,10 @@ class ComparisonWindow:
         cache: ``SelfLoss.prepare`` of the sensor side, fixed while the poses change.
         sigma: the silhouette blur rendered into these windows, squared window pixels (None: the renderer's
             default); the cache's soft target was made with the same blur.
+        aggregate: the renderer's soft-silhouette aggregation in these windows, as the loss's objective fixes it
+            (:meth:`~poserefine.losses.SelfLoss.silhouette_aggregate`): what :func:`compare` renders with.
+        occlusion_tolerance: metres of the loss's occlusion test for this object (the objective's for its
+            diameter), None when it has none; the cache holds it only where there is depth.
     """
 
     boxes: list[Box]
@@ -153,13 +157,15 @@ class ComparisonWindow:
     sensor_depth: Tensor | None
     cache: SensorCache
     sigma: float | None = None
+    aggregate: str = "product"
+    occlusion_tolerance: float | None = None
 
     def select(self, rows: list[int]) -> "ComparisonWindow":
         """The windows ``rows`` only (the hypotheses still running, say), with their part of the cache."""
         idx = torch.as_tensor(rows, dtype=torch.long, device=self.K.device)
         return ComparisonWindow([self.boxes[k] for k in rows], self.size, self.K[idx], self.sensor_rgb[idx],
                                 self.target_mask[idx], None if self.sensor_depth is None else self.sensor_depth[idx],
-                                self.cache.select(rows), self.sigma)
+                                self.cache.select(rows), self.sigma, self.aggregate, self.occlusion_tolerance)
 
     @classmethod
     def from_frame(
@@ -176,6 +182,8 @@ class ComparisonWindow:
         occlusion_tolerance: float | None = None,
         silhouette_sigma: float | None = None,
         geom_max_points: int | None = None,
+        diameter: float | None = None,
+        aggregate: str = "product",
     ) -> "ComparisonWindow":
         """Windows of one numpy frame, cropped with cv2 (``crop_image``).
 
@@ -184,15 +192,19 @@ class ComparisonWindow:
             target_masks: ``B`` ``(H, W)`` bool M^P.
             init_masks: ``B`` ``(H, W)`` bool initial silhouettes (joined into the box), or None.
             size, crop_scale: window side ``S`` (pixels) and box scale (see :func:`window_box`).
-            loss: the L_self module whose sensor cache is prepared.
+            loss: the L_self module whose sensor cache is prepared; its objective fixes the window's ``aggregate``
+                and, given the object's ``diameter``, its occlusion tolerance.
             seed: seed of the cache's point subsampling.
             geom_max_extent: L_geom's point extent in **metres** (None: every M^P point).
             device: where the tensors live.
-            occlusion_tolerance: metres, for the loss's occlusion test (None: the loss's own setting).
+            occlusion_tolerance: metres, for the loss's occlusion test (None: the loss's objective's for
+                ``diameter`` when it is given, else the loss's own setting).
             silhouette_sigma: the render blur of these windows in squared window pixels, rendered by
                 :func:`compare` and used for the loss's soft target (None: the renderer's default and the loss's
                 own setting).
             geom_max_points: the cap on L_geom's clouds in these windows (None: the loss's own).
+            diameter: the object's diameter in metres (the objective's occlusion tolerance), or None.
+            aggregate: the soft-silhouette aggregation asked for (the objective may fix another one).
         """
         inits = init_masks if init_masks is not None else [None] * len(target_masks)
         boxes = [window_box(mask_bbox(m), None if i is None else mask_bbox(i), crop_scale) for m, i in zip(target_masks, inits)]
@@ -204,16 +216,19 @@ class ComparisonWindow:
         depth = None
         if frame.depth is not None:
             depth = torch.stack([torch.as_tensor(crop_image(frame.depth, box, size, nearest=True), **f32) for box in boxes])
+        tolerance = _tolerance(loss, occlusion_tolerance, diameter)
         cache = loss.prepare(rgb, target, depth, K_win, seed, geom_max_extent=geom_max_extent,
-                             occlusion_tolerance=occlusion_tolerance, silhouette_sigma=silhouette_sigma,
+                             occlusion_tolerance=tolerance, silhouette_sigma=silhouette_sigma,
                              geom_max_points=geom_max_points)
-        return cls(boxes, size, K_win, rgb, target, depth, cache, silhouette_sigma)
+        return cls(boxes, size, K_win, rgb, target, depth, cache, silhouette_sigma, loss.silhouette_aggregate(aggregate),
+                   loss.occlusion_tolerance if tolerance is None else tolerance)
 
     @classmethod
     @torch.no_grad()
     def from_tensors(
         cls, images: Tensor, depth: Tensor, K: Tensor, target_masks: Tensor, size: int, crop_scale: float,
         loss: SelfLoss, seed: int = 0, geom_max_extent: float | None = None, occlusion_tolerance: float | None = None,
+        diameter: float | None = None, aggregate: str = "product",
     ) -> "ComparisonWindow":
         """Windows of frames already on the device, cropped in torch (:func:`crop_windows`); no initial silhouette.
 
@@ -222,7 +237,8 @@ class ComparisonWindow:
             depth: ``(B, H, W)`` metres; 0 is no measurement, and windows with no depth at all drop L_geom.
             K: ``(B, 3, 3)`` intrinsics of the frames.
             target_masks: ``(B, H, W)`` bool M^P, none empty.
-            size, crop_scale, loss, seed, geom_max_extent, occlusion_tolerance: as in :meth:`from_frame` (metres).
+            size, crop_scale, loss, seed, geom_max_extent, occlusion_tolerance, diameter, aggregate: as in
+                :meth:`from_frame` (metres).
         """
         boxes = [window_box(b, None, crop_scale) for b in _tensor_mask_boxes(target_masks)]
         K_win = torch.stack([crop_camera(K[n].float(), box, size) for n, box in enumerate(boxes)])
@@ -230,9 +246,18 @@ class ComparisonWindow:
         target = crop_windows(target_masks[:, None].float(), boxes, size, nearest=True)[:, 0]
         sensor_depth = crop_windows(depth[:, None].float(), boxes, size, nearest=True)[:, 0]
         sensor_depth = sensor_depth if bool((sensor_depth > 0).any()) else None
+        tolerance = _tolerance(loss, occlusion_tolerance, diameter)
         cache = loss.prepare(rgb, target, sensor_depth, K_win, seed, geom_max_extent=geom_max_extent,
-                             occlusion_tolerance=occlusion_tolerance)
-        return cls(boxes, size, K_win, rgb, target, sensor_depth, cache)
+                             occlusion_tolerance=tolerance)
+        return cls(boxes, size, K_win, rgb, target, sensor_depth, cache, None, loss.silhouette_aggregate(aggregate),
+                   loss.occlusion_tolerance if tolerance is None else tolerance)
+
+
+def _tolerance(loss: SelfLoss, tolerance: float | None, diameter: float | None) -> float | None:
+    """The occlusion tolerance asked for, else the loss's objective's for ``diameter`` (None: the loss's own)."""
+    if tolerance is None and diameter is not None:
+        return loss.occlusion_tolerance_for(diameter)
+    return tolerance
 
 
 def compare(
@@ -243,7 +268,7 @@ def compare(
     loss: SelfLoss,
     seed: int = 0,
     *,
-    aggregate: str = "product",
+    aggregate: str | None = None,
     timings: dict[str, float] | None = None,
 ) -> tuple[Tensor, dict[str, Tensor], RenderOutput]:
     """Render the ``B`` poses in their windows and evaluate L_self against the window's sensor side.
@@ -254,7 +279,8 @@ def compare(
         R: ``(B, 3, 3)``, t: ``(B, 3)`` model-to-camera poses (differentiable).
         loss: the module that prepared ``window.cache``.
         seed: seed of this evaluation's rendered-point subsampling (L_geom).
-        aggregate: the renderer's soft-silhouette aggregation (the blur is the window's ``sigma``).
+        aggregate: the renderer's soft-silhouette aggregation (None: the window's; the blur is the window's
+            ``sigma``).
         timings: if given, accumulates seconds under ``render`` and ``loss_<term>``.
 
     Returns:
@@ -272,7 +298,9 @@ def compare(
 
 
 def render_window(window: ComparisonWindow, render_mesh: RenderMesh, R: Tensor, t: Tensor,
-                  aggregate: str = "product") -> RenderOutput:
-    """Render the ``B`` poses (model-to-camera, metres) into their windows with the windows' silhouette blur."""
+                  aggregate: str | None = None) -> RenderOutput:
+    """Render the ``B`` poses (model-to-camera, metres) into their windows with the windows' silhouette blur and
+    (``aggregate`` None) aggregation."""
     kw = {} if window.sigma is None else {"sigma": window.sigma}
-    return render(render_mesh, R, t, window.K, window.size, window.size, aggregate=aggregate, **kw)
+    return render(render_mesh, R, t, window.K, window.size, window.size,
+                  aggregate=window.aggregate if aggregate is None else aggregate, **kw)

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..io.mesh import Mesh
-from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss, make_self_loss, resolve_objective
+from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss, make_self_loss
 from ..model.checkpoint import network_from_checkpoint, read_checkpoint
 from ..model.network import Self6DNet
 from ..model.predict import Detection, predict_images
@@ -143,7 +143,8 @@ def self_supervised_loss(
             detections`` with ``obj_id``, ``box`` (xyxy px) and ``mask`` (``(H, W)`` bool).
         batch: ``image`` ``(B, 3, H, W)`` [0, 1], ``K`` ``(B, 3, 3)``, ``depth`` ``(B, H, W)`` metres (zeros: none).
         meshes: object id -> mesh (metres).
-        loss: the L_self module.
+        loss: the L_self module (:func:`~poserefine.losses.make_self_loss` of ``cfg.objective``: its objective
+            fixes the render's aggregation and the occlusion test).
         cfg: crop size and scale, ``geom_extent`` (object diameters), ``aggregate``, the teacher's score threshold.
         seed: seed of the L_geom point subsampling.
 
@@ -201,15 +202,14 @@ def _object_self_loss(
     frames = torch.tensor([b for b, _ in dets], dtype=torch.long, device=device)
     masks = torch.stack([torch.as_tensor(d.mask, dtype=torch.bool) for _, d in dets]).to(device)
     extent = None if cfg.geom_extent is None else cfg.geom_extent * mesh.diameter  # diameters -> metres
-    objective = resolve_objective(cfg.objective)
+    # the loss's objective fixes the window's occlusion tolerance (for this object) and silhouette aggregation
     window = ComparisonWindow.from_tensors(batch["image"][frames], batch["depth"][frames], batch["K"][frames], masks,
                                            cfg.crop_size, cfg.crop_scale, loss, seed, geom_max_extent=extent,
-                                           occlusion_tolerance=objective.occlusion_tolerance(mesh.diameter))
+                                           diameter=mesh.diameter, aggregate=cfg.aggregate)
     # a pose that cannot be rendered is replaced by one that can; its loss does not count
     R_safe = torch.where(ok[:, None, None], R, torch.eye(3, device=device).expand_as(R))
     t_safe = torch.where(ok[:, None], t, torch.tensor([0.0, 0.0, 1.0], device=device).expand_as(t))
-    total, terms, rend = compare(window, cached_render_mesh(mesh, device), R_safe, t_safe, loss, seed,
-                                 aggregate=objective.silhouette_aggregate(cfg.aggregate))
+    total, terms, rend = compare(window, cached_render_mesh(mesh, device), R_safe, t_safe, loss, seed)
     return total, terms, ok & rend.hard_mask.flatten(1).any(1) & torch.isfinite(total)
 
 

@@ -98,7 +98,7 @@ def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(ca
     loss, _ = refiner._loss_for(mesh)
     hyp = StartState("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
     def windows(r: Refiner) -> dict:
-        return {stage.name: stage.window for stage in r._stages(frame, mesh, [hyp], mask[None], loss, None)}
+        return {stage.name: stage.window for stage in r._stages(frame, mesh, [hyp], mask[None], loss)}
 
     stages = windows(refiner)
     assert cfg.coarse_geom_max_points == 300
