@@ -33,14 +33,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shlex
-import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from poserefine.refine import confidence
+
+import provenance  # benchmarks/provenance.py
 
 REPO = Path(__file__).resolve().parents[1]
 EVIDENCE = REPO / "docs" / "evidence" / "hypotheses"
@@ -252,16 +250,10 @@ def report(fitted_path: Path, new_paths: list[Path], rerun_path: Path | None = N
 
 def header() -> list[str]:
     """The provenance lines (``# command:``, ``# commit:``, ``# date:``, as scripts/record.py writes them)."""
-    def git(*cmd: str) -> str:
-        try:
-            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, check=True).stdout
-        except (OSError, subprocess.CalledProcessError):
-            return ""
-    dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
-    return [f"# command: {shlex.join([Path(sys.executable).name, *sys.argv])}",
-            f"# commit: {git('rev-parse', '--short', 'HEAD').strip() or 'unknown'}"
-            f"{' with uncommitted changes to ' + ', '.join(dirty) if dirty else ''}",
-            f"# date: {time.strftime('%Y-%m-%d %H:%M:%S %z')}"]
+    dirty = provenance.changed_files()
+    return [f"# command: {provenance.command_line()}",
+            f"# commit: {provenance.commit()}{' with uncommitted changes to ' + ', '.join(dirty) if dirty else ''}",
+            f"# date: {provenance.now()}"]
 
 
 def main() -> None:

@@ -21,9 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
-import subprocess
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -39,6 +36,7 @@ from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine import confidence
 from poserefine.refine.icp import icp_refine
 
+import provenance  # benchmarks/provenance.py
 from refine_accuracy import LEVELS as ACCURACY_LEVELS, scores  # benchmarks/refine_accuracy.py
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,17 +44,11 @@ SAMPLE = REPO / "samples" / "ycbv-real"
 LEVELS = {**ACCURACY_LEVELS, "xlarge": ((60, 90), (0.08, 0.12))}  # degrees, metres
 
 
-def provenance() -> dict:
-    """The commit (short hash, and the paths that differ from it), the date, the load average and the command line."""
-    def git(*cmd: str) -> str:
-        try:
-            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, check=True).stdout
-        except (OSError, subprocess.CalledProcessError):
-            return ""
-    dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
-    return {"commit": git("rev-parse", "--short", "HEAD").strip() or "unknown", "dirty": dirty,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S %z"), "load_average": os.getloadavg(), "cpus": os.cpu_count(),
-            "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+def run_provenance() -> dict:
+    """The commit (short hash, and the paths that differ from it), the date, the load average, the command line and
+    the flag's thresholds."""
+    return {"commit": provenance.commit(), "dirty": provenance.changed_files(), "date": provenance.now(),
+            "load_average": os.getloadavg(), "cpus": os.cpu_count(), "command": provenance.command_line(),
             "MIN_IOU": confidence.MIN_IOU, "MAX_GEOM_DIAMETERS": confidence.MAX_GEOM_DIAMETERS}
 
 
@@ -78,7 +70,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000, help="start s is drawn with default_rng(seed + s)")
     args = ap.parse_args()
     t_start = time.perf_counter()
-    meta = provenance()
+    meta = run_provenance()
     dirty = f"dirty: {', '.join(meta['dirty'])}" if meta["dirty"] else "clean"
     print(f"commit {meta['commit']} (tree {dirty}), {meta['date']}, load average "
           f"{' '.join(f'{v:.2f}' for v in meta['load_average'])}")
