@@ -2,52 +2,115 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import ClassVar
 
 from ..errors import InputError
 from ..losses import LossWeights
-from ..losses.objective import Objective, resolve_objective
+from ..losses.msssim import MS_SSIM_WEIGHTS, levels_that_fit
+from ..losses.objective import OBJECTIVES, Objective, resolve_objective
 from ..losses.perceptual import MIN_INPUT_SIZE
-from .hypotheses import MAX_HYPOTHESES
+from ..render.silhouette import AGGREGATES
+from ..settings import FingerprintHistory, check_range, fingerprint, setting, setting_of
+from .hypotheses import MAX_HYPOTHESES, TURN_DEG
+from .optim import OPTIMIZERS
 from .schedule import StepSchedule
 
-__all__ = ["RefineConfig", "APPEARANCE_MODES", "APPEARANCE_TERMS", "COARSE_MIN_GEOM_POINTS"]
+__all__ = ["ComparisonSettings", "RefineConfig", "APPEARANCE_MODES", "APPEARANCE_TERMS", "COARSE_MIN_GEOM_POINTS",
+           "REFINE_FINGERPRINT_HISTORY"]
 
 APPEARANCE_MODES = ("auto", "on")
 APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 # The coarse window samples L_geom's clouds as densely (points per window pixel) as the full-size one: its cap is
 # geom_max_points scaled by the windows' pixel areas (500 for 128 against 256 px), never below this.
 COARSE_MIN_GEOM_POINTS = 250
+# the smallest window side at which L_ms-ssim has all its levels
+_MS_SSIM_FULL_SIDE = next(s for s in range(1, 4096) if levels_that_fit(s) == len(MS_SSIM_WEIGHTS))
 
 
-@dataclass
-class RefineConfig:
-    """Settings of the refinement loop (defaults: the paper's loss weights, the unbiased objective, Adam with the
-    converge schedule and a coarse first stage, 4 starts per initial pose, at most 200 iterations).
+@dataclass(kw_only=True)
+class ComparisonSettings:
+    """How a pose is rendered and compared with a frame: the window, the objective and the L_self weights; the
+    settings refinement (:class:`RefineConfig`) and fine-tuning (:class:`poserefine.train.FinetuneConfig`) share
+    (keyword-only, so that a subclass keeps its own fields' positional order).
 
     Attributes:
-        iters: optimiser steps (``iters + 1`` poses are evaluated).
-        optimizer: see :func:`.optim.make_optimizer`.
-        lr_rot, lr_trans: learning rates of the rotation increment (radians) and the translation (metres).
-        weights: the L_self weights.
         crop_size: side of the render/compare window, pixels.
-        coarse_crop_size: side of the coarse window of the first stage (module doc), pixels; None: ``crop_size``
-            throughout. Used only with a ``schedule`` (it decides when to move on).
         crop_scale: window side relative to the box of M^P and the initial silhouette (:func:`.window.window_box`).
-        geom_max_points: cap on each L_geom point cloud in the full-size window (the coarse window's:
-            :attr:`coarse_geom_max_points`).
-        geom_max_distance: L_geom outlier threshold, metres (None: none).
+        weights: the L_self weights.
+        geom_max_points: cap on each L_geom point cloud (in refinement, in the full-size window; the coarse window's:
+            :attr:`RefineConfig.coarse_geom_max_points`).
         geom_extent: L_geom keeps the observed points within this many **object diameters** of their median (None:
             all, as in the paper); the loss gets it in metres as ``geom_max_extent``.
-        seed: seed of the point subsampling.
-        device: torch device.
-        sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
         aggregate: soft-silhouette aggregation (see :func:`poserefine.render.render`); ``objective="unbiased"``
             always uses ``"nearest"`` (the fall-off its soft target assumes).
         objective: a name of :data:`poserefine.losses.OBJECTIVES` or an :class:`~poserefine.losses.Objective`:
             ``"unbiased"`` (default): L_mask against M^P softened like the render, and with depth, rendered pixels the
             sensor shows occluded leave every term; ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion
             handling). See :mod:`poserefine.losses.objective`.
+    """
+
+    crop_size: int = setting(256, help=f"Render/compare window, pixels (MS-SSIM needs >= {_MS_SSIM_FULL_SIDE}).")
+    crop_scale: float = setting(1.5, help="Window side relative to the box of M^P and the initial silhouette.")
+    weights: LossWeights = setting(factory=LossWeights, help="The L_self weights.")
+    geom_max_points: int = setting(2000, help="Cap on each L_geom point cloud.")
+    # predicted masks that spill onto a background behind the object otherwise pull it backwards
+    geom_extent: float | None = setting(
+        None, min=0, min_open=True, none_as="none", unit="diameters",
+        help="L_geom uses the observed points within this many object diameters of their median (drops M^P pixels on "
+             "a background behind the object); 'none': all of them, as in the paper.")
+    # DIB-R's product over contour edges, or the nearest edge only
+    aggregate: str = setting("product", choices=AGGREGATES,
+                             help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only "
+                                  "(keeps RGB-only refinement from drifting away along z).")
+    # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
+    objective: str | Objective = setting(
+        "unbiased", choices=tuple(OBJECTIVES),
+        help="paper: Self6D's L_self exactly; unbiased: M^P softened like the render and, with depth, occluded "
+             "rendered pixels left out (its minimum stays at the true pose on real frames).")
+
+    @property
+    def silhouette_aggregate(self) -> str:
+        """The aggregation the renderer uses under this objective."""
+        return resolve_objective(self.objective).silhouette_aggregate(self.aggregate)
+
+
+# How RefineConfig appears in fingerprints (poserefine.settings), so that runs started by earlier versions resume.
+REFINE_FINGERPRINT_HISTORY = FingerprintHistory(
+    # the fields when batch.json fingerprints began (version 1, before geom_extent; git 86af1aa)
+    v1_fields=("iters", "optimizer", "lr_rot", "lr_trans", "weights", "crop_size", "crop_scale", "geom_max_points",
+               "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
+    # fields added since whose default is not the earlier behaviour: the value that is
+    before={"objective": "paper", "appearance": "on", "schedule": None, "coarse_crop_size": None, "hypotheses": 1,
+            "perceptual_size": None, "coarse_perceptual": True},
+    in_effect={
+        # a coarse window size without a schedule is never used, so a constant-step run resumes whatever it says
+        "coarse_crop_size": lambda c: c.coarse_size_used,
+        # the perceptual term's settings matter only with the term (runs with its weight at 0 resume as before)
+        "perceptual_size": lambda c: c.perceptual_size if c.weights.perceptual > 0 else None,
+        "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
+    },
+    ignored=("device",),  # the same results on any device
+)
+
+
+@dataclass
+class RefineConfig(ComparisonSettings):
+    """Settings of the refinement loop (defaults: the paper's loss weights, the unbiased objective, Adam with the
+    converge schedule and a coarse first stage, 4 starts per initial pose, at most 200 iterations). The window, the
+    objective and the weights are :class:`ComparisonSettings`'s (keyword-only). Each field's default, range and
+    help are declared once, with :func:`poserefine.settings.setting` (the CLI's options are built from them).
+
+    Attributes:
+        iters: optimiser steps (``iters + 1`` poses are evaluated).
+        optimizer: see :func:`.optim.make_optimizer`.
+        lr_rot, lr_trans: learning rates of the rotation increment (radians) and the translation (metres).
+        coarse_crop_size: side of the coarse window of the first stage (module doc), pixels; None: ``crop_size``
+            throughout. Used only with a ``schedule`` (it decides when to move on).
+        geom_max_distance: L_geom outlier threshold, metres (None: none).
+        seed: seed of the point subsampling.
+        device: torch device.
+        sigma: silhouette blur in squared crop pixels (None: the renderer's DIB-R default).
         appearance: ``"auto"``: a mesh with neither vertex colours nor a texture renders flat, so L_ab, L_ms-ssim
             and L_perceptual are switched off for it (with a note); ``"on"``: compare its flat render all the same.
         max_grad_norm: gradient norm cap per parameter and hypothesis.
@@ -62,54 +125,67 @@ class RefineConfig:
         coarse_perceptual: whether the coarse window's L_self includes L_perceptual; off by default, as the coarse
             window only finds the basin (it also caps L_geom's points) and AlexNet took most of its time. The
             full-size window, whose loss picks the returned pose, always has every active term.
+
+    ``fingerprint_history`` (:data:`REFINE_FINGERPRINT_HISTORY`) says how the settings appear in a run's fingerprint
+    (:meth:`fingerprint`).
     """
 
-    iters: int = 200
-    # with the converge schedule, Adam reaches the optimum in about half the steps of RAdam + Lookahead
-    optimizer: str = "adam"
-    lr_rot: float = 0.03
-    lr_trans: float = 0.002
-    weights: LossWeights = field(default_factory=LossWeights)
-    crop_size: int = 256
+    fingerprint_history: ClassVar[FingerprintHistory] = REFINE_FINGERPRINT_HISTORY
+
+    iters: int = setting(200, min=1, help="Most optimisation steps (with --schedule converge a refinement stops once "
+                                          "converged).")
+    # with the converge schedule, Adam reaches the optimum in fewer steps than RAdam + Lookahead (docs/results.md)
+    optimizer: str = setting("adam", choices=tuple(OPTIMIZERS),
+                             help="adam: fewer steps than radam_lookahead (Self6D's) with the converge schedule.")
+    lr_rot: float = setting(0.03, help="Learning rate of the rotation increment, radians.")
+    lr_trans: float = setting(0.002, help="Learning rate of the translation, metres.")
     # the same recall at every level and faster (docs/results.md, "Coarse to fine")
-    coarse_crop_size: int | None = 128
-    crop_scale: float = 1.5
-    geom_max_points: int = 2000
-    geom_max_distance: float | None = None
-    # predicted masks that spill onto a background behind the object otherwise pull it backwards
-    geom_extent: float | None = None
-    seed: int = 0
-    device: str = "cpu"
-    sigma: float | None = None
-    # DIB-R's product over contour edges, or the nearest edge only
-    aggregate: str = "product"
+    coarse_crop_size: int | None = setting(
+        128, option="coarse-size", min=11, none_as=0,
+        help="With --schedule converge, each start first compares in the same window at this many pixels a side and "
+             "moves to the {crop_size} px window when its loss levels off (faster at the same recall); 0: the "
+             "{crop_size} px window throughout.")
+    geom_max_distance: float | None = setting(None, help="L_geom outlier threshold, metres (None: none).")
+    seed: int = setting(0, help="Seed (point subsampling).")
+    device: str = setting("cpu", help="Torch device (cpu, cuda).")
+    sigma: float | None = setting(None, help="Silhouette blur, squared crop pixels (None: the renderer's default).")
     # RAdam's first steps are plain momentum SGD, scaled by the raw gradient
-    max_grad_norm: float = 1.0
-    # the unbiased objective by default: its minimum stays at the true pose on real frames (docs/results.md)
-    objective: str | Objective = "unbiased"
-    appearance: str = "auto"
+    max_grad_norm: float = setting(1.0, help="Gradient norm cap per parameter and hypothesis.")
+    appearance: str = setting("auto", choices=APPEARANCE_MODES,
+                              help="auto: a mesh without colours or texture switches L_ab, L_ms-ssim and L_perceptual "
+                                   "off; on: compare its flat render all the same.")
     # stop once converged; None: constant steps for exactly ``iters`` (the loop before the schedule existed)
-    schedule: StepSchedule | None = field(default_factory=StepSchedule)
-    # a wider basin from 30-60 deg / 4-8 cm starts, for more time per frame (docs/results.md)
-    hypotheses: int = 4
+    schedule: StepSchedule | None = setting(
+        factory=StepSchedule, values={"converge": StepSchedule(), "constant": None},
+        help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops once the step is "
+             "small; constant: constant steps for exactly --iters steps.")
+    # a wider basin from starts far off, for more time per frame (docs/results.md)
+    hypotheses: int = setting(
+        4, min=1, max=MAX_HYPOTHESES,
+        help=f"Starts derived from the initial pose (re-centred on M^P, turned {TURN_DEG:g} deg about the camera axes, "
+             "flipped about the object's axes), refined together, the worse half pruned every {prune_every} "
+             "iterations; the lowest loss wins. 1: the initial pose alone (faster; fails more often from starts far "
+             "off; study always uses 1).")
     # pruning every 8 iterations lost box starts that every 16 keeps (docs/results.md, "Coarse to fine")
-    prune_every: int = 16
-    # AlexNet at 64 px costs about a tenth of 256 px (docs/results.md, "Reproducible refinements")
-    perceptual_size: int | None = 64
-    coarse_perceptual: bool = False
+    prune_every: int = setting(16, min=1, help="With several hypotheses, the worse half of them stops every this many "
+                                               "iterations.")
+    # AlexNet at 64 px costs far less than at the window's side (docs/results.md, "Reproducible refinements")
+    perceptual_size: int | None = setting(
+        64, min=MIN_INPUT_SIZE, none_as=0,
+        help="L_perceptual compares both images averaged down to this many pixels a side, in the full-size window "
+             "only (AlexNet's time grows with the side); 0: at the window's resolution.")
+    coarse_perceptual: bool = setting(False, help="Whether the coarse window's L_self includes L_perceptual.")
 
     def __post_init__(self) -> None:
-        if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
-            raise InputError("hypotheses", f"must be 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
-        if self.prune_every < 1:
-            raise InputError("prune_every", f"must be at least 1, got {self.prune_every}")
+        check_range(self, "hypotheses", "prune_every")
         if self.perceptual_size is not None and self.perceptual_size < MIN_INPUT_SIZE:
             raise InputError("perceptual_size", f"must be at least {MIN_INPUT_SIZE} px (AlexNet's five layers) or "
                                                 f"None, got {self.perceptual_size}")
         resolve_objective(self.objective)
-        if self.coarse_crop_size is not None and not 11 <= self.coarse_crop_size < self.crop_size:
-            raise InputError("coarse_crop_size", f"must be at least 11 and below crop_size ({self.crop_size}) px, or "
-                                                 f"None; got {self.coarse_crop_size}")
+        coarse_min = setting_of(self, "coarse_crop_size").min
+        if self.coarse_crop_size is not None and not coarse_min <= self.coarse_crop_size < self.crop_size:
+            raise InputError("coarse_crop_size", f"must be at least {coarse_min} and below crop_size ({self.crop_size}) "
+                                                 f"px, or None; got {self.coarse_crop_size}")
         if self.appearance not in APPEARANCE_MODES:
             raise InputError("appearance", f"expected one of {', '.join(APPEARANCE_MODES)}, got {self.appearance!r}")
 
@@ -137,7 +213,7 @@ class RefineConfig:
             return None
         return self.iters - 2 * self.schedule.patience
 
-    @property
-    def silhouette_aggregate(self) -> str:
-        """The aggregation the renderer uses under this objective."""
-        return resolve_objective(self.objective).silhouette_aggregate(self.aggregate)
+    def fingerprint(self) -> dict:
+        """The settings that change results, as the fingerprint of a run has them (:data:`REFINE_FINGERPRINT_HISTORY`;
+        :func:`poserefine.settings.fingerprint`)."""
+        return fingerprint(self)

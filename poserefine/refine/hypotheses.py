@@ -23,9 +23,11 @@ from ..errors import InputError
 from ..geometry.pose import Pose
 from ..io.mesh import Mesh
 
-__all__ = ["recentred_translation", "spread_hypotheses", "principal_axes", "axis_rotation", "MAX_HYPOTHESES"]
+__all__ = ["recentred_translation", "spread_hypotheses", "principal_axes", "axis_rotation", "MAX_HYPOTHESES",
+           "TURN_DEG"]
 
 MAX_HYPOTHESES = 11  # the initial pose, re-centred, 6 turns, 3 flips
+TURN_DEG = 45.0  # the turns of step 3
 
 
 def axis_rotation(axis: np.ndarray, angle_deg: float) -> np.ndarray:
@@ -81,7 +83,7 @@ def recentred_translation(init: Pose, init_mask: np.ndarray, init_depth: np.ndar
 
 def spread_hypotheses(init: Pose, k: int, mesh: Mesh, init_mask: np.ndarray, init_depth: np.ndarray,
                       target_mask: np.ndarray, sensor_depth: np.ndarray | None, K: np.ndarray,
-                      turn_deg: float = 45.0) -> list[Pose]:
+                      turn_deg: float = TURN_DEG) -> list[Pose]:
     """The first ``k`` starts of the module's list (``1 <= k <= MAX_HYPOTHESES``); see :func:`recentred_translation`
     for the arguments."""
     if not 1 <= k <= MAX_HYPOTHESES:

@@ -4,8 +4,10 @@ stops once the step is small (:class:`StepSchedule`; :class:`poserefine.refine.s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from ..errors import InputError
+from ..settings import FingerprintHistory
 
 __all__ = ["StepSchedule"]
 
@@ -37,6 +39,10 @@ class StepSchedule:
             shorter than that use no coarse window);
             the schedule then goes on there from a fresh window mean (the two windows' losses are not comparable).
     """
+
+    # the schedule came after fingerprint version 1: a field is in a run's fingerprint only while it is not its
+    # default (poserefine.settings)
+    fingerprint_history: ClassVar[FingerprintHistory] = FingerprintHistory(v1_fields=())
 
     patience: int = 8
     warmup: int = 10

@@ -37,9 +37,10 @@ from torch import Tensor
 from . import cpu_kernels
 from .raster import DEFAULT_NEAR, bbox_pixels, take_rows
 
-__all__ = ["DIBR_SIGMA_PX2", "DEFAULT_BAND", "Aggregate", "front_facing", "contour_edges", "soft_silhouette"]
+__all__ = ["DIBR_SIGMA_PX2", "DEFAULT_BAND", "Aggregate", "AGGREGATES", "front_facing", "contour_edges", "soft_silhouette"]
 
 Aggregate = Literal["product", "nearest"]
+AGGREGATES: tuple[str, ...] = Aggregate.__args__  # the names, for checks and choices
 
 # Official DIB-R: exp(-sigmainv * d_ndc^2) with sigmainv = 7000 and NDC spanning 640 px as [-1, 1] (320 px per unit),
 # so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
@@ -304,7 +305,7 @@ def soft_silhouette(
         raise ValueError(f"face_index must have shape ({B}, H, W), got {tuple(face_index.shape)}")
     if not sigma > 0 or not band > 0:
         raise ValueError(f"sigma and band must be positive, got {sigma}, {band}")
-    if aggregate not in ("product", "nearest"):
+    if aggregate not in AGGREGATES:
         raise ValueError(f"aggregate must be 'product' or 'nearest', got {aggregate!r}")
     _, H, W = face_index.shape
     if compiled is None:

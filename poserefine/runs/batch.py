@@ -7,7 +7,8 @@ with its mask source and, when the dataset has ground truth, the matching GT ins
 (atomically), so a rerun skips finished items and a killed run loses only the items in flight -> ``results.csv``
 (refined poses, BOP format, time = seconds spent on the image), ``init.csv``, ``instances.csv`` (one line per item),
 ``summary.json``/``summary.md`` and, with ground truth, the evaluation before and after refinement. Records are
-:class:`poserefine.runs.records.InstanceRecord`; a rerun resumes only with the same settings (:meth:`BatchSettings.fingerprint`).
+:class:`poserefine.runs.records.InstanceRecord`; a rerun resumes only with the same settings (:meth:`BatchSettings.fingerprint`,
+:func:`poserefine.settings.compare_fingerprints`).
 
 Poses are model-to-camera in the OpenCV camera, metres inside, millimetres in the CSV files.
 """
@@ -21,7 +22,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 
@@ -39,8 +40,8 @@ from .plausibility import check_inputs
 from .records import (InstanceId, InstanceRecord, count_statuses, count_usage, read_records, records_to_estimates,
                       write_instance_log)
 from ..geometry.pose import Pose
-from ..losses import LossWeights
 from ..refine import GroundTruth, RefineConfig, Refiner
+from ..settings import FingerprintHistory, compare_fingerprints, fingerprint, settings_differences
 
 __all__ = [
     "DatasetSpec", "BatchItem", "BatchSettings", "BatchPlan", "plan_batch", "shard_items", "parse_shard", "default_masks",
@@ -109,62 +110,15 @@ class BatchSettings:
     alexnet_weights: str | None = None
     log_iterations: bool = False
 
+    # where the AlexNet weights' file lies does not change results
+    fingerprint_history: ClassVar[FingerprintHistory] = FingerprintHistory(
+        v1_fields=("dataset", "config", "decimate", "log_iterations"), ignored=("alexnet_weights",))
+
     def fingerprint(self) -> dict:
         """The settings that change results, as nested dicts of the settings dataclasses' fields (a rerun must
-        match them to resume); a field added after fingerprint version 1 is left out while it has its default."""
-        return json.loads(json.dumps(_fingerprint(self), default=str))  # the form it has when read back from batch.json
-
-
-# Fields that do not change results: a rerun may change them and still resume.
-_NOT_FINGERPRINTED = {BatchSettings: ("alexnet_weights",), RefineConfig: ("device",)}
-# The fields of each settings dataclass in the first fingerprint (version 1). A field added since then is left out
-# while it has the value that reproduces the behaviour from before it existed (its entry in _VALUE_BEFORE_FIELD, else
-# its default), so runs started before it still resume; any other value is part of the fingerprint like any field.
-_FINGERPRINT_V1_FIELDS = {
-    BatchSettings: ("dataset", "config", "decimate", "log_iterations"),
-    DatasetSpec: ("root", "split", "symmetric_obj_ids", "K", "depth_scale", "model_paths"),
-    RefineConfig: ("iters", "optimizer", "lr_rot", "lr_trans", "weights", "crop_size", "crop_scale", "geom_max_points",
-                   "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
-    LossWeights: ("mask", "ab", "ms_ssim", "perceptual", "geom"),
-}
-# Fields added after version 1 whose default is not the earlier behaviour: the value that is.
-_VALUE_BEFORE_FIELD = {RefineConfig: {"objective": "paper", "appearance": "on", "schedule": None,
-                                     "coarse_crop_size": None, "hypotheses": 1, "perceptual_size": None,
-                                     "coarse_perceptual": True}}
-
-
-# Fields whose value has no effect in some settings: the value in effect is fingerprinted (a coarse window size
-# without a schedule is never used, so a constant-step run resumes whatever it says).
-_VALUE_IN_EFFECT = {RefineConfig: {
-    "coarse_crop_size": lambda c: c.coarse_size_used,
-    # the perceptual term's settings matter only with the term (runs with its weight at 0 resume as before)
-    "perceptual_size": lambda c: c.perceptual_size if c.weights.perceptual > 0 else None,
-    "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
-}}
-
-
-def _field_default(f: dataclasses.Field):
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
-    return dataclasses.MISSING
-
-
-def _fingerprint(settings) -> dict:
-    """The fingerprinted fields of a settings dataclass, nested dataclasses as dicts (see ``_FINGERPRINT_V1_FIELDS``)."""
-    kind = type(settings)
-    doc = {}
-    for f in dataclasses.fields(settings):
-        in_effect = _VALUE_IN_EFFECT.get(kind, {}).get(f.name)
-        value = in_effect(settings) if in_effect else getattr(settings, f.name)
-        if f.name in _NOT_FINGERPRINTED.get(kind, ()):
-            continue
-        before = _VALUE_BEFORE_FIELD.get(kind, {}).get(f.name, _field_default(f))
-        if f.name not in _FINGERPRINT_V1_FIELDS.get(kind, ()) and value == before:
-            continue
-        doc[f.name] = _fingerprint(value) if dataclasses.is_dataclass(value) else value
-    return doc
+        match them to resume: :func:`poserefine.settings.compare_fingerprints`); each class's
+        ``fingerprint_history`` says which fields a record from an earlier version lacks."""
+        return fingerprint(self)
 
 
 def item_key(scene_id: int, im_id: int, obj_id: int, est_idx: int) -> str:
@@ -472,27 +426,12 @@ class BatchSummary:
         return sum(v for k, v in self.statuses.items() if k != "failed")
 
 
-def settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
-    """Dotted names of the settings that differ, with old and new values."""
-    out = []
-    for k in sorted(set(old) | set(new)):
-        a, b = old.get(k), new.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += settings_differences(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append(f"{prefix}{k}: {a} -> {b}")
-    return out
-
-
 def _check_run_settings(out_dir: Path, doc: dict, overwrite: bool) -> None:
     """Refuse ``out_dir`` when it holds a run with another fingerprint (unless ``overwrite``); write ``batch.json``."""
     path = out_dir / "batch.json"
     if path.exists() and not overwrite:
-        old = json.loads(path.read_text())
-        if old.get("fingerprint") != doc["fingerprint"]:
-            diff = settings_differences(old.get("fingerprint", {}), doc["fingerprint"])
-            raise InputError("out_dir", f"{out_dir} holds a run with other settings ({', '.join(diff)} differ); use "
-                                        "another output folder, or overwrite it to start over")
+        compare_fingerprints(json.loads(path.read_text()).get("fingerprint", {}), doc["fingerprint"], "out_dir",
+                             f"{out_dir} holds a run", "use another output folder, or overwrite it to start over")
     atomic_write_text(path, json.dumps(doc, indent=2, default=str) + "\n")
 
 

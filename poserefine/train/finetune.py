@@ -28,7 +28,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -38,12 +38,14 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..io.mesh import Mesh
-from ..losses import LOSS_TERMS, LossWeights, PerceptualLoss, SelfLoss, make_self_loss
+from ..losses import LOSS_TERMS, PerceptualLoss, SelfLoss, make_self_loss
 from ..model.checkpoint import network_from_checkpoint, read_checkpoint
 from ..model.network import Self6DNet
 from ..model.predict import Detection, predict_images
 from ..errors import InputError
+from ..settings import override, setting
 from ..model.loss import Stage1Loss, Stage1Weights
+from ..refine.config import ComparisonSettings
 from ..refine.window import ComparisonWindow, compare
 from ..render.mesh_data import cached_render_mesh
 from ..eval.network_eval import evaluate_network
@@ -61,19 +63,15 @@ _STEP_COLUMNS = ("step", "epoch", "lr", "detections")  # the iterations.csv colu
 
 
 @dataclass
-class FinetuneConfig(RunConfig):
+class FinetuneConfig(RunConfig, ComparisonSettings):
     """Stage-2 settings (the paper's: batch 3, RAdam + Lookahead, lr 1e-4, cosine decay after 72 %); the shared ones
-    are :class:`poserefine.train.runtime.RunConfig`'s.
+    are :class:`poserefine.train.runtime.RunConfig`'s, and the window, objective and L_self weights
+    :class:`poserefine.refine.config.ComparisonSettings`' (refinement's, keyword-only), with other defaults for
+    three of them: ``geom_max_points`` 1000, ``geom_extent`` 1 diameter (teacher-mask pixels on the background behind
+    the object would otherwise pull it backwards) and ``objective="paper"`` (Self6D's loss).
 
     Attributes:
         score_threshold: teacher detections below this score are not used.
-        crop_size, crop_scale: render/compare window (pixels) and its size relative to the M^P box.
-        weights: the L_self weights (the refinement's defaults).
-        geom_extent: L_geom keeps the observed points within this many object diameters of their median
-            (:func:`poserefine.losses.geometric.within_extent`): teacher-mask pixels on the background behind the
-            object would otherwise pull it backwards. None: every M^P point counts, as in the paper.
-        objective: the L_self variant (:data:`poserefine.losses.OBJECTIVES`), as in refinement; ``"paper"`` here by
-            default (Self6D's loss), ``aggregate`` is the renderer's unless the objective fixes it.
         max_eval_images: images of the evaluation split per evaluation (None: all).
         trainable: ``"all"`` (the paper) or ``"branches"``: only the ROI pose branches learn, the backbone, FPN and
             detector stay as in stage 1, so the rotation branch moves only by its own gradient and not with features
@@ -90,22 +88,23 @@ class FinetuneConfig(RunConfig):
     """
 
     out_dir: str = "finetune_out"
-    epochs: int = 10
-    batch_size: int = 3
-    score_threshold: float = 0.3
-    crop_size: int = 256
-    crop_scale: float = 1.5
-    weights: LossWeights = field(default_factory=LossWeights)
-    geom_max_points: int = 1000
-    geom_extent: float | None = 1.0
-    aggregate: str = "product"
+    epochs: int = setting(10, min=1, help="Passes over the training frames.")
+    batch_size: int = setting(3, min=1, help="Frames per step, over all processes.")
+    score_threshold: float = setting(0.3, help="Teacher detections used above this score.")
+    geom_max_points: int = override(ComparisonSettings, "geom_max_points", 1000)
+    geom_extent: float | None = override(ComparisonSettings, "geom_extent", 1.0)
     # Self6D's loss until fine-tuning with the unbiased objective has been measured
-    objective: str = "paper"
+    objective: str = override(ComparisonSettings, "objective", "paper")
     alexnet_weights: str | None = None
-    max_eval_images: int | None = 100
-    trainable: str = "all"
-    teacher: str = "direct"
-    self_weight: float = 0.0
+    max_eval_images: int | None = setting(100, help="Images of the evaluation split per evaluation.")
+    trainable: str = setting("all", option="train", choices=TRAINABLE,
+                             help="What learns: the whole network (the paper), or only the ROI pose branches on "
+                                  "stage-1 features.")
+    teacher: str = setting("direct", choices=TEACHERS,
+                           help="direct: L_self of the network's poses (the paper); refine: the refiner's poses of the "
+                                "teacher's detections that pass the confidence rule are pseudo-labels, learnt with "
+                                "stage 1's pose and mask losses (docs/network.md).")
+    self_weight: float = setting(0.0, min=0, help="--teacher refine: weight of L_self added to the pseudo-label losses.")
     pose_weight: float = Stage1Weights.pose
     mask_weight: float = Stage1Weights.mask
     jitter_shift: float = 0.1

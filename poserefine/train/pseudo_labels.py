@@ -74,10 +74,10 @@ from ..io.files import atomic_write_text, check_output_dir
 from ..io.pose_file import pose_from_json, pose_to_json
 from ..refine import RefineConfig
 from ..refine.confidence import MAX_GEOM_DIAMETERS, MIN_IOU
-from ..runs.batch import (BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch, settings_differences,
-                          shard_items, write_outputs)
+from ..runs.batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch, shard_items, write_outputs
 from ..runs.initial import predict_initial_poses
 from ..runs.records import InstanceRecord
+from ..settings import compare_fingerprints, settings_differences
 from .runtime import setup_distributed, torchrun_env
 
 __all__ = ["PseudoLabelConfig", "PseudoLabel", "PseudoLabelSet", "ACCEPTED_STATUSES", "accept", "build_pseudo_labels",
@@ -249,22 +249,10 @@ def _check_settings(cache: Path, fingerprint: dict, overwrite: bool) -> None:
     path = cache / SETTINGS
     if not path.exists():
         return
-    old = json.loads(path.read_text()).get("fingerprint", {})
-    if old == fingerprint:
-        return
     if not overwrite:
-        diff = settings_differences(_flat(old), _flat(fingerprint))
-        shown = ", ".join(diff[:4]) + (f" and {len(diff) - 4} more" if len(diff) > 4 else "")
-        raise InputError(cache, f"holds pseudo-labels made with other settings ({shown} differ); use another folder, "
-                                "or overwrite it to recompute them")
-
-
-def _flat(doc: dict, prefix: str = "") -> dict:
-    """Nested settings as ``{"a.b.c": value}`` (a difference is then named down to the setting)."""
-    out = {}
-    for k, v in doc.items():
-        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}": v})
-    return out
+        compare_fingerprints(json.loads(path.read_text()).get("fingerprint", {}), fingerprint, cache,
+                             "holds pseudo-labels made", "use another folder, or overwrite it to recompute them",
+                             max_shown=4)
 
 
 def _clear(cache: Path) -> None:

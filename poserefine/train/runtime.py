@@ -28,6 +28,7 @@ from ..errors import InputError
 from ..io.files import atomic_write_text
 from ..model.checkpoint import ObjectSet, read_checkpoint, save_checkpoint
 from ..refine.optim import make_optimizer
+from ..settings import setting
 from ..viz.curves import pyplot, save_figure
 
 __all__ = ["RunConfig", "TrainingRun", "lr_at", "parameter_groups", "setup_distributed", "torchrun_env", "epoch_loader",
@@ -55,12 +56,12 @@ class RunConfig:
     out_dir: str
     epochs: int
     batch_size: int
-    lr: float = 1e-4
+    lr: float = setting(1e-4, help="Initial learning rate (cosine decay after {decay_start} of the steps).")
     decay_start: float = 0.72
     optimizer: str = "radam_lookahead"
-    workers: int = 0
-    device: str = "cpu"
-    seed: int = 0
+    workers: int = setting(0, min=0, help="DataLoader worker processes.")
+    device: str = setting("cpu", help="Torch device (cpu, cuda).")
+    seed: int = setting(0, help="Seed (the torch seed, the epochs' shuffling, the per-step draws).")
     resume: bool = False
     stop_after: int | None = None
     # RAdam's first steps are un-normalised momentum SGD: the stage-1 pose term's gradient through the flattened-ROI
