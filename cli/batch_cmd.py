@@ -52,8 +52,7 @@ from .options import config_from_options, refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max_per_object, limit, shard, workers, threads, decimate,
-              symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, iters, schedule, coarse_size, hypotheses, perceptual_size, seed, optimizer,
-              disable, only, aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
+              symmetric, K_text, depth_scale, model_path, obj_id, log_iterations, overwrite, out_dir, **options) -> None:
     """Refine every initial estimate in DATASET (a BOP root or a plain folder, see docs/formats.md) and write OUT/results.csv.
 
     Each instance's record goes to OUT/instances/ as soon as it is done; running the same command again skips
@@ -62,6 +61,7 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     initial and refined poses (init_eval.md, results_eval.md). Exit code 1 when no instance succeeded.
     """
     out_dir = check_output_dir(out_dir)  # before anything is loaded or refined
+    config, alexnet_weights = config_from_options(options), options["alexnet_weights"]
     i, n = parse_shard(shard)
     sym_ids, _ = parse_symmetric_spec(symmetric, dataset)
     spec = DatasetSpec(
@@ -74,7 +74,7 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
         if init_path is not None:
             raise InputError("--init/--init-model", "give one of --init or --init-model")
         init_path, mask_dir, predicted = predict_initial_poses(init_model, ds, Path(out_dir) / "network",
-                                                               parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), device)
+                                                               parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects"), config.device)
         if predicted is not None:
             click.echo(f"network: {predicted['detections']} detections in {predicted['images']} images "
                        f"({predicted['seconds_per_image']:.2f} s per image)", err=True)
@@ -91,8 +91,6 @@ def batch_cmd(dataset, split, init_path, init_model, masks, scenes, objects, max
     items = shard_items(plan[:limit] if limit is not None else plan, i, n)
     if not items:
         raise InputError(init_path, f"no initial estimate matches a frame of {dataset} (split {split}, filters, shard {i}/{n})")
-    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance, schedule, coarse_size, hypotheses, perceptual_size)
     settings = BatchSettings(spec, config, decimate, None if alexnet_weights is None else str(alexnet_weights), log_iterations)
     run_info = {"argv": sys.argv, "init": str(init_path), "masks": masks, "shard": f"{i}/{n}"}
     click.echo(f"{len(items)} instances in {len({(t.scene_id, t.im_id) for t in items})} images"

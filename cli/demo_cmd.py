@@ -7,10 +7,11 @@ from pathlib import Path
 import click
 
 from poserefine.io.files import check_output_dir
-from poserefine.losses.objective import OBJECTIVES
+from poserefine.refine import RefineConfig
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_SEED, DEMO_TRANS_M, prepare_demo, refine_demo
 
 from .common import DEVICE, IterationBar, handle_errors, refinement_threads
+from .options import alexnet_option, setting_option
 
 
 @click.command("demo")
@@ -18,11 +19,10 @@ from .common import DEVICE, IterationBar, handle_errors, refinement_threads
               help="Output folder.")
 @click.option("--sample", type=click.Path(path_type=Path), default=None,
               help="BOP root of the sample (default: samples/ycbv-real of the checkout).")
-@click.option("--iters", type=click.IntRange(min=1), default=200, show_default=True, help="Optimisation steps.")
-@click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet weights for the perceptual term.")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
-@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="unbiased", show_default=True,
-              help="paper: Self6D's L_self exactly; unbiased: see `poserefine refine --help`.")
+@setting_option(RefineConfig, "iters", help="Most optimisation steps (a refinement stops once converged).")
+@alexnet_option()
+@setting_option(RefineConfig, "device", type=DEVICE)
+@setting_option(RefineConfig, "objective")
 @handle_errors
 def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Path | None, device: str,
              objective: str) -> None:

@@ -11,7 +11,6 @@ from click.core import ParameterSource
 from poserefine.io.files import check_output_dir
 from poserefine.io.bop import BopDataset
 from poserefine.errors import InputError
-from poserefine.losses import LOSS_TERMS, OBJECTIVES
 from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.runs.batch import DatasetSpec
@@ -19,8 +18,8 @@ from poserefine.train.finetune import FinetuneConfig, finetune
 from poserefine.train.pseudo_labels import PseudoLabelConfig, build_pseudo_labels
 
 from .common import DEVICE, handle_errors, parse_ids
-from .options import (GEOM_EXTENT, GEOM_EXTENT_HELP, config_from_options, prefixed_refine_options, prefixed_values,
-                      weights_from_options)
+from .options import (alexnet_option, config_from_options, loss_term_options, prefixed_refine_options, prefixed_values,
+                      settings_options, settings_values, weights_from_options)
 
 REFINE_PREFIX = "refine-"
 # only --teacher refine reads these (the refiner's options are --refine-*)
@@ -36,28 +35,13 @@ TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "label
 @click.option("--scenes", help="Only these scenes of --split (comma-separated).")
 @click.option("--eval-dataset", type=click.Path(path_type=Path), help="BOP root with ground truth for the curves (default: DATASET).")
 @click.option("--eval-split", help="Split with ground truth evaluated before training and after every epoch.")
-@click.option("--max-eval-images", type=int, default=100, show_default=True)
-@click.option("--epochs", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--batch-size", type=click.IntRange(min=1), default=3, show_default=True, help="Frames per step, over all processes.")
-@click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
-@click.option("--score-threshold", type=float, default=0.3, show_default=True, help="Teacher detections used above this score.")
-@click.option("--crop-size", type=int, default=256, show_default=True, help="Render/compare window, pixels (MS-SSIM needs >= 161).")
-@click.option("--geom-extent", type=GEOM_EXTENT, default="1.0", show_default=True, help=GEOM_EXTENT_HELP)
-@click.option("--train", "trainable", type=click.Choice(["all", "branches"]), default="all", show_default=True,
-              help="What learns: the whole network (the paper), or only the ROI pose branches on stage-1 features.")
-@click.option("--objective", type=click.Choice(list(OBJECTIVES)), default="paper", show_default=True,
-              help="L_self as in Self6D (paper) or the unbiased one of refinement.")
-@click.option("--disable", multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable).")
-@click.option("--only", multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable).")
-@click.option("--alexnet-weights", type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
-@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader worker processes.")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@settings_options(FinetuneConfig, "max_eval_images", "epochs", "batch_size", "lr", "score_threshold", "crop_size",
+                  "geom_extent", "trainable", "objective")
+@loss_term_options
+@alexnet_option()
+@settings_options(FinetuneConfig, "workers", "device", "seed", device=DEVICE)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
-@click.option("--teacher", type=click.Choice(["direct", "refine"]), default="direct", show_default=True,
-              help="direct: L_self of the network's poses (the paper); refine: the refiner's poses of the teacher's "
-                   "detections that pass the confidence rule are pseudo-labels, learnt with stage 1's pose and mask "
-                   "losses (docs/network.md).")
+@settings_options(FinetuneConfig, "teacher")
 @click.option("--pseudo-labels", type=click.Path(path_type=Path),
               help="--teacher refine: the pseudo-label cache (default OUT/pseudo_labels); reused when its settings "
                    "match, resumed when a pass was cut short.")
@@ -69,19 +53,17 @@ TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "label
 @click.option("--label-keep-flagged", is_flag=True,
               help="--teacher refine: do not reject refined poses the confidence flags (its thresholds assume good "
                    "masks; with the teacher's, use --label-loss-quantile instead: docs/network.md).")
-@click.option("--self-weight", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="--teacher refine: weight of L_self added to the pseudo-label losses.")
+@settings_options(FinetuneConfig, "self_weight")
 @click.option("--overwrite-labels", is_flag=True,
               help="--teacher refine: recompute a pseudo-label cache made with other settings instead of refusing it.")
 @click.option("--labels-only", is_flag=True,
               help="--teacher refine: make (or complete) the pseudo-labels and their quality table, then stop.")
-@prefixed_refine_options(REFINE_PREFIX, exclude=("alexnet-weights", "device"),
+@prefixed_refine_options(REFINE_PREFIX, exclude=("alexnet_weights", "device"),
                          help_prefix="Pseudo-label refiner: ")
 @handle_errors
-def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, max_eval_images, epochs, batch_size,
-                 lr, score_threshold, crop_size, geom_extent, trainable, objective, disable, only, alexnet_weights,
-                 workers, device, seed, resume, teacher, pseudo_labels, refine_workers, label_loss_quantile,
-                 label_keep_flagged, self_weight, overwrite_labels, labels_only, **refine) -> None:
+def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, disable, only, alexnet_weights,
+                 resume, pseudo_labels, refine_workers, label_loss_quantile, label_keep_flagged, overwrite_labels,
+                 labels_only, **options) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT (Self6D stage 2).
 
     --teacher direct (the paper): a frozen copy of the stage-1 network gives the boxes and visible masks M^P; the
@@ -93,6 +75,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     curves.png. Several GPUs or machines: torchrun --nproc_per_node N -m poserefine.cli.main finetune ...
     """
     ctx = click.get_current_context()
+    teacher = options["teacher"]
     if teacher == "direct":
         for param in ctx.command.params:
             if (param.name in TEACHER_ONLY or param.name.startswith("refine_")) \
@@ -112,20 +95,18 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     eval_set = None
     if eval_split:
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
-    cfg = FinetuneConfig(out_dir=str(out_dir), epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
-                         resume=resume, score_threshold=score_threshold, crop_size=crop_size,
-                         geom_extent=geom_extent, trainable=trainable, objective=objective,
-                         weights=weights_from_options(disable, only), max_eval_images=max_eval_images, workers=workers,
-                         alexnet_weights=str(alexnet_weights) if alexnet_weights else None, teacher=teacher,
-                         self_weight=self_weight)
+    cfg = FinetuneConfig(out_dir=str(out_dir), resume=resume, weights=weights_from_options(disable, only),
+                         alexnet_weights=str(alexnet_weights) if alexnet_weights else None,
+                         **settings_values(FinetuneConfig, options))
+    device = cfg.device
     log = lambda s: click.echo(s, err=True)  # noqa: E731
     train_set = frames
     if teacher == "refine":
         symmetric = tuple(o for o, sym in zip(obj_ids, doc["objects"]["symmetric"]) if sym)
         labels = build_pseudo_labels(
             PseudoLabelConfig(str(stage1), DatasetSpec(str(dataset), split, symmetric),
-                              config_from_options(**prefixed_values(REFINE_PREFIX, refine), device=device),
-                              score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
+                              config_from_options({**prefixed_values(REFINE_PREFIX, options), "device": device}),
+                              cfg.score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
                               alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile,
                               keep_flagged=label_keep_flagged),
             pseudo_labels, workers=refine_workers, overwrite=overwrite_labels, log=log)

@@ -1,4 +1,6 @@
-"""Options shared by the commands that run the refiner (refine, batch, study), and their translation to a config."""
+"""Options built from the settings dataclasses (:mod:`poserefine.settings`): an option's flag, default, choices or
+range and help are its field's, so none of them is written here; and the refinement loop's options (refine, batch,
+study, finetune's ``--refine-*``), read back into a :class:`RefineConfig` by :func:`config_from_options`."""
 
 from __future__ import annotations
 
@@ -10,87 +12,73 @@ import click
 
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
-from poserefine.losses.objective import OBJECTIVES
-from poserefine.refine.hypotheses import MAX_HYPOTHESES
-from poserefine.refine.optim import OPTIMIZERS
-from poserefine.refine.config import APPEARANCE_MODES
-from poserefine.refine.schedule import StepSchedule
+from poserefine.settings import Setting, default_of, has_setting, help_text, setting_of
 
 from .common import DEVICE
 
 
-class GeomExtentType(click.ParamType):
-    """``--geom-extent``: a positive multiple of the object diameter, or ``none``."""
+class NumberOrNone(click.ParamType):
+    """A number in a setting's range, or its word for None (``--geom-extent``: diameters, or ``none``)."""
 
-    name = "diameters|none"
+    def __init__(self, spec: Setting):
+        self.spec = spec
+        self.name = f"{spec.unit}|{spec.none_as}"
 
     def convert(self, value, param, ctx):
         if value is None or isinstance(value, float):
             return value
-        if str(value).strip().lower() == "none":
+        if str(value).strip().lower() == self.spec.none_as:
             return None
         try:
-            extent = float(value)
+            number = float(value)
         except ValueError:
-            self.fail(f"expected a number of diameters or 'none', got {value!r}", param, ctx)
-        if not extent > 0:
-            self.fail(f"must be positive or 'none', got {value!r}", param, ctx)
-        return extent
+            self.fail(f"expected a number of {self.spec.unit} or {self.spec.none_as!r}, got {value!r}", param, ctx)
+        low = self.spec.min
+        if low is not None and not (number > low if self.spec.min_open else number >= low):
+            bound = "positive" if low == 0 and self.spec.min_open else f"{'above' if self.spec.min_open else 'at least'} {low:g}"
+            self.fail(f"must be {bound} or {self.spec.none_as!r}, got {value!r}", param, ctx)
+        return number
 
 
-GEOM_EXTENT = GeomExtentType()
-GEOM_EXTENT_HELP = ("L_geom uses the observed points within this many object diameters of their median (drops M^P "
-                    "pixels on a background behind the object); 'none': all of them, as in the paper.")
+def _option_type(spec: Setting, default):
+    """The click type of a setting: a choice, a number or its word for None, a range (which accepts a numeric
+    ``none_as`` below it: values in between are the dataclass's to refuse), or None (click's, from the default)."""
+    if spec.names is not None:
+        return click.Choice(list(spec.names))
+    if isinstance(spec.none_as, str):
+        return NumberOrNone(spec)
+    if spec.min is None and spec.max is None:
+        return None
+    numeric_none = spec.none_as if isinstance(spec.none_as, (int, float)) and not isinstance(spec.none_as, bool) else None
+    low = spec.min if numeric_none is None else numeric_none
+    open_low = spec.min_open and numeric_none is None
+    if isinstance(default, int) and not isinstance(default, float):
+        return click.IntRange(min=low, max=spec.max, min_open=open_low)
+    return click.FloatRange(min=low, max=spec.max, min_open=open_low)
 
 
-def _refine_option_list(prefix: str = "", exclude: tuple[str, ...] = (), help_prefix: str = "") -> list:
-    """The refinement loop's options (``--<prefix><name>``, parameters ``<prefix>_<name>``), but the ``exclude``d
-    names; ``help_prefix`` starts every help text."""
-    specs = [
-        ("iters", dict(type=click.IntRange(min=1), default=200, show_default=True,
-                       help="Most optimisation steps (with --schedule converge a refinement stops once converged).")),
-        ("schedule", dict(type=click.Choice(["converge", "constant"]), default="converge", show_default=True,
-                          help="converge: a hypothesis's step shrinks when its mean loss stops falling, and it stops "
-                               "once the step is small; constant: constant steps for exactly --iters steps.")),
-        ("coarse-size", dict(type=click.IntRange(min=0), default=RefineConfig.coarse_crop_size, show_default=True,
-                             help="With --schedule converge, each start first compares in the same window at this many "
-                                  "pixels a side and moves to the 256 px window at its first plateau (1.1-1.9x faster "
-                                  "at the same recall); 0: the 256 px window throughout.")),
-        ("hypotheses", dict(type=click.IntRange(1, MAX_HYPOTHESES), default=RefineConfig.hypotheses, show_default=True,
-                            help="Starts derived from the initial pose (re-centred on M^P, turned 45 deg about the "
-                                 "camera axes, flipped about the object's axes), refined together, the worse half "
-                                 "pruned every 16 iterations; the lowest loss wins. 1: the initial pose alone "
-                                 "(1.3-1.9x faster; fails more often from starts 30-60 deg off; study always uses "
-                                 "1).")),
-        ("seed", dict(type=int, default=0, show_default=True, help="Seed (point subsampling).")),
-        ("optimizer", dict(type=click.Choice(list(OPTIMIZERS)), default="adam", show_default=True,
-                           help="adam: about half the steps of radam_lookahead (Self6D's) with the converge "
-                                "schedule.")),
-        ("disable", dict(multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable).")),
-        ("only", dict(multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable).")),
-        ("aggregate", dict(type=click.Choice(["product", "nearest"]), default="product", show_default=True,
-                           help="Soft silhouette: DIB-R's product over contour edges, or the nearest edge only (keeps "
-                                "RGB-only refinement from drifting away along z).")),
-        ("objective", dict(type=click.Choice(list(OBJECTIVES)), default="unbiased", show_default=True,
-                           help="paper: Self6D's L_self exactly; unbiased: M^P softened like the render and, with "
-                                "depth, occluded rendered pixels left out (its minimum stays at the true pose on real "
-                                "frames).")),
-        ("appearance", dict(type=click.Choice(list(APPEARANCE_MODES)), default="auto", show_default=True,
-                            help="auto: a mesh without colours or texture switches L_ab, L_ms-ssim and L_perceptual "
-                                 "off; on: compare its flat render all the same.")),
-        ("geom-extent", dict(type=GEOM_EXTENT, default="none", show_default=True, help=GEOM_EXTENT_HELP)),
-        ("alexnet-weights", dict(type=click.Path(path_type=Path),
-                                 help="ImageNet AlexNet state dict for the perceptual term.")),
-        ("perceptual-size", dict(type=click.IntRange(min=0), default=RefineConfig.perceptual_size, show_default=True,
-                                 help="L_perceptual compares both images averaged down to this many pixels a side, "
-                                      "in the full-size window only (AlexNet costs a tenth of its time at 256 px); "
-                                      "0: at the window's resolution.")),
-        ("device", dict(type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")),
-    ]
-    names = "|".join(name for name, _ in specs)
-    # the help texts name the options by their flags: the prefixed ones where prefixed
-    texts = {name: help_prefix + re.sub(rf"--({names})\b", rf"--{prefix}\1", kw["help"]) for name, kw in specs}
-    return [click.option(f"--{prefix}{name}", **{**kw, "help": texts[name]}) for name, kw in specs if name not in exclude]
+def option_flag(cls: type, name: str) -> str:
+    """The flag of the field ``name`` of ``cls``, without dashes in front (``coarse-size``)."""
+    return setting_of(cls, name).option or name.replace("_", "-")
+
+
+def setting_option(cls: type, name: str, prefix: str = "", help_prefix: str = "", rename: dict | None = None,
+                   **overrides):
+    """A click option for the field ``name`` of the settings dataclass ``cls``: ``--<prefix><flag>``, parameter
+    ``<prefix>_<name>``, its default (shown), choices or range and help (``help_prefix`` first; the flags named in
+    ``rename`` replaced, for prefixed groups); ``overrides``: click's keywords where the CLI needs its own (a type
+    such as the device's)."""
+    spec = setting_of(cls, name)
+    default = default_of(cls, name)
+    text = help_text(cls, name)
+    for old, new in (rename or {}).items():
+        text = re.sub(rf"--{re.escape(old)}\b", f"--{new}", text)
+    kw = {"default": spec.token(default), "show_default": True, "help": help_prefix + text}
+    option_type = _option_type(spec, default)
+    if option_type is not None:
+        kw["type"] = option_type
+    kw.update(overrides)
+    return click.option(f"--{prefix}{option_flag(cls, name)}", f"{prefix.replace('-', '_')}{name}", **kw)
 
 
 def _apply(options: list, fn):
@@ -99,16 +87,65 @@ def _apply(options: list, fn):
     return fn
 
 
+# options that are not a field: the loss terms (RefineConfig.weights) and AlexNet's weights (the Refiner's)
+WEIGHT_OPTIONS = {
+    "disable": dict(multiple=True, type=click.Choice(LOSS_TERMS), help="Switch a loss term off (repeatable)."),
+    "only": dict(multiple=True, type=click.Choice(LOSS_TERMS), help="Use only these loss terms (repeatable)."),
+}
+ALEXNET_OPTION = dict(type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
+# the refinement loop's options in --help order: RefineConfig's fields and the two above
+REFINE_OPTIONS = ("iters", "schedule", "coarse_crop_size", "hypotheses", "seed", "optimizer", "disable", "only",
+                  "aggregate", "objective", "appearance", "geom_extent", "alexnet_weights", "perceptual_size", "device")
+REFINE_FIELDS = tuple(n for n in REFINE_OPTIONS if n not in WEIGHT_OPTIONS and n != "alexnet_weights")
+_TYPES = {"device": DEVICE}  # the CLI's own types (the device's lists what torch can use)
+
+
+def weight_options(prefix: str = "", help_prefix: str = "") -> list:
+    """``--disable`` and ``--only`` (prefixed), read back with :func:`weights_from_options`."""
+    return [click.option(f"--{prefix}{name}", **{**kw, "help": help_prefix + kw["help"]})
+            for name, kw in WEIGHT_OPTIONS.items()]
+
+
+def loss_term_options(fn):
+    """A decorator adding :func:`weight_options`."""
+    return _apply(weight_options(), fn)
+
+
+def alexnet_option(prefix: str = "", help_prefix: str = ""):
+    return click.option(f"--{prefix}alexnet-weights", **{**ALEXNET_OPTION, "help": help_prefix + ALEXNET_OPTION["help"]})
+
+
+def _refine_option_list(prefix: str = "", exclude: tuple[str, ...] = (), help_prefix: str = "") -> list:
+    """The refinement loop's options (``--<prefix><flag>``, parameters ``<prefix>_<name>``), but the ``exclude``d
+    names; ``help_prefix`` starts every help text, which names the options by their (prefixed) flags."""
+    flags = {n: option_flag(RefineConfig, n) for n in REFINE_FIELDS}
+    rename = {flag: prefix + flag for flag in [*flags.values(), *WEIGHT_OPTIONS, "alexnet-weights"]} if prefix else None
+    weights = dict(zip(WEIGHT_OPTIONS, weight_options(prefix, help_prefix)))
+    options = []
+    for name in REFINE_OPTIONS:
+        if name in exclude:
+            continue
+        if name in weights:
+            options.append(weights[name])
+        elif name == "alexnet_weights":
+            options.append(alexnet_option(prefix, help_prefix))
+        else:
+            extra = {"type": _TYPES[name]} if name in _TYPES else {}
+            options.append(setting_option(RefineConfig, name, prefix, help_prefix, rename, **extra))
+    return options
+
+
 def refine_options(fn):
-    """The refinement loop's options: iterations, seed, optimiser, loss terms, silhouette, geometric extent, weights,
-    device."""
+    """The refinement loop's options: iterations, schedule, starts, seed, optimiser, loss terms, silhouette,
+    objective, appearance, geometric extent, perceptual size, device; read them back with
+    :func:`config_from_options`."""
     return _apply(_refine_option_list(), fn)
 
 
 def prefixed_refine_options(prefix: str, exclude: tuple[str, ...], help_prefix: str):
-    """A decorator adding the refinement loop's options as ``--<prefix><name>`` (e.g. ``--refine-iters`` for a command
-    whose own ``--iters`` means something else), but the ``exclude``d ones; read them back with
-    :func:`prefixed_values`."""
+    """A decorator adding the refinement loop's options as ``--<prefix><flag>`` (e.g. ``--refine-iters`` for a command
+    whose own ``--iters`` means something else), but the ``exclude``d ones (by name: ``"alexnet_weights"``); read
+    them back with :func:`prefixed_values`."""
     return functools.partial(_apply, _refine_option_list(prefix, exclude, help_prefix))
 
 
@@ -125,13 +162,20 @@ def weights_from_options(disable: tuple[str, ...], only: tuple[str, ...]) -> Los
     return w.without(*disable) if disable else w
 
 
-def config_from_options(iters: int, seed: int, optimizer: str, disable, only, aggregate: str, device: str,
-                        geom_extent: float | None = None, objective: str = "unbiased", appearance: str = "auto",
-                        schedule: str = "converge", coarse_size: int = RefineConfig.coarse_crop_size,
-                        hypotheses: int = RefineConfig.hypotheses,
-                        perceptual_size: int | None = RefineConfig.perceptual_size) -> RefineConfig:
-    return RefineConfig(iters=iters, seed=seed, optimizer=optimizer, weights=weights_from_options(disable, only),
-                        device=device, aggregate=aggregate, geom_extent=geom_extent, objective=objective,
-                        appearance=appearance, schedule=StepSchedule() if schedule == "converge" else None,
-                        coarse_crop_size=coarse_size or None, hypotheses=hypotheses,
-                        perceptual_size=perceptual_size or None)
+def config_from_options(values: dict) -> RefineConfig:
+    """The :class:`RefineConfig` of the refinement loop's option values (a command's parameters by name; any other
+    is ignored, a missing field keeps its default)."""
+    fields = {n: setting_of(RefineConfig, n).value(values[n]) for n in REFINE_FIELDS if n in values}
+    return RefineConfig(**fields, weights=weights_from_options(values.get("disable", ()), values.get("only", ())))
+
+
+def settings_options(cls: type, *names: str, **types):
+    """A decorator adding the options of the fields ``names`` of ``cls`` (in that order); ``types``: the CLI's own
+    type of a field, by name."""
+    return functools.partial(_apply, [setting_option(cls, n, **({"type": types[n]} if n in types else {}))
+                                      for n in names])
+
+
+def settings_values(cls: type, values: dict) -> dict:
+    """The values of ``cls``'s options among a command's ``values``, as its fields' values by name."""
+    return {n: setting_of(cls, n).value(v) for n, v in values.items() if has_setting(cls, n)}

@@ -44,8 +44,7 @@ from .options import config_from_options, refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_units, decimate, init_path, init_model, obj_id,
-               im_id, scene_id, mask_path, gt_path, symmetric, iters, schedule, coarse_size, hypotheses, perceptual_size, seed, optimizer, disable, only,
-               aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
+               im_id, scene_id, mask_path, gt_path, symmetric, out_dir, **options) -> None:
     """Refine the pose of MODEL in one frame by minimising L_self, starting from --init (or the network of --init-model).
 
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
@@ -54,6 +53,8 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     refinement_threads()
     # everything that needs no loading is checked first: a bad option fails at once, not after the optimisation
     out_dir = check_output_dir(out_dir)
+    config = config_from_options(options)
+    device = config.device
     if (K_text is None) == (camera is None):
         raise InputError("--K/--camera", "give exactly one of --K or --camera")
     if (init_path is None) == (init_model is None):
@@ -79,10 +80,8 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         gt = GroundTruth(gt_pose, symmetric)
     notes = check_inputs(mesh, init, frame.K, frame.width, frame.height, frame.depth, depth_path or "depth",
                          list(frame.notes))
-    config = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance, schedule, coarse_size, hypotheses, perceptual_size)
-    perceptual = PerceptualLoss(alexnet_weights) if config.weights.perceptual > 0 else None
-    with IterationBar(iters + 1) as bar:
+    perceptual = PerceptualLoss(options["alexnet_weights"]) if config.weights.perceptual > 0 else None
+    with IterationBar(config.iters + 1) as bar:
         result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
     paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device,
                                  input_notes=notes)

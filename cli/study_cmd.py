@@ -47,7 +47,7 @@ def parse_perturbation(text: str) -> tuple[float, float]:
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
 @handle_errors
 def study_cmd(datasets, split, init_path, perturb, n, ablate, masks, objects, symmetric, decimate, workers, threads,
-              iters, schedule, coarse_size, hypotheses, perceptual_size, seed, optimizer, disable, only, aggregate, objective, appearance, geom_extent, alexnet_weights, device, out_dir) -> None:
+              out_dir, **options) -> None:
     """Optimise L_self on each of N instances of DATASETS (BOP roots with ground truth) and record, per iteration,
     the mean and spread of L_self, each term, rotation / translation error and ADD(-S) recall.
 
@@ -61,9 +61,9 @@ def study_cmd(datasets, split, init_path, perturb, n, ablate, masks, objects, sy
         sym_ids, _ = parse_symmetric_spec(symmetric, root)
         specs.append(DatasetSpec(root=str(root), split=split, symmetric_obj_ids=tuple(sym_ids)))
     rot, trans = parse_perturbation(perturb)
-    study = StudyConfig(n=n, perturb_rot_deg=rot, perturb_trans_mm=trans, seed=seed, ablate=ablate, masks=masks)
-    base = config_from_options(iters, seed, optimizer, disable, only, aggregate, device, geom_extent, objective,
-                                 appearance, schedule, coarse_size, hypotheses, perceptual_size)
+    base = config_from_options(options)
+    study = StudyConfig(n=n, perturb_rot_deg=rot, perturb_trans_mm=trans, seed=base.seed, ablate=ablate, masks=masks)
+    alexnet_weights = options["alexnet_weights"]
     res = run_study(specs, base, study, out_dir, init_csv=init_path, obj_ids=parse_ids(objects, "--objects"),
                     decimate=decimate, alexnet_weights=None if alexnet_weights is None else str(alexnet_weights),
                     workers=workers, threads=threads)

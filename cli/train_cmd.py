@@ -13,6 +13,7 @@ from poserefine.train import TrainConfig, train
 from poserefine.data.loading import open_pose_dataset
 
 from .common import DEVICE, handle_errors, parse_ids
+from .options import settings_options
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -39,15 +40,13 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--freeze-stages", type=int, default=3, show_default=True, help="Backbone stages frozen (stem, layer1, layer2).")
 @click.option("--epochs", type=click.IntRange(min=1), default=8, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=12, show_default=True, help="Images per step, over all processes.")
-@click.option("--lr", type=float, default=1e-4, show_default=True, help="Initial learning rate (cosine decay after 72%).")
+@settings_options(TrainConfig, "lr")
 @click.option("--image-size", help="Resize images to WxH (K scaled to match), e.g. 320x240.")
 @click.option("--roi-size", type=int, default=32, show_default=True, help="ROI-Align output side (mask resolution).")
 @click.option("--branch-channels", type=int, default=128, show_default=True, help="Width of the pose and mask branches.")
 @click.option("--no-augment", is_flag=True, help="Switch the photometric augmentation off.")
 @click.option("--max-val-images", type=int, default=200, show_default=True, help="Held-out images per evaluation.")
-@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader worker processes.")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@settings_options(TrainConfig, "workers", "device", "seed", device=DEVICE)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @handle_errors
 def train_cmd(dataset_root, out_dir, split, val_split, objects, backbone, backbone_weights, freeze_stages, epochs,
