@@ -354,6 +354,28 @@ def _check_resumed_teacher(run: TrainingRun, cfg: FinetuneConfig) -> None:
                                         "teacher, or use another output folder")
 
 
+def _run_epoch(run: TrainingRun, epoch: int, step: Callable[[int, object, float], dict], board: "_Board",
+               terms_logged: tuple[str, ...]) -> dict[str, float]:
+    """One epoch of fine-tuning steps: each step's row logged (history, board, progress); returns the mean of each
+    loss column over the steps that used a detection."""
+    sums: dict[str, float] = {}
+    counted = 0
+    for it, batch in enumerate(run.loader):
+        lr = run.schedule_lr()
+        rec = step(epoch, batch, lr)
+        run.history["iterations"].append(rec)
+        if rec["detections"]:
+            counted += 1
+            for k, v in rec.items():
+                if k not in _STEP_COLUMNS:  # "total", then the terms
+                    sums[k] = sums.get(k, 0.0) + v
+        board.scalars("train", {k: v for k, v in rec.items() if k not in ("step", "epoch")}, run.step)
+        run.progress(epoch, it, lr, f"detections {rec['detections']} "
+                     + " ".join(f"{k} {v:.4f}" for k, v in rec.items()
+                                if k in terms_logged and isinstance(v, float)))
+    return {k: v / max(counted, 1) for k, v in sums.items()}
+
+
 def finetune(
     cfg: FinetuneConfig,
     stage1: str | Path,
@@ -398,26 +420,15 @@ def finetune(
 
     if run.is_main and not run.history["epochs"]:
         run.history["epochs"].append(evaluate_now(0, {"epoch": 0, "step": 0}))
+    def step(epoch: int, batch, lr: float) -> dict:
+        if direct:
+            return _finetune_step(run, model, teacher, batch, meshes, loss, cfg, epoch, lr)
+        return _pseudo_label_step(run, model, net, batch, crit, meshes, loss, cfg, epoch, lr)
+
     for epoch in run.epochs():
-        sums: dict[str, float] = {}
-        counted, t0 = 0, time.perf_counter()
-        for it, batch in enumerate(run.loader):
-            lr = run.schedule_lr()
-            if direct:
-                rec = _finetune_step(run, model, teacher, batch, meshes, loss, cfg, epoch, lr)
-            else:
-                rec = _pseudo_label_step(run, model, net, batch, crit, meshes, loss, cfg, epoch, lr)
-            run.history["iterations"].append(rec)
-            if rec["detections"]:
-                counted += 1
-                for k, v in rec.items():
-                    if k not in _STEP_COLUMNS:  # "total", then the terms
-                        sums[k] = sums.get(k, 0.0) + v
-            board.scalars("train", {k: v for k, v in rec.items() if k not in ("step", "epoch")}, run.step)
-            run.progress(epoch, it, lr, f"detections {rec['detections']} "
-                         + " ".join(f"{k} {v:.4f}" for k, v in rec.items()
-                                    if k in terms_logged and isinstance(v, float)))
-        row = run.epoch_row(epoch, t0, {k: v / max(counted, 1) for k, v in sums.items()})
+        t0 = time.perf_counter()
+        means = _run_epoch(run, epoch, step, board, terms_logged)
+        row = run.epoch_row(epoch, t0, means)
         if run.is_main:
             run.history["epochs"].append(evaluate_now(epoch + 1, row))
             run.save_epoch(epoch, net, objects, {"finetune_config": cfg.to_dict(), "stage1": str(stage1)},
