@@ -4,7 +4,7 @@
 # appears in the log its paragraph links to.
 #
 #   scripts/readme_evidence.sh                 # all, back to back (about 40 min on the project's 2-core CPU)
-#   scripts/readme_evidence.sh demo speed      # some: demo accuracy stay rgb speed
+#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy stay rgb speed
 #
 # Run the timing steps (demo, speed) with nothing else busy on the machine: their logs note the load.
 set -euo pipefail
@@ -15,13 +15,18 @@ E=docs/evidence/readme
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
 STEPS=("$@")
-[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo accuracy stay rgb speed)
+[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy stay rgb speed)
 
 for step in "${STEPS[@]}"; do
     case $step in
     demo)  # the Quickstart's first command as a user runs it (a second run: the compiled loops are cached), timed whole
         .venv/bin/poserefine demo --out "$TMP/demo_first" >/dev/null 2>&1
         "${RECORD[@]}" $E/demo.log -- .venv/bin/poserefine demo --out "$TMP/demo" ;;
+    fresh)  # the Quickstart's two steps in a fresh clone: the first demo of a new checkout compiles the loops
+        git clone -q . "$TMP/clone"
+        (cd "$TMP/clone" && ./scripts/setup.sh >/dev/null \
+            && .venv/bin/python scripts/record.py log -- .venv/bin/poserefine demo --out out/demo)
+        cp "$TMP/clone/log" $E/demo_fresh_clone.log ;;
     accuracy)  # precision from small starts, the basin from large ones, against ICP from the same starts
         OMP_NUM_THREADS=1 "${RECORD[@]}" $E/accuracy.log -- "$PY" benchmarks/refine_accuracy.py --n 20 \
             --levels small,medium,large --variants default,paper,k1,icp --out $E/accuracy.json ;;
@@ -39,6 +44,6 @@ for step in "${STEPS[@]}"; do
             --obj 21 --perceptual
         # a second run: the spread from one run to the next on this machine
         "${RECORD[@]}" $E/speed_run2.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default ;;
-    *) echo "unknown step $step (demo accuracy stay rgb speed)" >&2; exit 2 ;;
+    *) echo "unknown step $step (demo fresh accuracy stay rgb speed)" >&2; exit 2 ;;
     esac
 done
