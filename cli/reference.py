@@ -28,8 +28,8 @@ def cli_reference() -> str:
     settings = {"terminal_width": 110, "max_content_width": 110, **cli.context_settings}
     root_ctx = click.Context(cli, info_name="poserefine", **settings)
     parts.append("```text\n$ poserefine --help\n" + cli.get_help(root_ctx).rstrip() + "\n```")
-    for name in sorted(cli.commands):
-        cmd = cli.commands[name]
+    for name in cli.list_commands(root_ctx):
+        cmd = cli.get_command(root_ctx, name)
         ctx = click.Context(cmd, info_name=name, parent=root_ctx, **settings)
         parts.append(f"## `poserefine {name}`\n\n```text\n$ poserefine {name} --help\n" + cmd.get_help(ctx).rstrip() + "\n```")
     return "\n\n".join(parts)
