@@ -70,7 +70,8 @@ class LazyGroup(click.Group):
         """The command list of ``--help``, from :data:`SUMMARIES` (as click would shorten each command's help)."""
         names = self.list_commands(ctx)
         limit = formatter.width - 6 - max(len(name) for name in names)
-        rows = [(name, click.utils.make_default_short_help(SUMMARIES[name], limit)) for name in names]
+        # a stand-in command with the summary as its help shortens it as the real one would be
+        rows = [(name, click.Command(name, help=SUMMARIES[name]).get_short_help_str(limit)) for name in names]
         with formatter.section("Commands"):
             formatter.write_dl(rows)
 
