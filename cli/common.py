@@ -1,4 +1,5 @@
-"""Shared CLI plumbing: turning library input errors into one-line messages and a non-zero exit code."""
+"""Shared CLI plumbing: turning library input errors into one-line messages and a non-zero exit code, and Ctrl-C
+into exit 130."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import warnings
 
 import click
 
+from poserefine import interrupt
 from poserefine.errors import InputError
 
 
@@ -75,17 +77,55 @@ def error_line(exc: InputError) -> str:
     return f"error: {exc}"
 
 
+INTERRUPTED = 130  # the shell's code for a process stopped by SIGINT (128 + 2)
+
+
+def interrupted() -> None:
+    """Say ``interrupted`` on stderr and exit with code 130."""
+    click.echo("interrupted", err=True)
+    _forget_unhandled_interrupt()
+    sys.exit(INTERRUPTED)
+
+
+def _forget_unhandled_interrupt() -> None:
+    """Clear CPython's note of an unhandled KeyboardInterrupt (``_Py_UnhandledKeyboardInterrupt``), set by some
+    Python code run from C even when the interrupt is handled later: once set, the interpreter ends itself by SIGINT
+    at exit instead of with our exit code (seen when Ctrl-C landed while the demo set up its loss: 2 of 14 runs;
+    where it is set was not traced)."""
+    try:
+        import ctypes
+
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
+    except (ImportError, AttributeError, ValueError):  # not CPython, or a version without it: SIGINT it is
+        pass
+
+
 def handle_errors(fn):
-    """Decorator: report :class:`InputError` as ``error: <file or flag>: <problem>`` on stderr and exit with code 2."""
+    """Decorator: report :class:`InputError` as ``error: <file or flag>: <problem>`` on stderr and exit with code 2;
+    on Ctrl-C say ``interrupted`` and exit with code 130.
+
+    While the command runs, SIGINT also records the interrupt (:func:`poserefine.interrupt.handling_sigint`), so
+    that one swallowed inside a native callback (numba compiling the loops) still stops the run before anything is
+    moved into place (:mod:`poserefine.io.files`), and the command still exits with 130.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         warnings.showwarning = _show_warning
-        try:
-            return fn(*args, **kwargs)
-        except InputError as exc:
-            click.echo(error_line(exc), err=True)
-            sys.exit(2)
+        with interrupt.handling_sigint():  # (cli.main's group says "interrupted" for a Ctrl-C outside it)
+            try:
+                result = fn(*args, **kwargs)
+                interrupt.check()  # an interrupt swallowed after the last file was published
+                return result
+            except KeyboardInterrupt:
+                interrupted()
+            except Exception as exc:
+                if interrupt.requested():  # an error that follows from a swallowed Ctrl-C (numba's compile left
+                    interrupted()          # without its object code: RuntimeError "no compiled object yet")
+                if not isinstance(exc, InputError):
+                    raise
+                click.echo(error_line(exc), err=True)
+                sys.exit(2)
 
     return wrapper
 
@@ -109,6 +149,7 @@ class IterationBar:
         self.bar = tqdm(total=total, desc=desc, unit="it", leave=False, file=sys.stderr)
 
     def __call__(self, it: int) -> None:
+        interrupt.check()  # stop at once after a Ctrl-C that the compiler of the loops swallowed
         self.bar.update(1)
 
     def __enter__(self) -> "IterationBar":

@@ -66,6 +66,15 @@ class LazyGroup(click.Group):
         module, attribute = COMMANDS[name]
         return getattr(importlib.import_module(f"{__package__}.{module}"), attribute)
 
+    def invoke(self, ctx: click.Context):
+        """Run the command; Ctrl-C before the command took over (while its module loads) exits with 130 too, as
+        ``handle_errors`` makes it do while the command runs (click would say ``Aborted!`` and exit with 1)."""
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            ctx.exit(130)
+
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         """The command list of ``--help``, from :data:`SUMMARIES` (as click would shorten each command's help)."""
         names = self.list_commands(ctx)

@@ -4,7 +4,9 @@ A reader never sees a half-written output and a killed run never leaves one: eve
 name beside it, flushed to disk (fsync) and renamed into place. A run with several outputs writes them all into a
 hidden staging folder first and moves them into place only once every one is written (:func:`staged_outputs`), so
 a run that fails leaves the previous results complete and untouched. Files get the mode ``0666 & ~umask``, like
-any file a program creates (``mkstemp`` alone would leave them ``0600``, unreadable for colleagues).
+any file a program creates (``mkstemp`` alone would leave them ``0600``, unreadable for colleagues). Once the CLI
+has seen Ctrl-C (:mod:`poserefine.interrupt`), nothing more is moved into place: a KeyboardInterrupt is raised
+instead, also where the first one was swallowed on the way.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from .. import interrupt
 from ..errors import InputError
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_write_image", "staged_outputs", "check_output_dir",
@@ -34,7 +37,9 @@ def file_mode() -> int:
 
 
 def _publish(tmp: str | Path, path: Path) -> None:
-    """Give ``tmp`` the creation mode, flush it to disk and rename it over ``path``."""
+    """Give ``tmp`` the creation mode, flush it to disk and rename it over ``path``; KeyboardInterrupt instead once
+    the CLI has seen Ctrl-C."""
+    interrupt.check()
     os.chmod(tmp, file_mode())
     fd = os.open(tmp, os.O_RDONLY)
     try:
@@ -127,13 +132,16 @@ def staged_outputs(out_dir: str | Path, source: str = "out_dir") -> Iterator[Pat
     (each file renamed into place) only when the block finishes without an error.
 
     On an error the staging folder is deleted and ``out_dir`` is left as it was: an earlier result in it stays
-    complete. Files already in ``out_dir`` that this run does not write are kept.
+    complete. Files already in ``out_dir`` that this run does not write are kept. Once the CLI has seen Ctrl-C
+    (:mod:`poserefine.interrupt`; also one swallowed inside the block), KeyboardInterrupt is raised instead of
+    moving anything.
     """
     out = check_output_dir(out_dir, source)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.staging-"))
     try:
         yield stage
+        interrupt.check()
         out.mkdir(exist_ok=True)
         for src in sorted(p for p in stage.rglob("*") if p.is_file()):
             dst = out / src.relative_to(stage)
