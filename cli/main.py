@@ -8,6 +8,7 @@ most of the library, and ``poserefine --help`` or a mistyped command should answ
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterator, Mapping
 
 import click
 
@@ -54,17 +55,38 @@ SUMMARIES: dict[str, str] = {
 }
 
 
+def _load(name: str) -> click.Command:
+    module, attribute = COMMANDS[name]
+    return getattr(importlib.import_module(f"{__package__}.{module}"), attribute)
+
+
+class _LazyCommands(Mapping):
+    """``group.commands`` for code that reads it (the CLI reference, tests): each command imported when read."""
+
+    def __getitem__(self, name: str) -> click.Command:
+        if name not in COMMANDS:
+            raise KeyError(name)
+        return _load(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(sorted(COMMANDS))
+
+    def __len__(self) -> int:
+        return len(COMMANDS)
+
+
 class LazyGroup(click.Group):
     """A click group whose commands are imported when first used (:data:`COMMANDS`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.commands = _LazyCommands()
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(COMMANDS)
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        if name not in COMMANDS:
-            return None
-        module, attribute = COMMANDS[name]
-        return getattr(importlib.import_module(f"{__package__}.{module}"), attribute)
+        return _load(name) if name in COMMANDS else None
 
     def invoke(self, ctx: click.Context):
         """Run the command; Ctrl-C before the command took over (while its module loads) exits with 130 too, as
