@@ -16,7 +16,10 @@ def test_ctrl_c_during_the_demo_exits_130_and_keeps_the_earlier_result(tmp_path)
     stderr_path = tmp_path / "stderr.txt"
     with open(stderr_path, "wb") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "poserefine.cli.main", "demo", "--out", str(out), "--iters", "200"],
-                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=stderr)
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=stderr,
+                                # SIGINT as in a terminal, also when this test run was started in the background
+                                # of a non-interactive shell (which ignores it, and children inherit that)
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             deadline = time.monotonic() + 120  # generous: only a bound on a hung start, not a timing assert
             while b"refining" not in stderr_path.read_bytes() and proc.poll() is None and time.monotonic() < deadline:

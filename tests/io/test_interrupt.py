@@ -12,6 +12,17 @@ from poserefine.cli.common import handle_errors
 from poserefine.io.files import atomic_write_text, staged_outputs
 
 
+@pytest.fixture(autouse=True)
+def sigint_not_ignored():
+    """Python's own SIGINT handler, as in a terminal: a test run started in the background of a non-interactive
+    shell inherits SIGINT ignored, and the CLI's handler (rightly) leaves an ignored SIGINT alone."""
+    before = signal.getsignal(signal.SIGINT)
+    if before == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def swallowed_ctrl_c() -> None:
     """Deliver SIGINT to this process and drop the KeyboardInterrupt, as a native callback would."""
     try:
