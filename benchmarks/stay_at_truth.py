@@ -19,10 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from poserefine import BopDataset, GroundTruth, LossWeights, RefineConfig, Refiner
+from poserefine.losses import APPEARANCE_TERMS
 from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.refine.icp import icp_refine
 
@@ -31,7 +31,6 @@ from objectives import CANDIDATES  # benchmarks/objectives.py
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 CONFIGS = {"mask": ("mask",), "ab": ("ab",), "ms_ssim": ("ms_ssim",), "geom": ("geom",),
            "full": ("mask", "ab", "ms_ssim", "geom")}
-APPEARANCE_TERMS = {"ab", "ms_ssim", "perceptual"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             weights = LossWeights().only(*CONFIGS[name])
             # a configuration of appearance terms alone forces them on (on the geometry-only meshes "auto" would
             # switch off everything being measured); every other one runs as a user's would ("auto")
-            appearance = "on" if set(CONFIGS[name]) <= APPEARANCE_TERMS else "auto"
+            appearance = "on" if set(CONFIGS[name]) <= set(APPEARANCE_TERMS) else "auto"
             refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=CANDIDATES[objective],
                                            appearance=appearance, coarse_crop_size=args.coarse_size or None))
             for inst in instances:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from ..errors import InputError
-from ..losses import LossWeights
+from ..losses import APPEARANCE_TERMS, LossWeights
 from ..losses.msssim import MS_SSIM_WEIGHTS, levels_that_fit
 from ..losses.objective import OBJECTIVES, Objective, resolve_objective
 from ..losses.perceptual import MIN_INPUT_SIZE
@@ -20,7 +20,6 @@ __all__ = ["ComparisonSettings", "RefineConfig", "APPEARANCE_MODES", "APPEARANCE
            "REFINE_FINGERPRINT_HISTORY"]
 
 APPEARANCE_MODES = ("auto", "on")
-APPEARANCE_TERMS = ("ab", "ms_ssim", "perceptual")
 # The coarse window samples L_geom's clouds as densely (points per window pixel) as the full-size one: its cap is
 # geom_max_points scaled by the windows' pixel areas (500 for 128 against 256 px), never below this.
 COARSE_MIN_GEOM_POINTS = 250

@@ -34,13 +34,13 @@ from ..geometry import rotvec_to_matrix
 from ..geometry.pose import Pose
 from ..io.frame import Frame
 from ..io.mesh import Mesh
-from ..losses import LossWeights, PerceptualLoss, SelfLoss
+from ..losses import APPEARANCE_TERMS, LossWeights, PerceptualLoss, SelfLoss
 from ..losses.objective import make_self_loss
 from ..render import RenderMesh, RenderOutput, render
 from ..render.mesh_data import cached_render_mesh
 from ..render.silhouette import DIBR_SIGMA_PX2
 from .confidence import Confidence, assess
-from .config import APPEARANCE_TERMS, RefineConfig
+from .config import RefineConfig
 from .hypotheses import spread_hypotheses
 from .masks import fallback_mask
 from .multistart import best_of, prune_starts
@@ -260,15 +260,15 @@ class Refiner:
         start = time.perf_counter()
         timings = self._optimise(starts, stages, prepared.rmesh, frame, pose_errors, on_iteration, prune)
         seconds = (time.perf_counter() - start) / len(starts)
-        confidences = self._confidences(starts, window, prepared.rmesh, mesh, tolerance)
+        confidences = self._confidences(starts, window, prepared.rmesh, mesh)
         results = [s.result(box, active_terms, seconds, timings, c)
                    for s, box, c in zip(starts, window.boxes, confidences)]
         for r in results if pose_errors is not None else ():
             r.init_errors = pose_errors(r.init_pose)
         return results
 
-    def _confidences(self, starts: list[StartState], window: ComparisonWindow, rmesh: RenderMesh, mesh: Mesh,
-                     tolerance: float | None) -> list[Confidence | None]:
+    def _confidences(self, starts: list[StartState], window: ComparisonWindow, rmesh: RenderMesh,
+                     mesh: Mesh) -> list[Confidence | None]:
         """Each start's :class:`Confidence` at its returned pose, rendered in the full-size window."""
         if not any(s.log for s in starts):
             return [None] * len(starts)
@@ -276,7 +276,7 @@ class Refiner:
         with torch.no_grad():
             out = render_window(window, rmesh, R, t)  # with the window's (the objective's) aggregation
         geom = [s.log[s.best_iter].terms.get("geom") if s.log else None for s in starts]
-        return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, tolerance)
+        return assess(out, window.target_mask, window.sensor_depth, geom, mesh.diameter, window.occlusion_tolerance)
 
     def _stages(self, frame: Frame, mesh: Mesh, starts: list[StartState], init_masks: np.ndarray | list[np.ndarray],
                 loss: SelfLoss) -> list[Stage]:

@@ -52,12 +52,12 @@ class StagedComparison:
         stages: the full-size stage first, then the coarse one if any.
         rmesh: the object.
         seed: L_geom's point subsample seed, the same at every iteration.
-        aggregate: the renderer's soft-silhouette aggregation (None: each stage window's, its loss's objective's).
+
+    Each stage renders with its window's aggregation (its loss's objective's).
     """
 
-    def __init__(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, seed: int,
-                 aggregate: str | None = None):
-        self.starts, self.stages, self.rmesh, self.seed, self.aggregate = starts, stages, rmesh, seed, aggregate
+    def __init__(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, seed: int):
+        self.starts, self.stages, self.rmesh, self.seed = starts, stages, rmesh, seed
         self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
 
     def _window(self, stage: Stage, rows: list[int]) -> tuple[ComparisonWindow, Tensor]:
@@ -83,7 +83,7 @@ class StagedComparison:
             # the same point subsample at every iteration: a new one per step made the loss noisy, and Adam's
             # normalised steps followed the noise near the optimum
             part, part_terms, out = compare(window, self.rmesh, R if full else R[idx], t if full else t[idx],
-                                            stage.loss, self.seed, aggregate=self.aggregate, timings=timings)
+                                            stage.loss, self.seed, timings=timings)
             for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
                 covered[k] = c
             if full:

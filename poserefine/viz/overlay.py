@@ -86,14 +86,30 @@ def _px(v: float) -> int:
     return max(1, int(v + 0.5))
 
 
+@dataclass(frozen=True)
+class _LegendMetrics:
+    """The legend's sizes in pixels at one :func:`line_scale` (font scale, text stroke, padding, gaps, line sample)."""
+
+    font: float
+    stroke: int
+    pad: int
+    gap: int
+    margin: int
+    swatch: int
+    line: int
+
+    @classmethod
+    def at(cls, height: int, width: int) -> "_LegendMetrics":
+        s = line_scale(height, width)
+        return cls(0.6 * s, _px(1.4 * s), _px(7 * s), _px(6 * s), _px(6 * s), _px(22 * s), _px(3 * s))
+
+
 def legend_size(labels: list[str], height: int, width: int) -> tuple[int, int]:
     """``(width, height)`` in pixels of the legend box for ``labels`` on an ``height x width`` picture."""
-    s = line_scale(height, width)
-    font, th = 0.6 * s, _px(1.4 * s)
-    pad, gap = _px(7 * s), _px(6 * s)
+    m = _LegendMetrics.at(height, width)
+    font, th, pad, gap, swatch = m.font, m.stroke, m.pad, m.gap, m.swatch
     sizes = [cv2.getTextSize(LEGEND_NAMES.get(l, l), cv2.FONT_HERSHEY_SIMPLEX, font, th) for l in labels]
     text_h = max(sz[0][1] + sz[1] for sz in sizes)  # ascent + descent
-    swatch = _px(22 * s)
     w = pad + swatch + gap + max(sz[0][0] for sz in sizes) + pad
     h = pad + len(labels) * text_h + (len(labels) - 1) * gap + pad
     return w, h
@@ -113,9 +129,8 @@ def draw_legend(out: np.ndarray, layers: list[PoseLayer], occupied: np.ndarray |
     h, w = out.shape[:2]
     if not layers:
         return 0, 0, 0, 0
-    s = line_scale(h, w)
-    font, th = 0.6 * s, _px(1.4 * s)
-    pad, gap, margin = _px(7 * s), _px(6 * s), _px(6 * s)
+    metrics = _LegendMetrics.at(h, w)
+    font, th, pad, gap, margin = metrics.font, metrics.stroke, metrics.pad, metrics.gap, metrics.margin
     labels = [l.label for l in layers]
     bw, bh = legend_size(labels, h, w)
     bw, bh = min(bw, w), min(bh, h)
@@ -130,7 +145,7 @@ def draw_legend(out: np.ndarray, layers: list[PoseLayer], occupied: np.ndarray |
     region = out[y0:y1, x0:x1].astype(np.float32)
     out[y0:y1, x0:x1] = ((1 - box_alpha) * region + box_alpha * np.array([20, 20, 24], np.float32)).astype(np.uint8)
     text_h = (bh - 2 * pad - (len(labels) - 1) * gap) / len(labels)
-    swatch, line_w = _px(22 * s), _px(3 * s)
+    swatch, line_w = metrics.swatch, metrics.line
     for k, layer in enumerate(layers):
         top = y0 + pad + k * (text_h + gap)
         mid = int(round(top + text_h / 2))
@@ -158,9 +173,7 @@ def draw_pose_overlay(
 
     Each layer gets the outer contour of its rendered silhouette and, thinner and under the contours, its projected
     3D bounding box, in its colour; a legend on a filled box names the colours. Line widths and the legend scale
-    with :func:`line_scale` (``min(H, W) / 480``). Costs one full-frame render per layer (no_grad): a 3-pose overlay
-    of the 16k-face YCB-V models took 37-43 ms at 640 x 480 and 165-170 ms at 1920 x 1080 (one CPU thread, best of
-    10), the renders 9 and 55 ms each of it.
+    with :func:`line_scale` (``min(H, W) / 480``). Costs one full-frame render per layer (no_grad).
 
     Args:
         image: ``(H, W, 3)`` uint8 RGB.
