@@ -23,7 +23,7 @@ STEPS = [
     ("Inputs", "frame: RGB, depth, K\nmesh (metres)\ninitial pose(s)\nM^P: given, predicted\nor from depth",
      "io.frame, io.mesh,\nio.bop, io.folder,\nrefine.masks"),
     ("Comparison window", "square crop around M^P\n(+ initial silhouette)\nsensor crops, K of the\nwindow, loss cache\n(computed once)",
-     "refine.window,\ngeometry.camera,\ngeometry.image"),
+     "refine.setup,\nrefine.window,\ngeometry.camera,\ngeometry.image"),
     ("Render", "RGB, depth and\nDIB-R soft silhouette\nof every pose\nhypothesis in\nthe window",
      "render.renderer,\nrender.raster,\nrender.silhouette"),
     ("Loss terms", "L_mask, L_ab,\nL_ms-ssim, L_perceptual,\nL_geom\n-> L_self\n(per hypothesis)",

@@ -2,6 +2,7 @@
 stage-2 fine-tuning.
 
 Modules: :mod:`.config` (the settings), :mod:`.schedule` (the step schedule), :mod:`.refiner` (the loop),
+:mod:`.setup` (what a call sets up once before it),
 :mod:`.stages` (the coarse and full-size comparison stages), :mod:`.start_state` (one start through the loop),
 :mod:`.multistart` (several starts: pruning, the winner), :mod:`.hypotheses` (deriving the starts), :mod:`.result`
 (what a refinement returns), :mod:`.window` (the comparison window), :mod:`.masks`, :mod:`.optim`,

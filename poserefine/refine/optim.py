@@ -7,7 +7,8 @@ from typing import Callable, Iterable
 
 import torch
 
-__all__ = ["Lookahead", "OPTIMIZERS", "PoseAdam", "make_optimizer", "make_pose_optimizer", "scale_last_step"]
+__all__ = ["Lookahead", "OPTIMIZERS", "PoseAdam", "make_optimizer", "make_pose_optimizer", "scale_last_step",
+           "backward_capped", "scaled_step"]
 
 
 class Lookahead(torch.optim.Optimizer):
@@ -153,3 +154,30 @@ def scale_last_step(opt: torch.optim.Optimizer | PoseAdam, param: torch.Tensor, 
     param.copy_(before + scale.to(param.dtype).reshape(shape) * (param - before))
     if isinstance(opt, Lookahead) and opt.synchronised:
         opt.slow_weights(param).copy_(param)
+
+
+def backward_capped(opt: torch.optim.Optimizer | PoseAdam, params: tuple[torch.Tensor, ...], loss: torch.Tensor,
+                    keep: torch.Tensor, max_norm: float) -> list[bool]:
+    """Backward the rows of ``loss`` ``(B,)`` that ``keep`` ``(B,)`` (bool) marks, into ``params`` (each ``(B, D)``),
+    and cap each row's gradient norm at ``max_norm``; non-finite gradients become 0. Returns, per row, whether all
+    its gradients were finite (a row that is not is diverging)."""
+    opt.zero_grad()
+    torch.where(torch.isfinite(loss), loss, torch.zeros_like(loss)).mul(keep.to(loss.dtype)).sum().backward()
+    with torch.no_grad():
+        finite = torch.stack([torch.isfinite(p.grad).all(dim=1) for p in params]).all(dim=0).tolist()
+        for p in params:
+            p.grad.nan_to_num_(0.0)
+            norm = p.grad.norm(dim=1, keepdim=True)
+            p.grad.mul_((max_norm / norm.clamp(min=1e-12)).clamp(max=1.0))
+    return finite
+
+
+@torch.no_grad()
+def scaled_step(opt: torch.optim.Optimizer | PoseAdam, params: tuple[torch.Tensor, ...], scale: list[float]) -> None:
+    """Step ``opt`` and scale each row's step by ``scale`` (:func:`scale_last_step`): 0 keeps a row where it was
+    (momentum would move a stopped start on)."""
+    before = [p.detach().clone() for p in params]
+    opt.step()
+    factors = torch.tensor(scale, device=params[0].device)
+    for p, b in zip(params, before):
+        scale_last_step(opt, p, b, factors)

@@ -5,18 +5,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
+from torch import Tensor
 
 from ..errors import InputError
 from ..geometry.pose import Pose
+from ..io.frame import Frame
 from .confidence import Confidence
 from .result import IterationRecord, RefineResult, Status
 from .schedule import StepSchedule
 from .stages import COARSE, FINE
 from .window import Box
 
-__all__ = ["StartState"]
+__all__ = ["StartState", "out_of_frame", "record_losses"]
 
 
 @dataclass
@@ -48,6 +51,13 @@ class StartState:
 
     def stop(self, why: Status, message: str) -> None:
         self.status, self.message, self.running = why, message, False
+
+    def move_to(self, pose: Pose, frame: Frame, it: int) -> None:
+        """Take the pose of iteration ``it``; stop when the object left the frame."""
+        self.pose = pose
+        reason = out_of_frame(pose, frame) if self.running else None
+        if reason:
+            self.stop("out-of-frame", f"iteration {it}: {reason}")
 
     def record(self, entry: IterationRecord) -> None:
         """Log one evaluated pose and keep it when its loss is the best so far."""
@@ -97,3 +107,37 @@ class StartState:
         """Mean loss of the last ``n`` evaluated poses in the current window (fewer just after a move)."""
         recent = [e.total for e in self.log[-n:] if e.stage == self.stage]
         return sum(recent) / len(recent) if recent else math.inf
+
+
+def out_of_frame(pose: Pose, frame: Frame) -> str | None:
+    """A reason when the object centre is behind the camera or projects far outside the image."""
+    if not (np.isfinite(pose.R).all() and np.isfinite(pose.t).all()):
+        return "the pose is not finite"
+    if pose.t[2] <= 1e-3:
+        return "the object went behind the camera"
+    u = frame.K[0, 0] * pose.t[0] / pose.t[2] + frame.K[0, 2]
+    v = frame.K[1, 1] * pose.t[1] / pose.t[2] + frame.K[1, 2]
+    margin = 0.25 * max(frame.width, frame.height)
+    if not (-margin <= u <= frame.width + margin and -margin <= v <= frame.height + margin):
+        return f"the object centre projects to ({u:.0f}, {v:.0f}), outside the image"
+    return None
+
+
+def record_losses(starts: list[StartState], total: Tensor, terms: dict[str, Tensor], it: int,
+                  pose_errors: Callable[[Pose], dict] | None, schedule: StepSchedule | None) -> None:
+    """Log the loss ``(B,)``, its terms and the pose errors of the running starts, then follow the step schedule;
+    a non-finite loss stops a start."""
+    values = total.detach().cpu().numpy()
+    term_values = {name: v.detach().cpu().numpy() for name, v in terms.items()}
+    for k, s in enumerate(starts):
+        if not s.running:
+            continue
+        if not math.isfinite(float(values[k])):
+            s.stop("diverged", f"iteration {it}: the loss is not finite")
+            continue
+        errors = {} if pose_errors is None else pose_errors(s.pose)
+        s.record(IterationRecord(it, s.stage, float(values[k]),
+                                 {name: float(v[k]) for name, v in term_values.items() if not math.isnan(v[k])},
+                                 **errors))
+        if schedule is not None:
+            s.follow_schedule(schedule, it)

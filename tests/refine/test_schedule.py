@@ -13,6 +13,7 @@ from poserefine.losses import LossWeights
 from poserefine.refine import GroundTruth, RefineConfig, Refiner, StepSchedule
 from poserefine.refine.config import COARSE_MIN_GEOM_POINTS
 from poserefine.refine.result import IterationRecord
+from poserefine.refine.setup import build_stages
 from poserefine.refine.start_state import StartState
 
 
@@ -95,10 +96,10 @@ def test_the_coarse_window_samples_the_clouds_as_densely_as_the_full_size_one(ca
     cfg = RefineConfig(iters=40, weights=LossWeights(perceptual=0.0), crop_size=176, coarse_crop_size=88,
                        geom_max_points=1200, hypotheses=1)
     refiner = Refiner(cfg)
-    loss, _ = refiner._loss_for(mesh)
+    loss, _ = refiner.losses.for_mesh(mesh)
     hyp = StartState("initial pose", inst.pose, mask, "given", [], "completed", inst.pose)
     def windows(r: Refiner) -> dict:
-        return {stage.name: stage.window for stage in r._stages(frame, mesh, [hyp], mask[None], loss)}
+        return {stage.name: stage.window for stage in build_stages(frame, mesh, [hyp], mask[None], loss, r.losses, r.config)}
 
     stages = windows(refiner)
     assert cfg.coarse_geom_max_points == 300
