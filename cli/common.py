@@ -6,12 +6,16 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import time
 import warnings
+from pathlib import Path
 
 import click
 
 from poserefine import interrupt
 from poserefine.errors import InputError
+
+_IMPORTED = time.perf_counter()
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -58,6 +62,16 @@ class DeviceType(click.ParamType):
 
 
 DEVICE = DeviceType()
+
+
+def seconds_since_process_start() -> float:
+    """Wall seconds since this process started (Linux: from ``/proc``, so the interpreter's start and the imports
+    count; elsewhere since this package was imported)."""
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.perf_counter() - _IMPORTED
 
 
 def refinement_threads() -> None:

@@ -7,7 +7,10 @@ most of the library, and ``poserefine --help`` or a mistyped command should answ
 
 from __future__ import annotations
 
+import atexit
 import importlib
+import os
+import sys
 from collections.abc import Iterator, Mapping
 
 import click
@@ -116,5 +119,27 @@ def cli() -> None:
     """
 
 
+def main() -> None:
+    """The console script (and ``python -m``): run :func:`cli`, then end the process without the interpreter's
+    teardown. Once a command has returned, what is left to do is the ``atexit`` handlers (run here: worker pools,
+    temporary folders, logging) and freeing every module's objects one by one, which with torch, numba and Open3D
+    loaded takes a large part of a short call; the operating system frees them at once."""
+    try:
+        cli.main(prog_name="poserefine")  # standalone: ends in SystemExit with the command's exit code
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    if code is not None and not isinstance(code, int):
+        print(code, file=sys.stderr)  # sys.exit("message"), as the interpreter would print it
+        code = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (| head): nothing more can be said
+            pass
+    os._exit(code or 0)
+
+
 if __name__ == "__main__":  # python -m poserefine.cli.main, and torchrun -m poserefine.cli.main
-    cli()
+    main()

@@ -11,7 +11,7 @@ See ``docs/architecture.md`` for the package map and the data path.
 
 from __future__ import annotations
 
-import importlib
+from .lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -34,7 +34,7 @@ _EXPORTS = {
     "Renderer": "render.renderer",
     "RenderMesh": "render.mesh_data",
     # losses
-    "LossWeights": "losses.self_loss",
+    "LossWeights": "losses.weights",
     "SelfLoss": "losses.self_loss",
     # refine
     "Refiner": "refine.refiner",
@@ -57,13 +57,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'poserefine' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -3,7 +3,7 @@
 Two implementations of one linear map, differentiable:
 
 * on CPU (numba imports): compiled loops, 11 multiply-adds per output and pass, forward and adjoint. At a 256 px
-  window this is about 5x faster than the matrix form, which spends 246 multiply-adds per output on a banded matrix;
+  window this is several times faster than the matrix form, which spends 246 multiply-adds per output on a banded matrix;
 * elsewhere (CUDA, or without numba): two matrix products with banded matrices (grouped convolutions are two
   orders of magnitude slower on CPU with oneDNN, which is why the matrix form was chosen in the first place).
 

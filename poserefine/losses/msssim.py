@@ -23,14 +23,13 @@ from torch import Tensor
 from ..geometry import mask_bbox
 from . import blur
 from .blur import blur_valid
+from .input_sizes import MS_SSIM_WEIGHTS, WINDOW_SIZE, levels_that_fit
 
 __all__ = [
     "MS_SSIM_WEIGHTS", "gaussian_window", "ssim_components", "ms_ssim", "ms_ssim_loss",
     "ReferencePyramid", "reference_pyramid", "level_weights", "levels_that_fit",
 ]
 
-MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
-WINDOW_SIZE = 11
 WINDOW_SIGMA = 1.5
 K1, K2 = 0.01, 0.03
 
@@ -44,15 +43,6 @@ def level_weights(levels: int = len(MS_SSIM_WEIGHTS)) -> tuple[float, ...]:
         return MS_SSIM_WEIGHTS
     head = MS_SSIM_WEIGHTS[:levels]
     return tuple(w / sum(head) for w in head)
-
-
-def levels_that_fit(side: int) -> int:
-    """The most levels (at most five) whose coarsest image still holds one 11-tap window, for a short side of ``side``
-    pixels (0 when not even one level fits)."""
-    levels = 0
-    while levels < len(MS_SSIM_WEIGHTS) and side >= (WINDOW_SIZE - 1) * 2**levels + 1:
-        levels += 1
-    return levels
 
 
 def gaussian_window(size: int = WINDOW_SIZE, sigma: float = WINDOW_SIGMA, dtype=torch.float32, device=None) -> Tensor:

@@ -16,12 +16,15 @@ takes the render's silhouette aggregation and the object's occlusion tolerance f
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from ..errors import InputError
-from ..render.silhouette import DIBR_SIGMA_PX2
-from .occlusion import occlusion_tolerance
-from .perceptual import PerceptualLoss
-from .self_loss import LossWeights, SelfLoss
+from ..render.silhouette_params import DIBR_SIGMA_PX2
+from .weights import LossWeights
+
+if TYPE_CHECKING:  # the objectives are settings, read without torch; the loss they build loads it
+    from .perceptual import PerceptualLoss
+    from .self_loss import SelfLoss
 
 __all__ = ["Objective", "OBJECTIVES", "resolve_objective", "make_self_loss"]
 
@@ -49,6 +52,8 @@ class Objective:
 
     def occlusion_tolerance(self, diameter: float) -> float | None:
         """Metres in front of the render that make a sensor pixel an occluder (None: not occlusion-aware)."""
+        from .occlusion import occlusion_tolerance
+
         return occlusion_tolerance(diameter) if self.occlusion_aware else None
 
 
@@ -83,6 +88,8 @@ def make_self_loss(
     """The L_self module of ``objective`` (see :class:`poserefine.losses.SelfLoss` for the other arguments;
     ``silhouette_sigma`` None: the renderer's DIB-R default); it keeps the :class:`Objective` as
     ``loss.objective``."""
+    from .self_loss import SelfLoss
+
     obj = resolve_objective(objective)
     loss = SelfLoss(weights, perceptual, geom_max_points, geom_max_distance, soft_mask_target=obj.soft_mask_target,
                     silhouette_sigma=DIBR_SIGMA_PX2 if silhouette_sigma is None else silhouette_sigma,

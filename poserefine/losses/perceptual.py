@@ -7,8 +7,7 @@ switched off with one warning: random features would give a meaningless loss.
 
 ``size``: both images are area-averaged to at most ``size`` pixels a side before AlexNet (None: as they come). The
 comparison window is the object's box, so at 64 px (the patch size LPIPS was fitted on) the features still span the
-object, and a pose costs a tenth of the network's time at 256 px: 4-6 ms against 40-58 ms forward and backward on one
-core. MS-SSIM and L_ab compare the full-resolution detail.
+object, and a pose costs about a tenth of the network's time at 256 px (docs/results.md). MS-SSIM and L_ab compare the full-resolution detail.
 """
 
 from __future__ import annotations
@@ -25,7 +24,6 @@ __all__ = ["AlexNetFeatures", "load_alexnet", "perceptual_input", "perceptual_lo
            "PerceptualLoss", "ALEXNET_URL"]
 
 ALEXNET_URL = "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth"
-MIN_INPUT_SIZE = 32  # pixels: the smallest side AlexNet's five layers leave a feature map on (1 x 1 at relu3-5)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -50,7 +48,7 @@ class AlexNetFeatures(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.taps = (1, 4, 7, 9, 11)
         # NHWC: on one CPU thread PyTorch then takes oneDNN's convolutions where NCHW takes its slow im2col path at
-        # small batches (forward + backward at 64 px: 5.2 against 7.7 ms a pose)
+        # small batches (docs/results.md)
         self.to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> list[Tensor]:
@@ -102,7 +100,7 @@ def perceptual_input(images: Tensor, size: int | None) -> Tensor:
         return images
     scale = size / max(H, W)
     h, w = max(1, round(H * scale)), max(1, round(W * scale))
-    if H % h == 0 and W % w == 0:  # whole blocks (256 to 64 px): the same means, and a backward 5x faster
+    if H % h == 0 and W % w == 0:  # whole blocks (256 to 64 px): the same means, and a much faster backward
         return F.avg_pool2d(images, (H // h, W // w))
     return F.interpolate(images, size=(h, w), mode="area")
 

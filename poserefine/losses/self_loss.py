@@ -13,7 +13,7 @@ and :meth:`SelfLoss.forward` computes them in the registry's order and sums them
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields, make_dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -21,47 +21,16 @@ from torch import Tensor, nn
 
 from .occlusion import occluded_pixels
 from ..render.silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2
-from .perceptual import MIN_INPUT_SIZE, PerceptualLoss
+from .input_sizes import MIN_INPUT_SIZE
+from .perceptual import PerceptualLoss
 from .terms import TERMS, LossTerm, SensorSide, TermInputs
+from .weights import LOSS_TERMS, LossWeights, weights_class
 
 if TYPE_CHECKING:  # objective builds on this module
     from .objective import Objective
 
 __all__ = ["LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss", "SensorCache", "weights_class"]
 
-LOSS_TERMS: tuple[str, ...] = tuple(t.name for t in TERMS)
-"""The terms' names in the paper's order (:data:`.terms.TERMS`)."""
-
-
-def _without(self, *terms: str):
-    """A copy with the named terms switched off."""
-    names = tuple(t.name for t in self.terms)
-    unknown = set(terms) - set(names)
-    if unknown:
-        raise ValueError(f"unknown loss terms {sorted(unknown)}; terms are {names}")
-    return type(self)(**{f.name: 0.0 if f.name in terms else getattr(self, f.name) for f in fields(self)})
-
-
-def _only(self, *terms: str):
-    """A copy with every term but the named ones switched off."""
-    return self.without(*[t.name for t in self.terms if t.name not in terms])
-
-
-def weights_class(terms: tuple[LossTerm, ...], name: str = "LossWeights", module: str = __name__) -> type:
-    """A dataclass of one float field per term of ``terms`` (its default the term's weight), with ``without`` /
-    ``only`` and ``terms`` (the registry a :class:`SelfLoss` of such weights computes): :class:`LossWeights` is the
-    one of :data:`.terms.TERMS`; a class of other terms (a test's) needs no change anywhere else."""
-    cls = make_dataclass(name, [(t.name, float, field(default=t.weight)) for t in terms],
-                         namespace={"terms": tuple(terms), "without": _without, "only": _only})
-    cls.__module__ = module
-    cls.__doc__ = ("Balance factors of L_self's terms, 0 switches a term off; the defaults are "
-                   + ", ".join(f"{t.name} = {t.weight:g}" for t in terms) + " (fields: the terms' names, in order).")
-    return cls
-
-
-LossWeights = weights_class(TERMS)
-"""The weights of :data:`.terms.TERMS` (Self6D's alpha = 0.2 for ab, beta = 1.0 for ms_ssim, gamma = 0.15 for
-perceptual, eta = 100 for geom; mask 1): ``LossWeights(perceptual=0.0)``, ``.without("geom")``, ``.only("mask")``."""
 
 
 @dataclass

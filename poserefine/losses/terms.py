@@ -10,7 +10,8 @@ more :class:`LossTerm` here (its function may live in its own module, as the fiv
 
 A term's ``prepare`` sees the window's fixed sensor side (:class:`SensorSide`) once; its ``compute`` sees each
 comparison (:class:`TermInputs`: the images with occluded rendered pixels already blacked out, its prepared entry)
-and returns the unweighted ``(B,)`` loss.
+and returns the unweighted ``(B,)`` loss. The functions import the modules they call when first called, so the
+registry, and the settings built on it (:mod:`.weights`), load without torch.
 """
 
 from __future__ import annotations
@@ -18,16 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
-import torch
-from torch import Tensor
+from .input_sizes import levels_that_fit
 
-from .color import ab_loss, rgb_to_ab
-from .geometric import geom_loss, sensor_clouds
-from .mask import mask_loss, soft_target_mask
-from .msssim import levels_that_fit, ms_ssim_loss, reference_pyramid
-from .perceptual import sensor_features
+if TYPE_CHECKING:  # self_loss builds on this module; the terms' functions load torch when first called
+    from torch import Tensor
 
-if TYPE_CHECKING:  # self_loss builds on this module
     from .self_loss import LossInputs, SelfLoss
 
 __all__ = ["LossTerm", "SensorSide", "TermInputs", "TERMS", "APPEARANCE_TERMS", "select_rows"]
@@ -86,6 +82,8 @@ class TermInputs:
 
 def select_rows(value: Tensor, rows: list[int]) -> Tensor:
     """The images ``rows`` of a ``(B, ...)`` tensor: the default ``select`` of a term's prepared entry."""
+    import torch
+
     return value[torch.as_tensor(rows, dtype=torch.long).to(value.device)]
 
 
@@ -108,6 +106,8 @@ class LossTerm:
         appearance: the term compares the render's colours (off for a mesh with neither vertex colours nor texture,
             unless the refiner's ``appearance`` is ``"on"``).
         available: the term can be computed by this loss (the perceptual term: its AlexNet weights were found).
+        in_v1: the term was there when fingerprints began (version 1). A term added since is left out of a run's
+            fingerprint while its weight is 0, which is how runs from before it compared, so they still resume.
     """
 
     name: str
@@ -118,39 +118,54 @@ class LossTerm:
     needs_depth: bool = False
     appearance: bool = False
     available: Callable[[SelfLoss], bool] = _always
+    in_v1: bool = True
 
 
 # ---- L_mask ----------------------------------------------------------------------------------------------------------
 def _prepare_mask(s: SensorSide) -> Tensor | None:
+    from .mask import soft_target_mask
+
     loss = s.loss
     return soft_target_mask(s.target_mask, s.silhouette_sigma, loss.silhouette_band) if loss.soft_mask_target else None
 
 
 def _mask(c: TermInputs) -> Tensor:
+    from .mask import mask_loss
+
     return mask_loss(c.x.rendered_soft_mask, c.x.target_mask, soft_target=c.prepared, ignore=c.occluded)
 
 
 # ---- L_ab ------------------------------------------------------------------------------------------------------------
 def _prepare_ab(s: SensorSide) -> Tensor:
+    from .color import rgb_to_ab
+
     return rgb_to_ab(s.rgb)
 
 
 def _ab(c: TermInputs) -> Tensor:
+    from .color import ab_loss
+
     return ab_loss(c.x.sensor_rgb, c.x.rendered_rgb, c.x.target_mask, c.prepared, c.rendered_mask)
 
 
 # ---- L_ms-ssim -------------------------------------------------------------------------------------------------------
 def _prepare_ms_ssim(s: SensorSide):
+    from .msssim import reference_pyramid
+
     masked = s.rgb * s.target_mask.to(s.rgb.dtype)[:, None]
     return reference_pyramid(masked, levels_that_fit(min(masked.shape[-2:])))
 
 
 def _ms_ssim(c: TermInputs) -> Tensor:
+    from .msssim import ms_ssim_loss
+
     return ms_ssim_loss(c.x.sensor_rgb, c.x.rendered_rgb, c.x.target_mask, c.prepared, len(c.prepared.images),
                         c.rendered_mask)
 
 
 def _select_pyramid(pyramid, rows: list[int]):
+    import torch
+
     return pyramid.select(torch.as_tensor(rows, dtype=torch.long).to(pyramid.images[0].device))
 
 
@@ -160,6 +175,8 @@ def _perceptual_available(loss: SelfLoss) -> bool:
 
 
 def _prepare_perceptual(s: SensorSide) -> list[Tensor]:
+    from .perceptual import sensor_features
+
     return sensor_features(s.loss.perceptual.net, s.rgb, s.target_mask, s.loss.perceptual_size)
 
 
@@ -173,10 +190,14 @@ def _select_layers(features: list[Tensor], rows: list[int]) -> list[Tensor]:
 
 # ---- L_geom ----------------------------------------------------------------------------------------------------------
 def _prepare_geom(s: SensorSide):
+    from .geometric import sensor_clouds
+
     return sensor_clouds(s.depth, s.target_mask, s.K, s.geom_max_points, s.seed, s.geom_max_extent)
 
 
 def _geom(c: TermInputs) -> Tensor:
+    from .geometric import geom_loss
+
     if c.prepared is None:  # geom_loss would cut its own clouds, without the cache's extent
         raise ValueError("the cache was prepared without sensor depth: the geometric term needs its clouds")
     x = c.x

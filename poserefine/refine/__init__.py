@@ -9,16 +9,28 @@ Modules: :mod:`.config` (the settings), :mod:`.schedule` (the step schedule), :m
 :mod:`.confidence`, :mod:`.icp` (the reference).
 """
 
-from .config import RefineConfig
-from .masks import fallback_mask
-from .multistart import StartOutcome
-from .optim import Lookahead, make_optimizer
-from .refiner import Refiner
-from .result import GroundTruth, RefineResult
-from .schedule import StepSchedule
-from .window import ComparisonWindow, compare, crop_windows, window_box
+from ..lazy import lazy_exports
+
+_EXPORTS = {
+    # name -> the module of this package that defines it (imported when the name is first read)
+    "RefineConfig": "config",
+    "fallback_mask": "masks",
+    "StartOutcome": "multistart",
+    "Lookahead": "optim",
+    "make_optimizer": "optim",
+    "Refiner": "refiner",
+    "GroundTruth": "result",
+    "RefineResult": "result",
+    "StepSchedule": "schedule",
+    "ComparisonWindow": "window",
+    "compare": "window",
+    "crop_windows": "window",
+    "window_box": "window",
+}
 
 __all__ = [
     "fallback_mask", "Lookahead", "make_optimizer", "GroundTruth", "RefineConfig", "Refiner", "RefineResult", "StepSchedule",
     "StartOutcome", "ComparisonWindow", "compare", "crop_windows", "window_box",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

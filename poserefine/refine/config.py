@@ -6,20 +6,22 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from ..errors import InputError
-from ..losses import APPEARANCE_TERMS, LossWeights
-from ..losses.msssim import MS_SSIM_WEIGHTS, levels_that_fit
+from ..losses.input_sizes import MIN_INPUT_SIZE, MS_SSIM_WEIGHTS, levels_that_fit
 from ..losses.objective import OBJECTIVES, Objective, resolve_objective
-from ..losses.perceptual import MIN_INPUT_SIZE
-from ..render.silhouette import AGGREGATES
+from ..losses.terms import APPEARANCE_TERMS
+from ..losses.weights import LossWeights
+from ..render.silhouette_params import AGGREGATES
 from ..settings import FingerprintHistory, check_range, fingerprint, setting, setting_of
-from .hypotheses import MAX_HYPOTHESES, TURN_DEG
-from .optim import OPTIMIZERS
 from .schedule import StepSchedule
 
 __all__ = ["ComparisonSettings", "RefineConfig", "APPEARANCE_MODES", "APPEARANCE_TERMS", "COARSE_MIN_GEOM_POINTS",
+           "OPTIMIZER_NAMES", "MAX_HYPOTHESES", "TURN_DEG",
            "REFINE_FINGERPRINT_HISTORY"]
 
 APPEARANCE_MODES = ("auto", "on")
+OPTIMIZER_NAMES = ("adam", "adam_lookahead", "radam_lookahead", "radam")  # :data:`.optim.OPTIMIZERS` builds them
+MAX_HYPOTHESES = 11  # the starts :func:`.hypotheses.spread_hypotheses` derives: the initial pose, re-centred, 6 turns, 3 flips
+TURN_DEG = 45.0  # its turns about the camera axes
 # The coarse window samples L_geom's clouds as densely (points per window pixel) as the full-size one: its cap is
 # geom_max_points scaled by the windows' pixel areas (500 for 128 against 256 px), never below this.
 COARSE_MIN_GEOM_POINTS = 250
@@ -134,7 +136,7 @@ class RefineConfig(ComparisonSettings):
     iters: int = setting(200, min=1, help="Most optimisation steps (with --schedule converge a refinement stops once "
                                           "converged).")
     # with the converge schedule, Adam reaches the optimum in fewer steps than RAdam + Lookahead (docs/results.md)
-    optimizer: str = setting("adam", choices=tuple(OPTIMIZERS),
+    optimizer: str = setting("adam", choices=OPTIMIZER_NAMES,
                              help="adam: fewer steps than radam_lookahead (Self6D's) with the converge schedule.")
     lr_rot: float = setting(0.03, help="Learning rate of the rotation increment, radians.")
     lr_trans: float = setting(0.002, help="Learning rate of the translation, metres.")

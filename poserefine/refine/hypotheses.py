@@ -22,12 +22,11 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.pose import Pose
 from ..io.mesh import Mesh
+from .config import MAX_HYPOTHESES, TURN_DEG  # the settings check against them
 
 __all__ = ["recentred_translation", "spread_hypotheses", "principal_axes", "axis_rotation", "MAX_HYPOTHESES",
            "TURN_DEG"]
 
-MAX_HYPOTHESES = 11  # the initial pose, re-centred, 6 turns, 3 flips
-TURN_DEG = 45.0  # the turns of step 3
 
 
 def axis_rotation(axis: np.ndarray, angle_deg: float) -> np.ndarray:

@@ -71,7 +71,7 @@ class Lookahead(torch.optim.Optimizer):
 class PoseAdam:
     """Adam as ``torch.optim.Adam`` computes it on the CPU (its single-tensor path: the same operations in the same
     order, so the same bits; tested), for the refiner's few pose parameters, without ``torch.optim``: the first
-    ``torch.optim.Optimizer`` a process builds imports ``torch._dynamo``, 1.4 s on this CPU, which every
+    ``torch.optim.Optimizer`` a process builds imports ``torch._dynamo``, seconds on a CPU, which every
     ``poserefine refine`` call paid.
 
     Args:

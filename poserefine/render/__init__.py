@@ -7,7 +7,7 @@ Approach, in the nvdiffrast spirit of a few orthogonal primitives:
    is front-facing when its outward normal points to the camera; in the y-down image its projection is clockwise).
    Three backends give the same answer: a pure-torch z-buffer (per-face pixel boxes enumerated in chunks,
    ``scatter_reduce("amin")`` on packed ``(depth bits, face id)`` keys; CPU and CUDA), the same test as one compiled
-   loop over faces (numba, :mod:`.cpu_kernels`; CPU, the default there: 1-2 ms for 16k faces), and Open3D/Embree ray
+   loop over faces (numba, :mod:`.cpu_kernels`; CPU, the default there: the fastest, docs/results.md), and Open3D/Embree ray
    casting against a model-frame scene built once per mesh (rays moved into the model frame, so a new pose needs no
    rebuild). ``backend="auto"`` picks the compiled loop on CPU (Open3D, then torch, if numba does not import) and torch
    on CUDA.
@@ -49,12 +49,34 @@ threads can slow small torch ops by orders of magnitude; ``OMP_WAIT_POLICY=PASSI
 ``torch.set_num_threads(1)`` avoids it.
 """
 
-from .interpolate import Fragments, fragments, interpolate
-from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, face_neighbors
-from .raster import Raycaster, rasterize, resolve_backend
-from .renderer import Renderer, RenderOutput, Shader, camera_vertices, render, render_mesh, window_camera
-from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, front_facing, soft_silhouette
-from .texture import sample_texture
+from ..lazy import lazy_exports
+
+_EXPORTS = {
+    # name -> the module of this package that defines it (imported when the name is first read)
+    "Fragments": "barycentric",
+    "fragments": "barycentric",
+    "interpolate": "barycentric",
+    "DEFAULT_MAX_TEXTURE_SIZE": "mesh_data",
+    "RenderMesh": "mesh_data",
+    "face_neighbors": "mesh_data",
+    "Raycaster": "raster",
+    "rasterize": "raster",
+    "resolve_backend": "raster",
+    "Renderer": "renderer",
+    "RenderOutput": "renderer",
+    "Shader": "renderer",
+    "camera_vertices": "renderer",
+    "render": "renderer",
+    "render_mesh": "renderer",
+    "window_camera": "renderer",
+    "DEFAULT_BAND": "silhouette",
+    "DIBR_SIGMA_PX2": "silhouette",
+    "Aggregate": "silhouette",
+    "contour_edges": "silhouette",
+    "front_facing": "silhouette",
+    "soft_silhouette": "silhouette",
+    "sample_texture": "texture",
+}
 
 __all__ = [
     "RenderMesh",
@@ -81,3 +103,5 @@ __all__ = [
     "window_camera",
     "camera_vertices",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -562,7 +562,7 @@ def fragment_weights(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Perspective-correct barycentrics ``(N, 3)`` and depth ``(N,)`` at pixel centres ``(px, py)`` of the faces with
     vertex ids ``vid`` ``(N, 3)`` in batch element ``batch`` ``(N,)``; ``xy`` ``(B, V, 2)``, ``z`` ``(B, V)``; the
-    formulas of :func:`~poserefine.render.interpolate.fragments`."""
+    formulas of :func:`~poserefine.render.barycentric.fragments`."""
     bary = np.empty(vid.shape, dtype=xy.dtype)
     depth = np.empty(vid.shape[0], dtype=xy.dtype)
     _fragments(xy, z, batch, vid, px, py, bary, depth)

@@ -8,8 +8,8 @@ front-facing triangle hit by the ray through the centre, with ``z > near``.
   packed int64 key ``(float32 bits of z) << 32 | face id`` (the bits of a positive float sort like the float). Runs on
   CPU and CUDA.
 * ``"compiled"``: the torch z-buffer's test as one compiled loop over faces (numba, :mod:`.cpu_kernels`), culling
-  by the per-pose front-face table like ``"open3d"``. CPU only; the fastest there (about 1 ms for a 16k-face mesh in
-  a 256 px window, where Open3D's ray cast alone takes 2-3 ms).
+  by the per-pose front-face table like ``"open3d"``. CPU only; the fastest there (faster than Open3D's ray cast
+  alone: ``benchmarks/render.py``, docs/results.md).
 * ``"open3d"``: Embree ray casting (``open3d.t.geometry.RaycastingScene``). The scene is built once in the **model**
   frame and the rays are moved into the model frame (origin ``-R^T t``, direction ``R^T d``), so a new pose costs no
   rebuild. Rays are cast only inside the projected bounding box of the mesh. Back faces are culled by continuing the

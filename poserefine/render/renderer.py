@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from ..geometry import crop_camera, project_points, transform_points
 from ..io.mesh import Mesh
 from . import cpu_kernels
-from .interpolate import Fragments, fragments, interpolate
+from .barycentric import Fragments, fragments, interpolate
 from .mesh_data import DEFAULT_MAX_TEXTURE_SIZE, RenderMesh, cached_render_mesh
 from .raster import DEFAULT_NEAR, Backend, front_faces_from_pose, rasterize, resolve_backend, take_rows
 from .silhouette import DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate, contour_edges, soft_silhouette

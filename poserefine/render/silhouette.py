@@ -11,7 +11,7 @@ Here:
   distance to the edge segment, which for a background pixel is the distance to the contour face carrying the edge
   (the face lies on the inner side of it) except in the wedge beyond a concave corner. Faces further inside the
   silhouette are further from every background pixel; leaving them out (and measuring to one segment, not three)
-  keeps the value less dependent on the tessellation than DIB-R's all-faces product, and is about 3x cheaper.
+  keeps the value less dependent on the tessellation than DIB-R's all-faces product, and is cheaper.
 * Each edge only reaches the background pixels of its bounding box grown by ``band * sqrt(sigma)``, and
   ``p_k = exp(-d_k^2 / sigma) - exp(-band^2)`` there (0 beyond): the term fades to 0 at the cut-off instead of jumping
   (a shift of ``1.2e-4`` at the default ``band = 3``), which keeps losses continuous as the pose moves.
@@ -29,24 +29,17 @@ nearest edge of each pixel.
 from __future__ import annotations
 
 import math
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from . import cpu_kernels
 from .raster import DEFAULT_NEAR, bbox_pixels, take_rows
+from .silhouette_params import AGGREGATES, DEFAULT_BAND, DIBR_SIGMA_PX2, Aggregate
 
 __all__ = ["DIBR_SIGMA_PX2", "DEFAULT_BAND", "Aggregate", "AGGREGATES", "front_facing", "contour_edges", "soft_silhouette"]
 
-Aggregate = Literal["product", "nearest"]
-AGGREGATES: tuple[str, ...] = Aggregate.__args__  # the names, for checks and choices
-
-# Official DIB-R: exp(-sigmainv * d_ndc^2) with sigmainv = 7000 and NDC spanning 640 px as [-1, 1] (320 px per unit),
-# so sigma = 320^2 / 7000 px^2: 1 px away -> 0.934, 5 px -> 0.181.
-DIBR_SIGMA_PX2 = 320.0**2 / 7000.0
-# reach of the soft silhouette in units of sqrt(sigma) px: p_k fades to 0 there (module doc)
-DEFAULT_BAND = 3.0
 
 
 def front_facing(verts_cam: Tensor, faces: Tensor, near: float = DEFAULT_NEAR) -> Tensor:
@@ -84,7 +77,7 @@ def contour_edges(front: Tensor, neighbors: Tensor, compiled: bool | None = None
         raise ValueError(f"need front (B, F) and neighbors (F, 3), got {tuple(front.shape)}, {tuple(neighbors.shape)}")
     if compiled is None:
         compiled = cpu_kernels.serves(front)
-    if compiled:  # one loop instead of a (B, F, 3) gather and two boolean passes: 3x faster for a 45k-face batch of 4
+    if compiled:  # one loop instead of a (B, F, 3) gather and two boolean passes, several times faster
         return torch.from_numpy(cpu_kernels.contour_table(front.contiguous().numpy(), neighbors.contiguous().numpy()))
     padded = torch.cat([front, torch.zeros_like(front[:, :1])], 1)  # neighbour -1 reads the appended False column
     nb_front = padded[:, neighbors]

@@ -43,7 +43,7 @@ from ..io.bop_files import (
 from ..io.files import atomic_write, atomic_write_image, atomic_write_text
 from ..io.mesh import Mesh, load_mesh, save_mesh_ply
 from ..render import render_mesh
-from ..render.interpolate import Fragments, interpolate
+from ..render.barycentric import Fragments, interpolate
 from ..runs.parallel import run_tasks
 
 __all__ = [

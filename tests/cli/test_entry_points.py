@@ -50,3 +50,27 @@ def test_the_command_list_matches_the_commands():
     defined = {obj.name for m in modules for obj in vars(m).values() if isinstance(obj, click.Command)
                and obj.callback.__module__ == m.__name__}
     assert defined == set(COMMANDS)  # no command module defines a command the group does not list
+
+
+def test_refine_answers_help_and_bad_input_before_torch_loads(tmp_path):
+    """``poserefine refine --help``, a bad option value and a missing input file (exit 2, one line) load no torch, no
+    OpenCV and no trimesh: the settings the options are built from are torch-free, and the command imports its
+    readers and the refiner only once the arguments are sound."""
+    code = ("import sys\n"
+            "from click.testing import CliRunner\n"
+            "from poserefine.cli.main import cli\n"
+            "args = sys.argv[1:]\n"
+            "out = CliRunner().invoke(cli, args)\n"
+            "heavy = sorted(m for m in ('torch', 'cv2', 'trimesh', 'open3d', 'numba') if m in sys.modules)\n"
+            "print(out.exit_code, heavy, out.output.strip().splitlines()[-1])\n")
+    base = ["refine", "--K", "500,500,320,240", "--model", str(tmp_path / "none.ply"), "--out", str(tmp_path / "o")]
+    cases = {
+        "help": (["refine", "--help"], "0 [] "),
+        "option": ([*base, "--rgb", "x.png", "--init", "x.csv", "--iters", "0"], "2 [] Error: Invalid value for '--iters'"),
+        "file": ([*base, "--rgb", str(tmp_path / "nope.png"), "--init", "x.csv"],
+                 f"2 [] error: {tmp_path / 'nope.png'}: RGB image not found"),
+        "device": ([*base, "--rgb", "x.png", "--init", "x.csv", "--device", "mps"], "2 [] Error: Invalid value for '--device'"),
+    }
+    for name, (args, expected) in cases.items():
+        out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, check=True).stdout
+        assert out.startswith(expected), (name, out)

@@ -53,7 +53,7 @@ def test_everything_that_lists_the_terms_comes_from_the_registry():
     assert LossWeights().without("ab", "geom") == LossWeights(ab=0.0, geom=0.0)
     with pytest.raises(ValueError, match="unknown loss terms"):
         LossWeights().without("edges")
-    assert LossWeights.__module__ == "poserefine.losses.self_loss" and repr(w).startswith("LossWeights(mask=1.0")
+    assert LossWeights.__module__ == "poserefine.losses.weights" and repr(w).startswith("LossWeights(mask=1.0")
 
 
 def test_a_term_registered_in_the_test_is_prepared_computed_weighted_and_summed_last():
@@ -96,3 +96,16 @@ def test_the_registry_decides_which_terms_are_on():
     assert list(deep(flat)[1]) == ["mask"] and "toy" not in deep.prepare(flat.sensor_rgb, flat.target_mask, None, K).prepared
     missing = SelfLoss(weights_class(TERMS + (_toy(available=lambda loss: False),))().only("toy", "mask"), None, 300)
     assert missing.active_terms(True) == ("mask",)
+
+
+def test_a_term_added_since_version_1_leaves_older_fingerprints_matching_while_it_is_off():
+    """A run recorded before a term existed resumes while the term is off (weight 0, what it was then), and is
+    refused once it is on; the terms of version 1 are always in the fingerprint."""
+    from poserefine.settings import fingerprint
+
+    before = fingerprint(LossWeights())
+    Newer = weights_class(TERMS + (_toy(in_v1=False),), "NewerWeights")
+    assert fingerprint(Newer(toy=0.0)) == before
+    assert fingerprint(Newer()) == {**before, "toy": 0.5}  # its default is on: older runs are refused
+    assert fingerprint(Newer(toy=0.0, geom=0.0)) == {**before, "geom": 0.0}
+    assert "toy" in fingerprint(weights_class(TERMS + (_toy(),), "V1Weights")(toy=0.0))  # a term of version 1

@@ -129,3 +129,11 @@ def test_the_refine_path_does_not_import_torch_dynamo():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_the_settings_name_every_optimizer_there_is():
+    """RefineConfig's choices (torch-free, for the CLI) are the optimisers :data:`OPTIMIZERS` builds."""
+    from poserefine.refine.config import OPTIMIZER_NAMES
+    from poserefine.refine.optim import OPTIMIZERS
+
+    assert OPTIMIZER_NAMES == tuple(OPTIMIZERS)

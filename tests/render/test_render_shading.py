@@ -87,7 +87,7 @@ def test_compiled_fragments_equal_torch_ops_and_gradcheck(brick, brick_gt_pose, 
 def test_compiled_interpolation_and_images_equal_torch_ops_and_gradcheck():
     """Attributes at the fragments and the fragments' values as images: the compiled loops against the torch ops
     (values and gradients, attributes that require grad included), and against finite differences."""
-    from poserefine.render.interpolate import Fragments
+    from poserefine.render.barycentric import Fragments
 
     gen = torch.Generator().manual_seed(0)
     B, H, W, V = 2, 7, 9, 6
