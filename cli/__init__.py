@@ -2,9 +2,9 @@
 
 Importing it sets OpenMP's wait policy to passive before torch starts: with the default (spinning) policy, torch's
 idle worker threads keep spinning, and beside another busy process the refinement's many small torch ops slow down
-(``benchmarks/busy.py``: 1.74x with two spinning threads, 1.01x passive). The refinement commands also run on one
-torch thread (:func:`.common.refinement_threads`): passive waiting makes two threads 40 % slower than spinning ones
-on an idle machine, and one thread is as fast as two spinning ones there. Values the user has set
+(``benchmarks/busy.py``, docs/results.md). The refinement commands also run on one torch thread
+(:func:`.common.refinement_threads`): passive waiting makes two threads slower than spinning ones on an idle machine,
+and one thread is as fast as two spinning ones there. Values the user has set
 (``OMP_WAIT_POLICY=ACTIVE``, ``OMP_NUM_THREADS=2``) are kept.
 """
 

@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
 
-from poserefine.errors import InputError
+from poserefine.errors import InputError, require_file
 from poserefine.io.files import check_output_dir
-from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
-from poserefine.io.mesh import load_mesh
-from poserefine.io.pose_file import read_pose_file
-from poserefine.losses import PerceptualLoss
-from poserefine.refine import GroundTruth, Refiner
-from poserefine.runs.initial import network_initial_pose
-from poserefine.runs.plausibility import check_inputs
-from poserefine.runs.report import summary_lines, write_refine_outputs
 
-from .common import IterationBar, handle_errors, refinement_threads
+from .common import IterationBar, handle_errors, refinement_threads, seconds_since_process_start
 from .options import config_from_options, refine_options
 
 
@@ -50,7 +43,6 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     Writes OUT/refined.csv (one BOP results row, time = seconds spent), refined.json, iterations.csv,
     curves.png and overlay.png (ground truth blue, initial red, refined green) and prints a summary.
     """
-    refinement_threads()
     # everything that needs no loading is checked first: a bad option fails at once, not after the optimisation
     out_dir = check_output_dir(out_dir)
     config = config_from_options(options)
@@ -59,6 +51,23 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
         raise InputError("--K/--camera", "give exactly one of --K or --camera")
     if (init_path is None) == (init_model is None):
         raise InputError("--init/--init-model", "give exactly one of --init or --init-model")
+    inputs = {rgb_path: "RGB image", depth_path: "depth image", camera: "camera file", model: "mesh file",
+              init_path: "pose file", init_model: "model checkpoint", mask_path: "mask", gt_path: "pose file"}
+    for path, what in inputs.items():
+        if path is not None:
+            require_file(path, what)  # a missing input fails at once, before torch and the readers load
+    # the readers, the refiner and the report load torch, OpenCV and trimesh: only once the arguments are sound
+    refinement_threads()
+    from poserefine.io.frame import load_camera, load_frame, load_mask, parse_K
+    from poserefine.io.mesh import load_mesh
+    from poserefine.io.pose_file import read_pose_file
+    from poserefine.losses import PerceptualLoss
+    from poserefine.refine import GroundTruth, Refiner
+    from poserefine.runs.initial import network_initial_pose
+    from poserefine.runs.plausibility import check_inputs
+    from poserefine.runs.report import summary_lines, write_refine_outputs
+
+    imported, began = seconds_since_process_start(), time.perf_counter()  # the interpreter's start, the imports
     if camera is not None:
         cam = load_camera(camera, im_id)
         K, scale = cam.K, depth_scale if depth_scale is not None else (cam.depth_scale or 1.0)
@@ -81,10 +90,12 @@ def refine_cmd(rgb_path, depth_path, depth_scale, K_text, camera, model, model_u
     notes = check_inputs(mesh, init, frame.K, frame.width, frame.height, frame.depth, depth_path or "depth",
                          list(frame.notes))
     perceptual = PerceptualLoss(options["alexnet_weights"]) if config.weights.perceptual > 0 else None
+    refiner = Refiner(config, perceptual)
+    before = {"import": imported, "load": time.perf_counter() - began}  # load: the inputs read, the loss built
     with IterationBar(config.iters + 1) as bar:
-        result = Refiner(config, perceptual).refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
+        result = refiner.refine(frame, mesh, init, mask=mask, gt=gt, on_iteration=bar)
     paths = write_refine_outputs(out_dir, result, frame, mesh, ids, gt.pose if gt else None, device=device,
-                                 input_notes=notes)
+                                 input_notes=notes, before=before)
     for line in summary_lines(result, notes):
         click.echo(line)
     click.echo(f"wrote {', '.join(str(p) for p in paths.values())}")

@@ -10,7 +10,7 @@ status.
 Coarse to fine (``RefineConfig.coarse_crop_size``, with the converge schedule): a hypothesis first compares in the
 same window resampled to fewer pixels (128 x 128 by default), with the silhouette blur scaled so that it is the same
 in the image, and moves to the full-size window at its first plateau (``StepSchedule.coarse_plateaus``); the far
-part of the descent is then about 2x cheaper per step, and the pose is finished, and chosen, at full size.
+part of the descent is then cheaper per step, and the pose is finished, and chosen, at full size.
 
 Parametrisation: ``R = exp([w]_x) R_0`` with the increment ``w`` (axis-angle, radians, camera frame, starting at 0) and
 ``t`` in metres. The increment is a minimal, unconstrained chart centred on the initial pose, where its gradient is
@@ -103,13 +103,14 @@ class Refiner:
         All starts share M^P (given, or the fallback of the initial pose) and one comparison window (the initial
         pose's), so their losses compare. Arguments as in :meth:`refine_hypotheses`.
         """
+        entry = time.perf_counter()
         k = self.config.hypotheses if hypotheses is None else hypotheses
         first = prepare_starts(frame, mesh, [init_pose], ["initial pose"], mask, self.config.device)
         target, source = target_mask(mask, first.init_masks[0], first.init_depths[0], frame, mesh)
         starts = spread_hypotheses(init_pose, k, mesh, first.init_masks[0], first.init_depths[0], target,
                                    frame.depth, frame.K)
         prepared = first if k == 1 else add_starts(first, starts[1:], [f"initial pose {j}" for j in range(k)], frame)
-        results = self._refine_prepared(frame, mesh, prepared, target, gt, on_iteration,
+        results = self._refine_prepared(frame, mesh, prepared, target, gt, on_iteration, entry,
                                         box_masks=[first.init_masks[0]] * k, mask_source=source, prune=k > 1)
         init_errors = {} if gt is None else ground_truth_errors(gt, mesh)(init_pose)
         return best_of(results, starts, init_pose, init_errors, self.config.prune_every)
@@ -141,19 +142,21 @@ class Refiner:
             InputError: a NaN / behind-camera initial pose, an empty or mis-sized mask, an initial pose that renders
                 nothing.
         """
+        entry = time.perf_counter()
         if not init_poses:
             raise ValueError("no initial pose given")
         labels = [f"initial pose {k}" if len(init_poses) > 1 else "initial pose" for k in range(len(init_poses))]
         prepared = prepare_starts(frame, mesh, init_poses, labels, mask, self.config.device)
-        return self._refine_prepared(frame, mesh, prepared, mask, gt, on_iteration)
+        return self._refine_prepared(frame, mesh, prepared, mask, gt, on_iteration, entry)
 
     def _refine_prepared(self, frame: Frame, mesh: Mesh, prepared: PreparedStarts, mask: np.ndarray | None,
-                         gt: GroundTruth | None, on_iteration: Callable[[int], None] | None,
+                         gt: GroundTruth | None, on_iteration: Callable[[int], None] | None, entry: float,
                          box_masks: list[np.ndarray] | None = None, mask_source: str = "given",
                          prune: bool = False) -> list[RefineResult]:
         """Set up the prepared starts (targets, notes, loss, stages), run the loop, return the results. The windows'
         boxes come from ``box_masks`` (default: each start's initial silhouette); ``mask_source`` names where a
-        given mask came from; ``prune`` stops the worse half now and then (:meth:`refine_multistart`)."""
+        given mask came from; ``prune`` stops the worse half now and then (:meth:`refine_multistart`); ``entry``
+        is when the call began (``perf_counter``), where its ``phases`` start."""
         starts = start_states(frame, mesh, prepared, mask, self.config, mask_source)
         loss, notes = self.losses.for_mesh(mesh)
         stages = build_stages(frame, mesh, starts, prepared.init_masks if box_masks is None else box_masks, loss,
@@ -165,19 +168,24 @@ class Refiner:
             s.notes.extend(notes)
         pose_errors = None if gt is None else ground_truth_errors(gt, mesh)
         start = time.perf_counter()
-        timings = self._optimise(starts, stages, prepared.rmesh, frame, pose_errors, on_iteration, prune)
-        seconds = (time.perf_counter() - start) / len(starts)
+        timings, first_done = self._optimise(starts, stages, prepared.rmesh, frame, pose_errors, on_iteration, prune)
+        end = time.perf_counter()
         confidences = self._confidences(starts, window, prepared.rmesh, mesh)
-        results = [s.result(box, active_terms, seconds, timings, c)
+        results = [s.result(box, active_terms, (end - start) / len(starts), timings, c)
                    for s, box, c in zip(starts, window.boxes, confidences)]
         for r in results if pose_errors is not None else ():
             r.init_errors = pose_errors(r.init_pose)
+        phases = {"setup": start - entry, "first_iteration": first_done - start, "iterations": end - first_done,
+                  "finish": time.perf_counter() - end}
+        for r in results:
+            r.phases = phases
         return results
 
     def _optimise(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, frame: Frame,
                   pose_errors: Callable[[Pose], dict] | None, on_iteration: Callable[[int], None] | None,
-                  prune: bool = False) -> dict[str, float]:
-        """The loop: check / stop, render and compare, record, update; returns the seconds per stage."""
+                  prune: bool = False) -> tuple[dict[str, float], float]:
+        """The loop: check / stop, render and compare, record, update; returns the seconds per stage and when the
+        first iteration ended (``perf_counter``)."""
         cfg = self.config
         R0, t_init = pose_tensors([s.init_pose for s in starts], rmesh.device)
         torch.manual_seed(cfg.seed)
@@ -187,7 +195,10 @@ class Refiner:
                                   cfg.optimizer)
         timings: dict[str, float] = {}
         comparison = StagedComparison(starts, stages, rmesh, cfg.seed)
+        first_done = None
         for it in range(cfg.iters + 1):
+            if it == 1:
+                first_done = time.perf_counter()
             # check: read the poses; stop the starts whose object left the frame
             R = rotvec_to_matrix(w) @ R0
             Rs, ts = R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy()
@@ -225,7 +236,7 @@ class Refiner:
             ramp = 1.0 if cfg.schedule is None else cfg.schedule.warmup_factor(it)
             scaled_step(opt, (w, t), [ramp * s.step_scale if s.running else 0.0 for s in starts])
             _tick(timings, "optimizer", t0)
-        return timings
+        return timings, time.perf_counter() if first_done is None else first_done
 
     def _confidences(self, starts: list[StartState], window: ComparisonWindow, rmesh: RenderMesh,
                      mesh: Mesh) -> list[Confidence | None]:

@@ -93,6 +93,9 @@ class RefineResult:
         crop_box: the crop window ``(x0, y0, w, h)`` in image coordinates.
         timings: seconds spent per stage over the run (render, loss_<term>, backward, optimizer); for hypotheses
             refined together, of the whole run (the same dict in every result).
+        phases: the call's wall seconds in order, adding up to it: ``setup`` (checks, first renders, windows),
+            ``first_iteration`` (in a new process it loads the compiled loops), ``iterations`` (the rest of the loop),
+            ``finish`` (confidence, results); of the whole run, like ``timings``.
         confidence: agreement of the returned pose with M^P and the depth, and whether it is flagged as probably
             wrong (:mod:`.confidence`).
         init_errors: with ground truth, the errors of ``init_pose`` (the start the user gave, also when another
@@ -115,6 +118,7 @@ class RefineResult:
     crop_box: tuple[float, float, float, float]
     target_mask: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    phases: dict[str, float] = field(default_factory=dict)
     confidence: Confidence | None = None
     init_errors: dict[str, float] = field(default_factory=dict)
     hypotheses: list["StartOutcome"] = field(default_factory=list)

@@ -1,12 +1,12 @@
 """Run independent work items in worker processes, each on a fixed number of torch threads.
 
 Why processes with one thread each: the refinement loop is many small torch ops, and on a busy machine several
-OpenMP threads per process spin against each other (a render then takes ~1 s instead of ~30 ms). One thread per
+OpenMP threads per process spin against each other (a render then takes tens of times longer: ``benchmarks/busy.py``). One thread per
 process and one process per core scales instead. Workers are forked from a fork server, a fresh interpreter that
 has only imported the modules (never from this process), so that no torch or OpenMP thread state is inherited, and
-each worker starts without importing torch again (both ready 1.8 s after the pool starts, where spawned workers
-were ready after 1.9 and 3.3 s). A worker leaves without the interpreter's teardown (about 1 s with torch loaded,
-which the batch would wait for at its end): its results are sent by then.
+each worker starts without importing torch again (workers are ready sooner than spawned ones). A worker leaves
+without the interpreter's teardown (long with torch loaded, and the batch would wait for it at its end): its results
+are sent by then.
 """
 
 from __future__ import annotations

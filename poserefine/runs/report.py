@@ -6,7 +6,8 @@ import csv
 import io
 import json
 from pathlib import Path
-from typing import Sequence
+import time
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -82,21 +83,33 @@ def write_refine_outputs(
     gt_pose: Pose | None = None,
     device: str = "cpu",
     input_notes: Sequence[str] = (),
+    before: Mapping[str, float] | None = None,
 ) -> dict[str, Path]:
     """Write ``refined.csv`` (one BOP row, time = seconds), ``refined.json``, ``iterations.csv``, ``curves.png`` and
     ``overlay.png`` (ground truth blue, initial red, refined green) into ``out_dir``.
 
     All five are written into a staging folder first and moved into ``out_dir`` together once every one is written
     (:func:`~poserefine.io.files.staged_outputs`): a failure leaves an earlier result there complete and untouched.
-    ``input_notes`` (warnings about the inputs) go first in ``refined.json``'s ``notes``. Returns the final paths.
+    ``input_notes`` (warnings about the inputs) go first in ``refined.json``'s ``notes``. ``refined.json``'s
+    ``timings_s`` holds the loop's stages and ``call``: where the call's wall time went, in order (``before``: the
+    caller's phases before the refinement, such as ``import`` and ``load``; then ``result.phases``; then
+    ``outputs``, writing these files) and ``wall``, their sum. Returns the final paths.
     """
+    started = time.perf_counter()
     with staged_outputs(out_dir) as stage:
-        _write_refine_files(stage, result, frame, mesh, ids, gt_pose, device, input_notes)
+        _write_refine_files(stage, result, frame, mesh, ids, gt_pose, device, input_notes,
+                            lambda: _call_timings(before or {}, result.phases, time.perf_counter() - started))
     return {name: Path(out_dir) / name for name in REFINE_OUTPUTS}
 
 
+def _call_timings(before: Mapping[str, float], phases: Mapping[str, float], outputs: float) -> dict[str, float]:
+    call = {**before, **phases, "outputs": outputs}
+    return {**call, "wall": sum(call.values())}
+
+
 def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mesh, ids: tuple[int, int, int],
-                        gt_pose: Pose | None, device: str, input_notes: Sequence[str]) -> None:
+                        gt_pose: Pose | None, device: str, input_notes: Sequence[str],
+                        call_timings: Callable[[], dict[str, float]]) -> None:
     scene_id, im_id, obj_id = ids
     paths = {name: out / name for name in REFINE_OUTPUTS}
     write_results_csv(
@@ -118,7 +131,6 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
     if result.init_errors:
         best = result.iterations[result.best_iter]
         doc["errors"] = {k: {"init": result.init_errors[k], "refined": best.error(k)} for k in ERROR_COLUMNS}
-    atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")
     write_iterations_csv(paths["iterations.csv"], result.iterations)
     title = f"obj {obj_id}: {result.status}"
     if result.hypotheses:  # the curves are the winning start's, which need not begin at the given pose
@@ -129,3 +141,5 @@ def _write_refine_files(out: Path, result: RefineResult, frame: Frame, mesh: Mes
     layers = ([PoseLayer("gt", gt_pose)] if gt_pose is not None else []) + [
         PoseLayer("init", result.init_pose), PoseLayer("refined", result.pose)]
     save_png(paths["overlay.png"], draw_pose_overlay(frame.rgb, mesh, frame.K, layers, blend_label="refined", device=device))
+    doc["timings_s"] = {**result.timings, "call": call_timings()}  # last: the outputs' own time is in it
+    atomic_write_text(paths["refined.json"], json.dumps(doc, indent=2) + "\n")

@@ -19,10 +19,9 @@ b. its confidence (:mod:`poserefine.refine.confidence`) is not flagged: silhouet
    the frame has depth, surface distance <= 0.04 object diameters;
    ``keep_flagged`` leaves this rule out. Its thresholds were set on ground-truth visible masks; with the
    teacher's own masks (which spill onto the background: mask IoU 0.68 on the narrow target frames) the surface
-   distance is large at correct poses too. Measured on 600 target frames (docs/results.md): rule b accepted 10 of
-   502 correct refined poses; the loss rule c at q = 0.5 alone kept 300, 290 of them (96.7 %) correct, at q = 0.8
-   480 (90.6 %; the rule chosen on held-out halves, which trained the better network), while 83.7 % of all refined
-   poses were.
+   distance is large at correct poses too: on the target frames of docs/results.md rule b accepted few of the
+   correct refined poses, while the loss rule c alone kept a set more often correct than all refined poses (the
+   figures, and the quantile chosen on held-out halves, are there).
 c. with ``loss_quantile = q`` (off by default): its final L_self is at most the q-quantile of the final losses of
    the instances of the same object that pass a and b.
 

@@ -52,6 +52,31 @@ def test_refine_writes_every_output(tmp_path, poses):
     assert cv2.imread(str(out / "overlay.png")).shape == (480, 640, 3)
 
 
+def test_refined_json_says_where_the_whole_call_went(tmp_path, poses):
+    """``timings_s.call``: the phases of a ``poserefine refine`` process in order (import, load, setup, first
+    iteration, the other iterations, finish, outputs) adding up to ``wall``, which is the process's wall time but
+    for its exit; the loop's stages are parts of its iterations."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    args = ["refine", "--rgb", str(SCENE / "rgb" / "000001.png"), "--depth", str(SCENE / "depth" / "000001.png"),
+            "--camera", str(SCENE / "scene_camera.json"), "--im-id", "1", "--model", str(YCBV / "models" / "obj_000021.ply"),
+            "--model-units", "mm", "--init", str(poses / "init.csv"), "--mask", str(SCENE / "mask_visib" / "000001_000002.png"),
+            "--iters", "6", "--disable", "perceptual", "--out", str(out)]
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "poserefine.cli.main", *args], check=True, capture_output=True)
+    process = time.perf_counter() - t0
+    timings = json.loads((out / "refined.json").read_text())["timings_s"]
+    call = timings.pop("call")
+    phases = ["import", "load", "setup", "first_iteration", "iterations", "finish", "outputs"]
+    assert list(call) == [*phases, "wall"] and all(call[p] >= 0 for p in phases)
+    assert call["wall"] == pytest.approx(sum(call[p] for p in phases))
+    assert process - 0.3 - 0.05 * process <= call["wall"] <= process  # what is left: the start of python, the exit
+    assert sum(timings.values()) <= call["first_iteration"] + call["iterations"]
+
+
 def test_refine_reports_unusable_input_in_one_line(tmp_path, poses):
     base = ["refine", "--rgb", str(SCENE / "rgb" / "000001.png"), "--K", K_TEXT,
             "--model", str(YCBV / "models" / "obj_000021.ply"), "--model-units", "mm", "--out", str(tmp_path / "o")]
