@@ -1,7 +1,7 @@
 """Seconds per frame of `Refiner.refine`, per stage, and the accuracy of each timed configuration, against ICP.
 
 Usage: python benchmarks/refine.py [--n 5] [--iters 200] [--threads 1] [--obj 8,14,21] [--configs default,fixed]
-[--perceptual]
+[--perceptual] [--device cuda] [--json rows.json]
 
 On each of the sample's three objects (the foam brick's mesh has 16k faces) from the same ``--n`` seeded starts
 (10-20 deg, 1-3 cm), one frame at a time, it times:
@@ -24,6 +24,7 @@ same architecture, for timing only. Note the machine's load (printed): other bus
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 import warnings
@@ -73,6 +74,8 @@ def main() -> None:
     ap.add_argument("--obj", default="8,14,21")
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"of {','.join(CONFIGS)}")
     ap.add_argument("--perceptual", action="store_true", help="time the perceptual term too (random AlexNet)")
+    ap.add_argument("--device", default="cpu", help="the refiner's torch device (ICP runs on the CPU)")
+    ap.add_argument("--json", type=Path, help="also write the rows here (scripts/gpu_check.sh tabulates CPU beside CUDA)")
     args = ap.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     warnings.simplefilter("ignore")
@@ -83,7 +86,9 @@ def main() -> None:
     weights = LossWeights() if args.perceptual else LossWeights(perceptual=0.0)
     perceptual = random_alexnet() if args.perceptual else None
     print(f"torch threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs), "
-          f"{args.n} starts per object, perceptual {'on (random AlexNet)' if args.perceptual else 'off'}")
+          f"{args.n} starts per object, perceptual {'on (random AlexNet)' if args.perceptual else 'off'}, "
+          f"device {args.device}")
+    rows = []
     for obj_id in (int(o) for o in args.obj.split(",")):
         inst = next(i for i in ds.instances(1, 1) if i.obj_id == obj_id)
         mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
@@ -97,7 +102,8 @@ def main() -> None:
         print(f"\nobj {obj_id} ({mesh.num_faces} faces): icp {icp_s:6.3f} s/frame warm, {icp_cold:6.3f} s cold; "
               f"{accuracy(icp, gt, mesh, ds.is_symmetric(obj_id))}")
         for name, extra in configs.items():
-            refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, **extra), perceptual)
+            refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, device=args.device, **extra),
+                              perceptual.to(args.device) if perceptual is not None else None)
             cold = timed(lambda: refiner.refine(frame, mesh, starts[0], mask))  # warm-up (caches, first calls)
             results, stages = [], {}
             t0 = time.perf_counter()
@@ -116,6 +122,12 @@ def main() -> None:
             print(f"  {name:8s} {seconds:6.2f} s/frame warm ({seconds / icp_s:5.1f}x ICP), {cold:6.2f} s cold; {steps / args.n:5.1f} poses of the returned start ({fine / args.n:.0f} full-size), {poses / args.n:.0f} of all starts; "
                   f"{accuracy([r.pose for r in results], gt, mesh, ds.is_symmetric(obj_id))}", flush=True)
             print(f"           ms per evaluated pose: {per_iter}", flush=True)
+            rows.append({"case": f"refine obj {obj_id} {name}", "device": args.device, "s_per_frame": seconds,
+                         "cold_s": cold, "icp_s_per_frame": icp_s,
+                         "add_0.02d": scores([r.pose for r in results], gt, mesh.vertices.astype(np.float64),
+                                             mesh.diameter, ds.is_symmetric(obj_id))["add_s_recall_0.02d"]})
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

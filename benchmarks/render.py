@@ -130,7 +130,9 @@ def main() -> None:
     ap.add_argument("--backend", default="auto", choices=["auto", "open3d", "torch"])
     ap.add_argument("--aggregate", default="product", choices=["product", "nearest"])
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", type=Path, help="also write the rows here (scripts/gpu_check.sh tabulates CPU beside CUDA)")
     args = ap.parse_args()
+    rows = []
     dev = torch.device(args.device)
     policy = os.environ.get("OMP_WAIT_POLICY", "default")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY {policy}, device {dev}, "
@@ -159,6 +161,10 @@ def main() -> None:
                     f"{name:<18}{m.num_faces:>7}  {window:<9}{r['covered']:>8}{r['fwd']:>8.1f}{r['fwd_bwd']:>9.1f}"
                     f"{r['best']:>7.1f}{r['o3d']:>7.1f}{r['fwd_bwd'] / r['o3d']:>7.1f}"
                 )
+                rows.append({"case": f"render {name} {window}", "device": str(dev), "fwd_ms": r["fwd"],
+                             "fwd_bwd_ms": r["fwd_bwd"], "open3d_ms": r["o3d"]})
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
