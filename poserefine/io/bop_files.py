@@ -38,6 +38,7 @@ __all__ = [
     "ObjectInfo", "parse_models_info", "models_info_entry", "write_models_info",
     "read_mask_pred_info", "write_mask_pred_info",
     "PoseEstimate", "write_results_csv", "read_results_csv", "select_estimate",
+    "TEST_TARGETS_BOP19", "EvalTarget", "read_test_targets",
 ]
 
 SCENE_GT = "scene_gt.json"
@@ -45,6 +46,7 @@ SCENE_GT_INFO = "scene_gt_info.json"
 SCENE_CAMERA = "scene_camera.json"
 MODELS_INFO = "models_info.json"
 MASK_PRED_INFO = "mask_pred_info.json"
+TEST_TARGETS_BOP19 = "test_targets_bop19.json"  # in the dataset root, beside models/
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
 
@@ -206,17 +208,40 @@ def parse_models_info(data: dict, info_path: Path, models_dir: Path) -> dict[int
             diameter = float(entry["diameter"]) * 1e-3
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(info_path, f"object {key}: missing or malformed diameter ({exc!r})") from exc
-        discrete = []
-        for s in entry.get("symmetries_discrete", []):
-            T = np.asarray(s, dtype=np.float64).reshape(4, 4).copy()
-            T[:3, 3] *= 1e-3
-            discrete.append(T)
-        continuous = tuple(
-            {"axis": np.asarray(s["axis"], float), "offset": np.asarray(s.get("offset", [0, 0, 0]), float) * 1e-3}
-            for s in entry.get("symmetries_continuous", [])
-        )
-        objects[obj_id] = ObjectInfo(obj_id, models_dir / model_file_name(obj_id), diameter, tuple(discrete), continuous)
+        discrete, continuous = _parse_symmetries(entry, key, info_path)
+        objects[obj_id] = ObjectInfo(obj_id, models_dir / model_file_name(obj_id), diameter, discrete, continuous)
     return objects
+
+
+def _numbers(value, n: int) -> np.ndarray | None:
+    """``value`` as ``n`` finite float64 numbers, or None when it is not that."""
+    try:
+        a = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return a if a.size == n and np.isfinite(a).all() else None
+
+
+def _parse_symmetries(entry: dict, key: str, info_path: Path) -> tuple[tuple[np.ndarray, ...], tuple[dict, ...]]:
+    """An object's ``symmetries_discrete`` (4 x 4, translation mm -> metres) and ``symmetries_continuous`` (axis,
+    offset mm -> metres); :class:`InputError` naming the file, the object and the entry when one is malformed."""
+    discrete = []
+    for i, s in enumerate(entry.get("symmetries_discrete", [])):
+        T = _numbers(s, 16)
+        if T is None:
+            raise InputError(info_path, f"object {key}: symmetries_discrete[{i}] must be 16 numbers (a 4x4 matrix)")
+        T = T.reshape(4, 4).copy()
+        T[:3, 3] *= 1e-3
+        discrete.append(T)
+    continuous = []
+    for i, s in enumerate(entry.get("symmetries_continuous", [])):
+        axis = _numbers(s.get("axis") if isinstance(s, dict) else None, 3)
+        offset = _numbers(s.get("offset", [0, 0, 0]) if isinstance(s, dict) else None, 3)
+        if axis is None or offset is None or not np.linalg.norm(axis) > 0:
+            raise InputError(info_path, f"object {key}: symmetries_continuous[{i}] needs a non-zero 3-number "
+                                        "'axis' and a 3-number 'offset' (mm)")
+        continuous.append({"axis": axis, "offset": offset * 1e-3})
+    return tuple(discrete), tuple(continuous)
 
 
 def models_info_entry(vertices: np.ndarray, diameter: float, source_entry: dict | None = None) -> dict:
@@ -391,3 +416,36 @@ def select_estimate(
     if len(keys) > 1:
         raise InputError(source, f"{len(rows)} poses match; give the scene, image and object ids to select one")
     return max(rows, key=lambda e: e.score)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# test_targets_bop19.json: what the BOP Challenge evaluates
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvalTarget:
+    """One estimation target: ``inst_count`` instances of object ``obj_id`` to find in an image."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    inst_count: int
+
+
+def read_test_targets(path: str | Path) -> list[EvalTarget]:
+    """``test_targets_bop19.json``: a list of ``{"scene_id", "im_id", "obj_id", "inst_count"}``, as bop_toolkit
+    writes it; :class:`InputError` naming the file and the entry when one is malformed."""
+    data = read_json(path, TEST_TARGETS_BOP19)
+    if not isinstance(data, list):
+        raise InputError(path, "must be a list of targets {scene_id, im_id, obj_id, inst_count}")
+    out = []
+    for i, entry in enumerate(data):
+        try:
+            target = EvalTarget(*(int(entry[k]) for k in ("scene_id", "im_id", "obj_id", "inst_count")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(path, f"target {i}: missing or malformed field ({exc!r})") from exc
+        if target.inst_count < 0:
+            raise InputError(path, f"target {i}: inst_count must not be negative, got {target.inst_count}")
+        out.append(target)
+    return out

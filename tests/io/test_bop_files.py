@@ -111,3 +111,48 @@ def test_mask_predictions_round_trip(tmp_path):
     png = cv2.imread(str(info[4][1]["file"]), cv2.IMREAD_UNCHANGED)
     assert set(np.unique(png)) <= {0, 255} and np.array_equal(png > 0, masks[1])
     assert read_mask_pred_info(tmp_path / "nothing") == {}
+
+
+def test_models_info_symmetries_in_metres():
+    from pathlib import Path
+
+    from poserefine.io.bop_files import parse_models_info
+
+    T = [-1, 0, 0, 10, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]  # 180 deg about z, 10 mm along x
+    info = {"3": {"diameter": 50.0, "symmetries_discrete": [T],
+                  "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 5, 0]}]}}
+    obj = parse_models_info(info, Path("models_info.json"), Path("models"))[3]
+    assert obj.diameter == pytest.approx(0.05)
+    np.testing.assert_allclose(obj.symmetries_discrete[0][:3, 3], [0.01, 0, 0])
+    np.testing.assert_allclose(obj.symmetries_continuous[0]["offset"], [0, 0.005, 0])
+
+
+@pytest.mark.parametrize("entry,problem", [
+    ({"symmetries_discrete": [[1, 0, 0]]}, "symmetries_discrete[0] must be 16 numbers"),
+    ({"symmetries_discrete": [["a"] * 16]}, "symmetries_discrete[0] must be 16 numbers"),
+    ({"symmetries_continuous": [{"offset": [0, 0, 0]}]}, "symmetries_continuous[0] needs a non-zero 3-number 'axis'"),
+    ({"symmetries_continuous": [{"axis": [0, 0, 0]}]}, "symmetries_continuous[0] needs a non-zero"),
+    ({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1]}]}, "symmetries_continuous[0] needs"),
+    ({"symmetries_continuous": ["z"]}, "symmetries_continuous[0] needs"),
+])
+def test_malformed_symmetry_names_the_file_and_the_object(tmp_path, entry, problem):
+    from poserefine.io.bop_files import parse_models_info
+
+    path = tmp_path / "models_info.json"
+    with pytest.raises(InputError) as err:
+        parse_models_info({"7": {"diameter": 10.0, **entry}}, path, tmp_path)
+    assert err.value.source == str(path) and f"object 7: {problem}" in err.value.problem
+
+
+def test_test_targets_round_trip_and_malformed(tmp_path):
+    from poserefine.io.bop_files import EvalTarget, read_test_targets
+
+    path = tmp_path / "test_targets_bop19.json"
+    path.write_text(json.dumps([{"im_id": 3, "inst_count": 2, "obj_id": 5, "scene_id": 48}]))
+    assert read_test_targets(path) == [EvalTarget(48, 3, 5, 2)]
+    for doc, problem in (({"a": 1}, "must be a list"), ([{"im_id": 3}], "target 0: missing or malformed"),
+                         ([{"scene_id": 1, "im_id": 1, "obj_id": 1, "inst_count": -1}], "must not be negative")):
+        path.write_text(json.dumps(doc))
+        with pytest.raises(InputError) as err:
+            read_test_targets(path)
+        assert err.value.source == str(path) and problem in err.value.problem
