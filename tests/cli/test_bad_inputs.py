@@ -86,6 +86,12 @@ def env(tmp_path_factory, ycbv) -> Path:
     cv2.imwrite(str(d / "mask_small.png"), np.full((240, 320), 255, np.uint8))
     cv2.imwrite(str(d / "rgb_small.png"), np.zeros((240, 320, 3), np.uint8))
     (d / "a_file").write_text("not a folder\n")
+    # a dataset whose models_info.json has a malformed symmetry (the split is the sample's)
+    info = json.loads((YCBV / "models" / "models_info.json").read_text())
+    info["21"]["symmetries_discrete"] = [[1, 0, 0]]
+    (d / "bad_sym" / "models").mkdir(parents=True)
+    (d / "bad_sym" / "models" / "models_info.json").write_text(json.dumps(info))
+    (d / "bad_sym" / "test").symlink_to(YCBV / "test")
     (d / "a_folder.png").mkdir()
     shutil.copy(d / "gt.csv", d / "clash.csv")
     (d / "clash_eval.csv").mkdir()  # where eval would write its table
@@ -236,6 +242,12 @@ CASES = [
     ("eval-dataset-missing", ["eval", "{d}/no_dataset", "{d}/gt.csv"], "dataset root not found"),
     ("eval-split-missing", ["eval", str(YCBV), "{d}/gt.csv", "--split", "train"], "split 'train' not found"),
     ("eval-output-is-a-folder", ["eval", str(YCBV), "{d}/clash.csv"], "clash.csv: {d}/clash_eval.csv is a folder"),
+    ("eval-metrics-unknown", ["eval", str(YCBV), "{d}/gt.csv", "--metrics", "add,vsd"],
+     "--metrics: unknown metric 'vsd'; choose from add, bop19"),
+    ("eval-bop19-unknown-object", ["eval", str(YCBV), "{d}/failed_init.csv", "--metrics", "bop19"],
+     "failed_init.csv: names object(s) [5], which"),
+    ("eval-models-info-bad-symmetry", ["eval", "{d}/bad_sym", "{d}/gt.csv"],
+     "models_info.json: object 21: symmetries_discrete[0] must be 16 numbers"),
     # batch
     ("batch-workers-zero", batch_args("--workers", "0"), "Invalid value for '--workers'"),
     ("batch-threads-zero", batch_args("--threads", "0"), "Invalid value for '--threads'"),

@@ -77,6 +77,31 @@ def test_eval_cli_prints_and_writes_table(tmp_path):
     assert len((tmp_path / "res_errors.csv").read_text().splitlines()) == 4
 
 
+def test_eval_cli_bop19_prints_and_writes_the_average_recalls(tmp_path):
+    from poserefine.io.bop import BopDataset
+
+    path = tmp_path / "res.csv"
+    write_results_csv(path, perturbed(BopDataset(YCBV), 0.0, np.array([0.01, 0.0, 0.0])))
+    out = CliRunner().invoke(cli, ["eval", str(YCBV), str(path), "--metrics", "bop19"])
+    assert out.exit_code == 0, out.output
+    assert "ADD(-S) recall [%]" in out.output  # the existing table stays
+    ar_table = out.output[out.output.index("BOP19 average recall"):]
+    header = ar_table.splitlines()[1].split()
+    assert header[-2:] == ["mean", "all"] and "AR_VSD [%]" in ar_table
+    assert "note: targets: instances with visib_fract >= 0.1" in ar_table
+    rows = {r.split(",")[0]: r.split(",")[1:] for r in (tmp_path / "res_eval.csv").read_text().splitlines()}
+    assert rows["metric"] == ["obj_8", "obj_14", "obj_21", "mean", "all"]
+    # 1 cm: MSSD below 0.1..0.5 of every diameter (90 %), ADD(-S) below 0.1 d, all in percent like add_recall
+    assert [float(v) for v in rows["ar_mssd"]] == pytest.approx([90.0] * 5)
+    assert [float(v) for v in rows["add_recall"]] == [100.0] * 5
+    ar, parts = [float(v) for v in rows["ar"]], [[float(v) for v in rows[k]] for k in ("ar_vsd", "ar_mssd", "ar_mspd")]
+    assert ar == pytest.approx(list(np.mean(parts, 0)))
+    assert rows["targets"] == ["1.0", "1.0", "1.0", "3.0", "3.0"]
+    assert "| AR [%] |" in (tmp_path / "res_eval.md").read_text()
+    out = CliRunner().invoke(cli, ["eval", str(YCBV), str(path)])  # without it: no AR rows
+    assert "BOP19" not in out.output and "ar_vsd" not in (tmp_path / "res_eval.csv").read_text()
+
+
 def test_eval_cli_reports_bad_input_in_one_line(tmp_path):
     (tmp_path / "r.csv").write_text("nonsense\n")
     out = CliRunner().invoke(cli, ["eval", str(YCBV), str(tmp_path / "r.csv")])
@@ -170,3 +195,14 @@ def test_add_and_adds_values_match_the_analytic_prism(tmp_path, name, turn, shif
     # fail ADD and pass ADD-S
     assert res[1].diameter == pytest.approx(0.1)
     assert res[1].correct_add == (adds < 0.01) and res[2].correct_add == (add < 0.01)
+
+
+def test_parse_metrics_keeps_the_add_table():
+    from poserefine.errors import InputError
+    from poserefine.eval.evaluation import parse_metrics
+
+    assert parse_metrics("bop19") == ("add", "bop19") and parse_metrics(None) == ("add",)
+    assert parse_metrics(" BOP19 , add") == ("add", "bop19")
+    with pytest.raises(InputError) as err:
+        parse_metrics("ar")
+    assert err.value.source == "--metrics"
