@@ -47,6 +47,8 @@ _EXPORTS = {
     "evaluate": "eval.evaluation",
     "summarize": "eval.evaluation",
     "format_table": "eval.evaluation",
+    "evaluate_bop19": "eval.average_recall",
+    "format_bop19": "eval.evaluation",
     # runs
     "run_batch": "runs.batch",
     "run_study": "runs.study",

@@ -29,7 +29,8 @@ import numpy as np
 from ..io.bop import BopDataset, GtInstance
 from ..io.bop_files import PoseEstimate, read_mask_pred_info, read_results_csv, write_results_csv
 from ..errors import InputError, warn_input
-from ..eval.evaluation import evaluate, format_table, summarize, write_evaluation
+from ..eval.average_recall import evaluate_bop19
+from ..eval.evaluation import evaluate, format_bop19, format_table, summarize, write_evaluation
 from ..io.folder import open_dataset
 from ..io.files import atomic_write_text, check_output_dir, check_output_file
 from ..io.frame import Frame, load_mask
@@ -482,9 +483,10 @@ def _evaluation_tables(ds: BopDataset, items: Sequence[BatchItem], paths: dict[s
         ests = read_results_csv(paths[name], check_times=False)
         res = [r for r in evaluate(ds, ests, obj_ids=obj_ids, scene_ids=sorted({s for s, _ in frames}))
                if (r.scene_id, r.im_id) in frames]
-        t = f"{title}: {stage}, ADD(-S) at 0.1 x diameter"
-        write_evaluation(res, paths[name], title=t)
-        tables.append(format_table(summarize(res), title=t))
+        bop19 = evaluate_bop19(ds, ests, obj_ids=obj_ids, frames=frames)
+        t, ar_t = f"{title}: {stage}, ADD(-S) at 0.1 x diameter", f"{title}: {stage}, BOP19 average recall"
+        write_evaluation(res, paths[name], title=t, bop19=bop19, bop19_title=ar_t)
+        tables.append(format_table(summarize(res), title=t) + "\n" + format_bop19(bop19, ar_t))
     return tables
 
 
@@ -592,7 +594,7 @@ def run_batch(
         overwrite: discard an earlier run with other settings instead of refusing.
         run_info: extra JSON-able facts stored in ``batch.json`` (command line arguments).
         flush_seconds: rewrite results.csv / instances.csv at most this often while running (and at the end).
-        evaluate: with ground truth, evaluate the initial and refined poses (BOP protocol, one estimate per GT).
+        evaluate: with ground truth, evaluate the initial and refined poses (ADD(-S): one estimate per GT; the BOP19 AR).
         title: heading of the summary and tables (default ``<dataset>/<split>``).
         notes: what the summary should say about the plan (default: the ``notes`` of a :class:`BatchPlan`).
 

@@ -94,6 +94,10 @@ def test_run_resume_failures_and_outputs(sample, tmp_path):
             assert r["errors"]["init"]["rot_err_deg"] == pytest.approx(10.0, abs=1e-6)
             assert r["iterations_run"] == 3
     assert len(s1.tables) == 2 and "refined poses" in s1.tables[1]
+    assert all("AR [%]" in t and "BOP19 average recall" in t for t in s1.tables)  # initial and refined
+    rows = {r.split(",")[0]: r.split(",")[1:] for r in (out / "init_eval.csv").read_text().splitlines()}
+    assert rows["metric"][-2:] == ["mean", "all"] and rows["targets"][-1] == "3.0"
+    assert 0.0 < float(rows["ar"][-1]) < 100.0  # 10 deg, 10 mm starts: some thresholds met, not all
     for name in ("init.csv", "instances.csv", "summary.json", "summary.md", "results_eval.md", "init_eval.md"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
