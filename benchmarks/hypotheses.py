@@ -7,7 +7,7 @@ From the same ``--n`` seeded starts of each sample object (large: 30-60 deg, 4-8
 8-12 cm), start ``s`` drawn with ``np.random.default_rng(seed + s)`` (``--seed`` 1000, the default, gives the starts of
 ``benchmarks/refine_accuracy.py`` and of the committed runs; another seed gives starts no threshold was chosen on),
 it prints per ``K`` ADD(-S)
-recall at 0.1 / 0.02 d, the median errors, seconds per frame, and how well the confidence's flag
+recall at 0.1 / 0.02 d, the median errors, the BOP19 AR, seconds per frame, and how well the confidence's flag
 (:mod:`poserefine.refine.confidence`) tells the failures (ADD(-S) >= 0.1 d): precision (flagged results that are
 wrong) and recall (wrong results that are flagged); Open3D ICP from the same starts in the same run. ``--out``
 writes every result's errors and confidence numbers (to choose the flag's thresholds). ``--cost`` also times the
@@ -37,7 +37,7 @@ from poserefine.refine import confidence
 from poserefine.refine.icp import icp_refine
 
 import provenance  # benchmarks/provenance.py
-from refine_accuracy import LEVELS as ACCURACY_LEVELS, scores  # benchmarks/refine_accuracy.py
+from refine_accuracy import LEVELS as ACCURACY_LEVELS, ar_of, scores  # benchmarks/refine_accuracy.py
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "samples" / "ycbv-real"
@@ -90,11 +90,12 @@ def main() -> None:
         mesh, mask, gt = ds.mesh(obj_id), ds.load_mask_visib(inst), inst.pose
         pts, sym = mesh.vertices.astype(np.float64), ds.is_symmetric(obj_id)
         starts = [perturb_pose(gt, np.random.default_rng(args.seed + s), *LEVELS[args.level]) for s in range(args.n)]
+        ar = ar_of(ds, frame, obj_id, gt)  # BOP19 AR, as benchmarks/refine_accuracy.py
 
         def summary(poses) -> str:
-            sc = scores(poses, gt, pts, mesh.diameter, sym)
+            sc = scores(poses, gt, pts, mesh.diameter, sym, ar)
             return (f"<0.1d {sc['add_s_recall_0.1d']:4.0%} <0.02d {sc['add_s_recall_0.02d']:4.0%}, median "
-                    f"{sc['median_rot_deg']:5.2f} deg {sc['median_trans_mm']:6.2f} mm")
+                    f"{sc['median_rot_deg']:5.2f} deg {sc['median_trans_mm']:6.2f} mm, AR {100 * sc['ar']:5.1f} %")
 
         # ICP and the refiner are timed alike: one untimed warm-up call from the first start, then every start
         icp_refine(frame, mesh, starts[0], mask)

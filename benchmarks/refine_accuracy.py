@@ -25,8 +25,9 @@ Logs written before December 22, 2026 (docs/evidence/speed/accuracy_*.log and ol
 ``full`` was ``paper_k1``, and so on); those names still run, printed under their new name.
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
-large 30-60 / 4-8. Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d and
-median errors.
+large 30-60 / 4-8. Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d,
+median errors and the BOP19 AR (``poserefine.eval.bop19``: the mean of AR_VSD, AR_MSSD, AR_MSPD over the starts, the
+AR of a dataset holding the frame once per start; MSSD/MSPD with the sample's models_info, which has no symmetries).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import numpy as np
 from poserefine.io.bop import BopDataset
 from poserefine.refine.icp import icp_refine
 from poserefine.losses import LossWeights
+from poserefine.eval.bop19 import ObjectModel, pose_errors
 from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
@@ -72,16 +74,27 @@ OLD_NAMES = {"full": "paper_k1", "unbiased": "k1", "occlusion_only": "occlusion_
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 
 
-def scores(poses, gt, pts, diameter, symmetric: bool):
+def ar_of(ds: BopDataset, frame, obj_id: int, gt):
+    """A pose's BOP19 average recalls against ``gt`` in ``frame`` (``ar``, ``ar_vsd``, ``ar_mssd``, ``ar_mspd``)."""
+    info = ds.object_info(obj_id)
+    model = ObjectModel.from_mesh(ds.mesh(obj_id), info.diameter, info.symmetries_discrete, info.symmetries_continuous)
+    return lambda p: pose_errors(model, p.R, p.t, gt.R, gt.t, frame.K, frame.rgb.shape[1], frame.depth).average_recalls()
+
+
+def scores(poses, gt, pts, diameter, symmetric: bool, ar=None):
     out = []
     for p in poses:
         e = (adds_error if symmetric else add_error)(p.R, p.t, gt.R, gt.t, pts) / diameter
         out.append((rotation_error_deg(p.R, gt.R), 1e3 * translation_error(p.t, gt.t), e < 0.1, e < 0.05, e < 0.02,
                     add_error(p.R, p.t, gt.R, gt.t, pts) < 0.1 * diameter))
     a = np.array(out, dtype=float)
-    return {"median_rot_deg": float(np.median(a[:, 0])), "median_trans_mm": float(np.median(a[:, 1])),
-            "add_s_recall_0.1d": float(a[:, 2].mean()), "add_s_recall_0.05d": float(a[:, 3].mean()),
-            "add_s_recall_0.02d": float(a[:, 4].mean()), "strict_add_recall_0.1d": float(a[:, 5].mean())}
+    row = {"median_rot_deg": float(np.median(a[:, 0])), "median_trans_mm": float(np.median(a[:, 1])),
+           "add_s_recall_0.1d": float(a[:, 2].mean()), "add_s_recall_0.05d": float(a[:, 3].mean()),
+           "add_s_recall_0.02d": float(a[:, 4].mean()), "strict_add_recall_0.1d": float(a[:, 5].mean())}
+    if ar is not None:  # the mean over starts of each start's share of thresholds met
+        recalls = [ar(p) for p in poses]
+        row.update({k: float(np.mean([r[k] for r in recalls])) for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd")})
+    return row
 
 
 def main() -> None:
@@ -115,7 +128,8 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
     pts, sym = mesh.vertices.astype(np.float64), ds.is_symmetric(obj_id)
     rot, trans = LEVELS[level]
     inits = [perturb_pose(inst.pose, np.random.default_rng(1000 + s), rot, trans) for s in range(args.n)]
-    out = {"init": scores(inits, inst.pose, pts, mesh.diameter, sym)}
+    ar = ar_of(ds, frame, obj_id, inst.pose)
+    out = {"init": scores(inits, inst.pose, pts, mesh.diameter, sym, ar)}
     for variant in ["init"] + [OLD_NAMES.get(v, v) for v in args.variants.split(",")]:
         start = time.perf_counter()
         if variant == "icp":
@@ -131,14 +145,15 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
             poses = [r.pose for r in results]
             steps = float(np.mean([len(r.iterations) - 1 for r in results]))
         if variant != "init":
-            out[variant] = {**scores(poses, inst.pose, pts, mesh.diameter, sym),
+            out[variant] = {**scores(poses, inst.pose, pts, mesh.diameter, sym, ar),
                             "seconds_per_pose": (time.perf_counter() - start) / len(inits)}
             if variant != "icp":
                 out[variant]["mean_steps"] = steps
         row = out[variant]
         print(f"[{level}] obj {obj_id:2d} {variant:18s} ADD(-S)<0.1/0.05/0.02d {row['add_s_recall_0.1d']:5.0%} "
               f"{row['add_s_recall_0.05d']:5.0%} {row['add_s_recall_0.02d']:5.0%}  median rot {row['median_rot_deg']:5.2f} deg "
-              f"trans {row['median_trans_mm']:6.2f} mm" + (f"  {row['mean_steps']:.0f} steps" if "mean_steps" in row else ""),
+              f"trans {row['median_trans_mm']:6.2f} mm  AR {100 * row['ar']:5.1f} %"
+              + (f"  {row['mean_steps']:.0f} steps" if "mean_steps" in row else ""),
               flush=True)
     return out
 
