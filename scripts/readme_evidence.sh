@@ -4,7 +4,7 @@
 # appears in the log its paragraph links to.
 #
 #   scripts/readme_evidence.sh                 # all, back to back (about 40 min on the project's 2-core CPU)
-#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy stay rgb speed
+#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy ar stay rgb speed
 #
 # Run the timing steps (demo, speed) with nothing else busy on the machine: their logs note the load.
 set -euo pipefail
@@ -15,7 +15,7 @@ E=docs/evidence/readme
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
 STEPS=("$@")
-[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy stay rgb speed)
+[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy ar stay rgb speed)
 
 for step in "${STEPS[@]}"; do
     case $step in
@@ -30,6 +30,9 @@ for step in "${STEPS[@]}"; do
     accuracy)  # precision from small starts, the basin from large ones, against ICP from the same starts
         OMP_NUM_THREADS=1 "${RECORD[@]}" $E/accuracy.log -- "$PY" benchmarks/refine_accuracy.py --n 20 \
             --levels small,medium,large --variants default,paper,k1,icp --out $E/accuracy.json ;;
+    ar)  # the BOP19 AR of the small starts, initial and refined (and ICP's), from the same starts as accuracy
+        OMP_NUM_THREADS=1 "${RECORD[@]}" $E/accuracy_ar.log -- "$PY" benchmarks/refine_accuracy.py --n 20 \
+            --levels small --variants default,icp ;;
     stay)  # started at the truth: where each objective's minimum lies, and where ICP's does
         OMP_NUM_THREADS=1 "${RECORD[@]}" $E/stay_at_truth.log -- "$PY" benchmarks/stay_at_truth.py \
             --only mask,geom,full --objectives paper,unbiased --icp ;;
@@ -44,6 +47,6 @@ for step in "${STEPS[@]}"; do
             --obj 21 --perceptual
         # a second run: the spread from one run to the next on this machine
         "${RECORD[@]}" $E/speed_run2.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default ;;
-    *) echo "unknown step $step (demo fresh accuracy stay rgb speed)" >&2; exit 2 ;;
+    *) echo "unknown step $step (demo fresh accuracy ar stay rgb speed)" >&2; exit 2 ;;
     esac
 done
