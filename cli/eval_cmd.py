@@ -29,9 +29,12 @@ from .common import handle_errors, parse_ids
 @click.option("--metrics", default="add", show_default=True,
               help=f"Comma-separated, of {', '.join(METRICS)}: 'add' is the ADD(-S) / 5deg 5cm table (always); "
                    "'bop19' adds the BOP Challenge's AR = mean(AR_VSD, AR_MSSD, AR_MSPD) as bop_toolkit computes it.")
+@click.option("--models-dir", default="models", show_default=True,
+              help="Model folder of the dataset root whose vertices the errors use (bop_toolkit evaluates BOP "
+                   "datasets with 'models_eval').")
 @handle_errors
 def eval_cmd(dataset: Path, results: Path, split: str, k: float, symmetric: str, scenes: str | None,
-             objects: str | None, metrics: str) -> None:
+             objects: str | None, metrics: str, models_dir: str) -> None:
     """Evaluate RESULTS (a BOP results CSV) against the ground truth of DATASET (a BOP root).
 
     Prints a per-object table (objects as columns, mean last) and writes it beside RESULTS as
@@ -41,7 +44,7 @@ def eval_cmd(dataset: Path, results: Path, split: str, k: float, symmetric: str,
     wanted = parse_metrics(metrics)
     evaluation_paths(results, check=True)  # before the evaluation, not after it
     sym_ids, sym_source = parse_symmetric_spec(symmetric, dataset)
-    ds = BopDataset(dataset, split=split, symmetric_obj_ids=sym_ids)
+    ds = BopDataset(dataset, split=split, models_dir=models_dir, symmetric_obj_ids=sym_ids)
     estimates = read_results_csv(results, check_poses=True)
     scene_ids, obj_ids = parse_ids(scenes, "--scenes"), parse_ids(objects, "--objects")
     bop19 = None

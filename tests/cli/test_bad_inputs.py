@@ -248,6 +248,8 @@ CASES = [
      "failed_init.csv: names object(s) [5], which"),
     ("eval-models-info-bad-symmetry", ["eval", "{d}/bad_sym", "{d}/gt.csv"],
      "models_info.json: object 21: symmetries_discrete[0] must be 16 numbers"),
+    ("eval-models-dir-missing", ["eval", str(YCBV), "{d}/gt.csv", "--models-dir", "models_eval"],
+     "models_eval/models_info.json: models_info.json not found"),
     # batch
     ("batch-workers-zero", batch_args("--workers", "0"), "Invalid value for '--workers'"),
     ("batch-threads-zero", batch_args("--threads", "0"), "Invalid value for '--threads'"),
