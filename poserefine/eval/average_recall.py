@@ -224,8 +224,8 @@ def evaluate_bop19(
     source: str | Path | None = None,
     delta: float | None = None,
 ) -> Bop19Evaluation:
-    """BOP19 average recalls of ``estimates`` on the dataset split's targets (optionally filtered by scene, object
-    and ``(scene_id, im_id)`` frame).
+    """BOP19 average recalls of ``estimates`` (model-to-camera poses, metres; OpenCV camera) on the dataset split's
+    targets (optionally filtered by scene, object and ``(scene_id, im_id)`` frame).
 
     Args:
         source: the results file the estimates came from; given, an estimate of an object the dataset does not

@@ -155,13 +155,15 @@ def _symmetric_gt(R_g: np.ndarray, t_g: np.ndarray, sym_R: np.ndarray, sym_t: np
 
 
 def mssd(R_e, t_e, R_g, t_g, points: np.ndarray, sym_R: np.ndarray, sym_t: np.ndarray) -> float:
-    """Maximum Symmetry-aware Surface Distance in metres (the toolkit's ``pose_error.mssd``)."""
+    """Maximum Symmetry-aware Surface Distance in metres (the toolkit's ``pose_error.mssd``) of the estimate
+    ``(R_e, t_e)`` against ``(R_g, t_g)`` (model-to-camera, metres; OpenCV camera), ``points (N, 3)`` model vertices."""
     est = _posed(points, np.asarray(R_e, np.float64), np.asarray(t_e, np.float64).reshape(3), None)
     return _min_max_distance(points, est, *_symmetric_gt(R_g, t_g, sym_R, sym_t), None)
 
 
 def mspd(R_e, t_e, R_g, t_g, K: np.ndarray, points: np.ndarray, sym_R: np.ndarray, sym_t: np.ndarray) -> float:
-    """Maximum Symmetry-aware Projection Distance in pixels (the toolkit's ``pose_error.mspd``)."""
+    """Maximum Symmetry-aware Projection Distance in pixels (the toolkit's ``pose_error.mspd``) of the estimate
+    ``(R_e, t_e)`` against ``(R_g, t_g)`` (model-to-camera, metres; OpenCV camera with intrinsics ``K``)."""
     K = np.asarray(K, np.float64)
     est = _posed(points, np.asarray(R_e, np.float64), np.asarray(t_e, np.float64).reshape(3), K)
     return _min_max_distance(points, est, *_symmetric_gt(R_g, t_g, sym_R, sym_t), K)
@@ -227,7 +229,8 @@ def render_window(xy: np.ndarray, z: np.ndarray, width: int, height: int, near: 
 
 def render_depths(rmesh: RenderMesh, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
                   backend: str = "auto") -> tuple[np.ndarray, tuple[int, int, int, int]]:
-    """Depth (z, metres, 0 = background) of the mesh at poses ``R (B, 3, 3)``, ``t (B, 3)`` in the window of the
+    """Depth (z, metres, 0 = background) of the mesh at model-to-camera poses ``R (B, 3, 3)``, ``t (B, 3)`` (metres;
+    OpenCV camera) in the window of the
     ``width x height`` image of ``K`` that covers every pose (:func:`render_window`), and that window.
 
     A z-buffer of the nearest face at each pixel centre, back faces included as in BOP's renderers
@@ -254,7 +257,8 @@ def render_depths(rmesh: RenderMesh, R: np.ndarray, t: np.ndarray, K: np.ndarray
 
 def vsd(R_e, t_e, R_g, t_g, depth_test: np.ndarray, K: np.ndarray, model: ObjectModel,
         delta: float = VSD_DELTA, taus: np.ndarray = VSD_TAUS) -> np.ndarray:
-    """VSD per tau of an estimate against the ground truth in an image with depth ``depth_test`` (metres, 0 = none)
+    """VSD per tau of an estimate against the ground truth (model-to-camera, metres; OpenCV camera with intrinsics
+    ``K``) in an image with depth ``depth_test`` (metres, 0 = none)
     (the toolkit's ``pose_error.vsd`` with ``cost_type="step"``, normalised by the diameter, and its shortcut: all
     ones when the bounding-sphere projections do not overlap)."""
     if not sphere_projections_overlap(0.5 * model.diameter, t_e, t_g):
@@ -271,8 +275,9 @@ def vsd(R_e, t_e, R_g, t_g, depth_test: np.ndarray, K: np.ndarray, model: Object
 
 def pose_errors(model: ObjectModel, R_e, t_e, R_g, t_g, K: np.ndarray, width: int,
                 depth: np.ndarray | None = None, delta: float = VSD_DELTA) -> PoseErrors:
-    """VSD (NaN without ``depth``), MSSD and MSPD of an estimate against a ground-truth pose in a ``width`` px wide
-    image with intrinsics ``K`` (MSSD infinite when the centres are a diameter or more apart, as the toolkit)."""
+    """VSD (NaN without ``depth``, metres), MSSD and MSPD of an estimate ``(R_e, t_e)`` against a ground-truth pose
+    ``(R_g, t_g)`` (model-to-camera, metres; OpenCV camera) in a ``width`` px wide image with intrinsics ``K`` (MSSD
+    infinite when the centres are a diameter or more apart, as the toolkit)."""
     K = np.asarray(K, np.float64)
     if depth is None:
         v = np.full(len(VSD_TAUS), math.nan)
