@@ -4,6 +4,7 @@ study, finetune's ``--refine-*``), read back into a :class:`RefineConfig` by :fu
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 from pathlib import Path
@@ -12,7 +13,8 @@ import click
 
 from poserefine.losses import LOSS_TERMS, LossWeights
 from poserefine.refine import RefineConfig
-from poserefine.settings import Setting, default_of, has_setting, help_text, setting_of
+from poserefine.errors import InputError
+from poserefine.settings import NO_TOKEN, Setting, TextForm, default_of, has_setting, help_text, setting_of
 
 from .common import DEVICE
 
@@ -179,3 +181,89 @@ def settings_options(cls: type, *names: str, **types):
 def settings_values(cls: type, values: dict) -> dict:
     """The values of ``cls``'s options among a command's ``values``, as its fields' values by name."""
     return {n: setting_of(cls, n).value(v) for n, v in values.items() if has_setting(cls, n)}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Any setting as an option: flags, numbers whose default is None, text forms, and several fields in one option
+# ---------------------------------------------------------------------------------------------------------------
+class FormType(click.ParamType):
+    """A setting a user writes as text (:class:`poserefine.settings.TextForm`: ``lo,hi``, ``WxH``, a preset with
+    overrides), parsed while the arguments are, so that a bad one exits 2 naming the option before anything loads."""
+
+    def __init__(self, form: TextForm):
+        self.form = form
+        self.name = form.metavar
+
+    def convert(self, value, param, ctx):
+        if not isinstance(value, str):  # already the field's value
+            return value
+        try:
+            return self.form.parse(value)
+        except InputError as exc:
+            self.fail(exc.problem, param, ctx)
+        except ValueError as exc:
+            self.fail(str(exc), param, ctx)
+
+
+def _field_type(cls: type, name: str) -> type:
+    """``int`` or ``float``: the number type of the field ``name`` (from its annotation, ``int | None``)."""
+    annotation = str(next(f.type for f in dataclasses.fields(cls) if f.name == name))
+    return int if re.search(r"\bint\b", annotation) else float
+
+
+def field_option(cls: type, name: str, prefix: str = "", help_prefix: str = "", note: str = "", **overrides):
+    """:func:`setting_option` for any field of a settings dataclass: also a flag for a bool, the range of a number
+    whose default is None (None: not given), and a :class:`TextForm`'s text (its default as the form writes it);
+    ``note`` ends the help with what the option means in this command."""
+    spec, default = setting_of(cls, name), default_of(cls, name)
+    kw = {}
+    if spec.form is not None:
+        kw = {"type": FormType(spec.form), "default": None if default is None else spec.form.format(default)}
+    elif isinstance(default, bool):
+        kw = {"is_flag": True}
+    elif default is None and spec.names is None and spec.none_as is NO_TOKEN and (spec.min, spec.max) != (None, None):
+        kw = {"type": _option_type(spec, _field_type(cls, name)())}  # the range of an int or of a float
+    if note:
+        kw["help"] = f"{help_prefix}{help_text(cls, name)} {note}"
+    return setting_option(cls, name, prefix, help_prefix, **{**kw, **overrides})
+
+
+def field_options(cls: type, *names: str, **types):
+    """A decorator adding the :func:`field_option` of the fields ``names`` of ``cls`` (in that order); ``types``: the
+    CLI's own type of a field, by name."""
+    return functools.partial(_apply, [field_option(cls, n, **({"type": types[n]} if n in types else {}))
+                                      for n in names])
+
+
+class JoinedNumbers(click.ParamType):
+    """Numbers separated by commas, one per field of a settings dataclass, each in its field's range
+    (``--perturb 15,20``: :func:`joined_option`)."""
+
+    def __init__(self, cls: type, names: tuple[str, ...], metavar: str):
+        self.types = [_option_type(setting_of(cls, n), default_of(cls, n)) or click.FLOAT for n in names]
+        self.name = metavar
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):  # already the fields' values
+            return value
+        parts = str(value).split(",")
+        if len(parts) != len(self.types):
+            self.fail(f"expected {len(self.types)} comma-separated numbers ({self.name}), got {value!r}", param, ctx)
+        return tuple(t.convert(p.strip(), param, ctx) for t, p in zip(self.types, parts))
+
+
+def joined_option(cls: type, names: tuple[str, ...], flag: str, metavar: str):
+    """One option ``--<flag>`` for the number fields ``names`` of ``cls``, given as ``a,b`` (``metavar`` names the
+    parts, ``ROT_DEG,TRANS_MM``): the fields' defaults, ranges and help (each after its part's name); its value is
+    the tuple of the fields' values."""
+    parts = metavar.split(",")
+    text = " ".join(f"{part}: {help_text(cls, n)}" for part, n in zip(parts, names))
+    default = ",".join(f"{setting_of(cls, n).token(default_of(cls, n)):g}" for n in names)
+    return click.option(f"--{flag}", flag.replace("-", "_"), type=JoinedNumbers(cls, names, metavar), default=default,
+                        show_default=True, help=text)
+
+
+def device_option():
+    """``--device`` of the commands that are not training runs (``train`` and ``finetune`` take
+    :class:`poserefine.train.runtime.RunConfig`'s): the refiner's setting, checked while the arguments are parsed."""
+    return setting_option(RefineConfig, "device", type=DEVICE)

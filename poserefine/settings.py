@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping
 from .errors import InputError
 
 __all__ = ["Setting", "setting", "override", "has_setting", "setting_of", "default_of", "check_range", "FingerprintHistory",
-           "fingerprint", "help_text", "settings_differences", "compare_fingerprints"]
+           "fingerprint", "help_text", "settings_differences", "compare_fingerprints", "TextForm", "range_form"]
 
 _KEY = "poserefine.setting"
 
@@ -40,6 +40,21 @@ class _NoToken:
 
 
 NO_TOKEN = _NoToken()
+
+
+@dataclass(frozen=True)
+class TextForm:
+    """How a user writes a setting whose value is not one number or name, such as a ``(lo, hi)`` range as ``lo,hi``.
+
+    Attributes:
+        parse: the text to the field's value; raises ValueError (or :class:`InputError`) saying what is wrong.
+        format: the field's value as a user writes it (``parse(format(v)) == v``): how the default is shown.
+        metavar: what the text looks like, for the option's usage line (``LO,HI``).
+    """
+
+    parse: Callable[[str], Any]
+    format: Callable[[Any], str]
+    metavar: str
 
 
 @dataclass(frozen=True)
@@ -57,6 +72,7 @@ class Setting:
             depends on another field), and checks a range only where it calls :func:`check_range`.
         none_as: what a user gives for None (``0`` for a size, ``"none"``); an option then accepts it beside the range.
         unit: what the number counts, where the option shows it (``"diameters"``).
+        form: how a user writes a value that is not one number or name (a range ``lo,hi``, a preset with overrides).
     """
 
     help: str
@@ -68,6 +84,7 @@ class Setting:
     min_open: bool = False
     none_as: Any = NO_TOKEN
     unit: str | None = None
+    form: TextForm | None = None
 
     @property
     def names(self) -> tuple[str, ...] | None:
@@ -159,6 +176,27 @@ def check_range(obj, *names: str) -> None:
         if spec.max is None:
             raise InputError(name, f"must be {'above' if spec.min_open else 'at least'} {spec.min}, got {value}")
         raise InputError(name, f"must be at most {spec.max}, got {value}")
+
+
+def range_form(number: Callable[[str], Any] = float, metavar: str = "LO,HI") -> TextForm:
+    """``lo,hi`` (or one number, for lo = hi) as a ``(lo, hi)`` tuple of ``number`` with lo <= hi; shown as one number
+    when lo = hi."""
+
+    def parse(text: str) -> tuple:
+        try:
+            values = [number(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"expected lo,hi numbers, got {text!r}") from None
+        values = values * 2 if len(values) == 1 else values
+        if len(values) != 2 or values[0] > values[1]:
+            raise ValueError(f"expected lo,hi with lo <= hi, got {text!r}")
+        return tuple(values)
+
+    def format(value: tuple) -> str:
+        lo, hi = value
+        return f"{lo:g}" if lo == hi else f"{lo:g},{hi:g}"
+
+    return TextForm(parse, format, metavar)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from ..io.files import atomic_write_text, check_output_dir, check_output_file
 from ..io.frame import Frame, load_mask
 from ..io.pose_file import pose_from_json, pose_to_json
 from ..eval.metrics import add_or_adds_error, rotation_error_deg, translation_error
-from .parallel import WorkerCrashed, run_tasks
+from .parallel import WorkerCrashed, WorkerSettings, run_tasks
 from .plausibility import check_inputs
 from .records import (InstanceId, InstanceRecord, count_statuses, count_usage, read_records, records_to_estimates,
                       write_instance_log)
@@ -571,8 +571,8 @@ def run_batch(
     items: Sequence[BatchItem],
     settings: BatchSettings,
     out_dir: str | Path,
-    workers: int = 1,
-    threads: int = 1,
+    workers: int = WorkerSettings.workers,
+    threads: int = WorkerSettings.threads,
     overwrite: bool = False,
     progress: bool = True,
     run_info: dict | None = None,

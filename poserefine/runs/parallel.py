@@ -18,12 +18,15 @@ import sys
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Callable, Sequence, TypeVar
 
 import torch
 
-__all__ = ["run_tasks", "WorkerCrashed", "set_threads"]
+from ..settings import setting
+
+__all__ = ["run_tasks", "WorkerCrashed", "set_threads", "WorkerSettings"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -31,6 +34,16 @@ R = TypeVar("R")
 
 class WorkerCrashed(RuntimeError):
     """A worker process died (killed, out of memory, segfault) while running an item."""
+
+
+@dataclass(frozen=True)
+class WorkerSettings:
+    """How :func:`run_tasks` (and the batch, the study, the pseudo-label pass and synthesis, which run their items
+    through it) spreads its items: over ``workers`` processes of ``threads`` torch threads each. Neither changes
+    results, so neither is fingerprinted."""
+
+    workers: int = setting(1, min=1, help="Worker processes.")
+    threads: int = setting(1, min=1, help="Torch threads per worker.")
 
 
 def set_threads(threads: int) -> None:
@@ -96,8 +109,8 @@ def run_tasks(
     tasks: Sequence[T],
     fn: Callable[[T], R],
     on_result: Callable[[T, R | BaseException], None],
-    workers: int = 1,
-    threads: int = 1,
+    workers: int = WorkerSettings.workers,
+    threads: int = WorkerSettings.threads,
     initializer: Callable[[], None] | None = None,
 ) -> None:
     """Call ``fn(task)`` for every task and hand each outcome to ``on_result(task, result_or_exception)``.

@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from .batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch
+from .parallel import WorkerSettings
 from .records import InstanceRecord, read_records
 from ..io.bop import BopDataset
 from ..io.bop_files import PoseEstimate, read_results_csv, write_results_csv
@@ -353,8 +354,8 @@ def run_study(
     obj_ids: Sequence[int] | None = None,
     decimate: int | None = None,
     alexnet_weights: str | None = None,
-    workers: int = 1,
-    threads: int = 1,
+    workers: int = WorkerSettings.workers,
+    threads: int = WorkerSettings.threads,
     progress: bool = True,
 ) -> dict:
     """Run the study (resumable: rerun with the same arguments to go on) and write its outputs into ``out_dir``.

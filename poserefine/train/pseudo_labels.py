@@ -76,6 +76,7 @@ from ..refine import RefineConfig
 from ..refine.confidence import MAX_GEOM_DIAMETERS, MIN_IOU
 from ..runs.batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch, shard_items, write_outputs
 from ..runs.initial import predict_initial_poses
+from ..runs.parallel import WorkerSettings
 from ..runs.records import InstanceRecord
 from ..settings import compare_fingerprints, settings_differences
 from .runtime import setup_distributed, torchrun_env
@@ -288,7 +289,8 @@ def _plan(cfg: PseudoLabelConfig, ds: BopDataset, network: Path) -> list[BatchIt
     return items
 
 
-def build_pseudo_labels(cfg: PseudoLabelConfig, cache_dir: str | Path, workers: int = 1, threads: int = 1,
+def build_pseudo_labels(cfg: PseudoLabelConfig, cache_dir: str | Path,
+                        workers: int = WorkerSettings.workers, threads: int = WorkerSettings.threads,
                         overwrite: bool = False, progress: bool = True,
                         log: Callable[[str], None] | None = print) -> PseudoLabelSet:
     """Run the pass (or reuse its cache) and return the pseudo-labels (module doc).
