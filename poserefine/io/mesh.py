@@ -9,7 +9,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -17,8 +17,9 @@ from ..errors import InputError, require_file
 from .files import atomic_write
 
 Units = Literal["mm", "m", "auto"]
+UNITS: tuple[str, ...] = get_args(Units)  # what a caller may say a mesh file's units are
 
-__all__ = ["Mesh", "load_mesh", "save_mesh_ply", "UnitsGuessWarning", "sample_texture_colors"]
+__all__ = ["Mesh", "load_mesh", "save_mesh_ply", "UnitsGuessWarning", "sample_texture_colors", "UNITS"]
 
 
 class UnitsGuessWarning(UserWarning):

@@ -44,7 +44,8 @@ from ..io.files import atomic_write, atomic_write_image, atomic_write_text
 from ..io.mesh import Mesh, load_mesh, save_mesh_ply
 from ..render import render_mesh
 from ..render.interpolate import Fragments, interpolate
-from ..runs.parallel import run_tasks
+from ..runs.parallel import WorkerSettings, run_tasks
+from ..settings import TextForm, range_form, setting
 
 __all__ = [
     "LightingConfig",
@@ -56,6 +57,8 @@ __all__ = [
     "DEPTH_NOISE_PRESETS",
     "DEFAULT_K",
     "parse_preset",
+    "preset_text",
+    "BACKGROUND_DEPTHS",
     "sample_pose",
     "procedural_background",
     "render_scene",
@@ -154,6 +157,31 @@ def parse_preset(spec: str | None, presets: dict, what: str):
     return replace(base, **changes)
 
 
+def preset_text(config, presets: dict) -> str:
+    """``config`` as :func:`parse_preset` reads it: the name of a preset equal to it, else the ``default``/``none``
+    preset's name and the fields that differ from it (``"default,ambient=0.1:0.2"``)."""
+    for name, preset in presets.items():
+        if preset == config:
+            return name
+    base_name = "default" if "default" in presets else "none"
+    parts = [base_name]
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if value != getattr(presets[base_name], f.name):
+            parts.append(f"{f.name}=" + (":".join(map(str, value)) if isinstance(value, tuple) else str(value)))
+    return ",".join(parts)
+
+
+def _preset_form(presets: dict, what: str) -> TextForm:
+    """A preset with overrides (:func:`parse_preset`), as a setting's text form."""
+    return TextForm(lambda text: parse_preset(text, presets, what), lambda config: preset_text(config, presets),
+                    "PRESET[,KEY=VALUE...]")
+
+
+_RANGE = range_form()
+BACKGROUND_DEPTHS = ("plane", "none")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to render. Distances in metres, angles in degrees.
@@ -176,23 +204,30 @@ class SynthConfig:
         seed: base seed.
     """
 
-    width: int = 640
-    height: int = 480
+    width: int = setting(640, min=1, help="Image width, pixels.")
+    height: int = setting(480, min=1, help="Image height, pixels.")
     K: tuple[float, ...] = tuple(DEFAULT_K.reshape(-1))
-    distance: Range = (0.4, 1.0)
-    elevation: Range = (-10.0, 80.0)
-    azimuth: Range = (0.0, 360.0)
-    inplane: Range = (-180.0, 180.0)
-    objects_per_image: tuple[int, int] = (1, 1)
-    in_view: float = 0.5
-    lighting: LightingConfig = field(default_factory=LightingConfig)
-    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
-    background_depth: str = "plane"
+    distance: Range = setting((0.4, 1.0), form=_RANGE, help="Object distance range, metres.")
+    elevation: Range = setting((-10.0, 80.0), form=_RANGE,
+                               help="Camera elevation range above the model's xy plane, degrees.")
+    azimuth: Range = setting((0.0, 360.0), form=_RANGE, help="Camera azimuth range about the model z axis, degrees.")
+    inplane: Range = setting((-180.0, 180.0), form=_RANGE, help="In-plane rotation range, degrees.")
+    objects_per_image: tuple[int, int] = setting((1, 1), form=range_form(int, "N|LO,HI"),
+                                                 help="Objects per image: N or lo,hi.")
+    in_view: float = setting(0.5, help="Keep the centre this many projected radii inside the border.")
+    lighting: LightingConfig = setting(
+        factory=LightingConfig, option="light", form=_preset_form(LIGHTING_PRESETS, "lighting"),
+        help=f"Lighting preset {sorted(LIGHTING_PRESETS)} with optional overrides, e.g. 'harsh,ambient=0.1:0.2'.")
+    depth_noise: DepthNoiseConfig = setting(
+        factory=DepthNoiseConfig, form=_preset_form(DEPTH_NOISE_PRESETS, "depth_noise"),
+        help=f"Depth noise preset {sorted(DEPTH_NOISE_PRESETS)} with overrides, e.g. 'kinect,dropout=0.05'.")
+    background_depth: str = setting("plane", choices=BACKGROUND_DEPTHS,
+                                    help="Depth behind the objects: a random tilted plane, or none (no measurement).")
     augment: PhotometricAugment | None = None
-    depth_scale: float = 0.1
-    images_per_scene: int = 1000
-    split: str = "train_synth"
-    seed: int = 0
+    depth_scale: float = setting(0.1, help="Millimetres per depth unit in the PNGs.")
+    images_per_scene: int = setting(1000, help="Images per scene folder.")
+    split: str = setting("train_synth", help="Split folder to write.")
+    seed: int = setting(0, help="Seed of the images' draws (each image's generator is seeded with it and its index).")
 
     @property
     def K_matrix(self) -> np.ndarray:
@@ -649,7 +684,7 @@ def _check_inputs(models: Sequence[SynthModel], n_images: int, config: SynthConf
         raise InputError("objects_per_image", f"expected 1 <= lo <= hi, got {lo},{hi}")
     if config.distance[0] <= 0 or config.distance[1] < config.distance[0]:
         raise InputError("distance", f"expected 0 < near <= far metres, got {config.distance}")
-    if config.background_depth not in ("plane", "none"):
+    if config.background_depth not in BACKGROUND_DEPTHS:
         raise InputError("background_depth", f"expected 'plane' or 'none', got {config.background_depth!r}")
 
 
@@ -676,7 +711,7 @@ def generate(
     n_images: int,
     config: SynthConfig = SynthConfig(),
     backgrounds: str | Path | None = None,
-    workers: int = 1,
+    workers: int = WorkerSettings.workers,
     device: str | torch.device | None = None,
     progress: bool = True,
     flush_every: int = 50,
