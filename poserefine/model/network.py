@@ -13,7 +13,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..losses.perceptual import IMAGENET_MEAN, IMAGENET_STD  # the backbone's ImageNet input statistics
-from .backbone import build_resnet
+from ..settings import TextForm, setting
+from .backbone import RESNET_URLS, build_resnet
 from .branches import PoseBranches
 from .fcos import FCOS_SIZES, FCOSHead, decode_detections, locations
 from .fpn import FPN, FusedFeatures
@@ -23,6 +24,20 @@ from .roi import roi_align, square_rois
 __all__ = ["NetworkConfig", "Self6DNet"]
 
 _STRIDES = (8, 16, 32, 64, 128)
+MIN_INPUT_SIDE = 32  # the smallest side of an input_size
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"expected WxH like 320x240, got {text!r}") from None
+    if w < MIN_INPUT_SIDE or h < MIN_INPUT_SIDE:
+        raise ValueError(f"images must be at least {MIN_INPUT_SIDE}x{MIN_INPUT_SIDE}, got {text!r}")
+    return w, h
+
+
+SIZE_FORM = TextForm(_parse_size, lambda size: f"{size[0]}x{size[1]}", "WxH")  # an image size (W, H) as WxH
 
 
 @dataclass
@@ -48,9 +63,9 @@ class NetworkConfig:
 
     obj_ids: list[int] = field(default_factory=lambda: [1])
     diameters: list[float] = field(default_factory=lambda: [0.1])
-    backbone: int = 50
+    backbone: int = setting(50, values={f"resnet{depth}": depth for depth in RESNET_URLS}, help="ResNet backbone.")
     base_width: int = 64
-    freeze_stages: int = 3
+    freeze_stages: int = setting(3, help="Backbone stages frozen (3: stem, layer1, layer2).")
     pretrained: bool | str = True
     fpn_channels: int = 128
     fused_channels: int = 64
@@ -58,10 +73,11 @@ class NetworkConfig:
     head_convs: int = 4
     fcos_sizes: tuple[float, ...] = FCOS_SIZES
     center_radius: float = 1.5
-    roi_size: int = 32
+    roi_size: int = setting(32, help="ROI-Align output side (mask resolution).")
     roi_scale: float = 1.2
-    branch_channels: int = 128
-    input_size: tuple[int, int] | None = None
+    branch_channels: int = setting(128, help="Width of the pose and mask branches.")
+    input_size: tuple[int, int] | None = setting(None, option="image-size", form=SIZE_FORM,
+                                                 help="Resize images to WxH (K scaled to match), e.g. 320x240.")
 
     def __post_init__(self) -> None:
         self.obj_ids = [int(i) for i in self.obj_ids]

@@ -88,8 +88,8 @@ class FinetuneConfig(RunConfig, ComparisonSettings):
     """
 
     out_dir: str = "finetune_out"
-    epochs: int = setting(10, min=1, help="Passes over the training frames.")
-    batch_size: int = setting(3, min=1, help="Frames per step, over all processes.")
+    epochs: int = override(RunConfig, "epochs", 10)
+    batch_size: int = override(RunConfig, "batch_size", 3)
     score_threshold: float = setting(0.3, help="Teacher detections used above this score.")
     geom_max_points: int = override(ComparisonSettings, "geom_max_points", 1000)
     geom_extent: float | None = override(ComparisonSettings, "geom_extent", 1.0)

@@ -26,6 +26,7 @@ from ..eval.network_eval import evaluate_network
 from ..model.checkpoint import ObjectSet
 from ..model.loss import Stage1Loss, Stage1Weights, jitter_boxes
 from ..model.network import NetworkConfig, Self6DNet
+from ..settings import override, setting
 from .runtime import RunConfig, TrainingRun, curves_figure, label_loss_axis, plot_evaluation_panels, save_curves
 
 __all__ = ["TrainConfig", "train", "plot_stage1_curves", "supervised_forward", "STAGE1_TERMS"]
@@ -46,13 +47,14 @@ class TrainConfig(RunConfig):
     """
 
     out_dir: str = "train_out"
-    epochs: int = 8
-    batch_size: int = 12
+    epochs: int = override(RunConfig, "epochs", 8)
+    batch_size: int = override(RunConfig, "batch_size", 12)
     jitter_shift: float = 0.1
     jitter_scale: float = 0.1
     n_points: int = 500
-    max_val_images: int | None = 200
-    backbone_weights: str | None = None
+    max_val_images: int | None = setting(200, help="Held-out images per evaluation.")
+    backbone_weights: str | None = setting(None, help="ImageNet ResNet state dict (torchvision's); default torch hub or "
+                                                      "$POSEREFINE_RESNET_WEIGHTS, else random.")
     weights: Stage1Weights = field(default_factory=Stage1Weights)
 
 

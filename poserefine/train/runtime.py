@@ -54,15 +54,15 @@ class RunConfig:
     """
 
     out_dir: str
-    epochs: int
-    batch_size: int
+    epochs: int = setting(min=1, help="Passes over the training images.")
+    batch_size: int = setting(min=1, help="Images per step, over all processes.")
     lr: float = setting(1e-4, help="Initial learning rate (cosine decay after {decay_start} of the steps).")
     decay_start: float = 0.72
     optimizer: str = "radam_lookahead"
     workers: int = setting(0, min=0, help="DataLoader worker processes.")
     device: str = setting("cpu", help="Torch device (cpu, cuda).")
     seed: int = setting(0, help="Seed (the torch seed, the epochs' shuffling, the per-step draws).")
-    resume: bool = False
+    resume: bool = setting(False, help="Continue from last.pt in --out.")
     stop_after: int | None = None
     # RAdam's first steps are un-normalised momentum SGD: the stage-1 pose term's gradient through the flattened-ROI
     # fully connected layers reaches norms of several hundred (measured), and stage 2's 100 L_geom is steep; uncapped,
