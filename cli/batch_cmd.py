@@ -17,14 +17,15 @@ from poserefine.io.bop_files import read_results_csv
 from poserefine.errors import InputError
 from poserefine.io.files import check_output_dir
 from poserefine.io.frame import parse_K
+from poserefine.runs.parallel import WorkerSettings
 
 from .common import handle_errors, parse_ids
-from .options import config_from_options, refine_options
+from .options import config_from_options, field_option, field_options, refine_options, symmetric_option
 
 
 @click.command("batch")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--split", default="test", show_default=True, help="Split folder of a BOP dataset.")
+@field_option(DatasetSpec, "split")
 @click.option("--init", "init_path", type=click.Path(path_type=Path),
               help="Initial poses: BOP results CSV (default: DATASET/init.csv for a plain folder).")
 @click.option("--init-model", type=click.Path(path_type=Path),
@@ -38,15 +39,14 @@ from .options import config_from_options, refine_options
 @click.option("--max-per-object", type=click.IntRange(min=1), help="Refine at most this many estimates per object and image (best score first).")
 @click.option("--limit", type=click.IntRange(min=1), help="Only the first N instances of the plan (a quick try).")
 @click.option("--shard", help="Run shard i of n (i/n, 1-based): whole images dealt round-robin; merge with `poserefine merge`.")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Worker processes.")
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="Torch threads per worker.")
-@click.option("--decimate", type=click.IntRange(min=1), help="Simplify meshes to about this many faces first.")
-@click.option("--symmetric", default="auto", show_default=True, help="ADD-S objects for the evaluation (as in `eval`).")
+@field_options(WorkerSettings, "workers", "threads")
+@field_options(BatchSettings, "decimate")
+@symmetric_option()
 @click.option("--K", "K_text", help="Plain folder: intrinsics fx,fy,cx,cy for all frames (instead of camera.json).")
-@click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), help="Plain folder: millimetres per depth unit (instead of camera.json).")
+@field_options(DatasetSpec, "depth_scale")
 @click.option("--model", "model_path", type=click.Path(path_type=Path), help="Plain folder: the mesh (mm), instead of models/.")
 @click.option("--obj-id", type=int, default=1, show_default=True, help="Plain folder: object id of --model.")
-@click.option("--log-iterations", is_flag=True, help="Keep every iteration's losses (and errors with GT) in the records.")
+@field_options(BatchSettings, "log_iterations")
 @click.option("--overwrite", is_flag=True, help="Start over in OUT even if it holds a run with other settings.")
 @refine_options
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")

@@ -194,6 +194,9 @@ class FormType(click.ParamType):
         self.form = form
         self.name = form.metavar
 
+    def get_metavar(self, param, ctx=None) -> str:
+        return self.form.metavar  # as the form writes it (click's would be upper case: WXH)
+
     def convert(self, value, param, ctx):
         if not isinstance(value, str):  # already the field's value
             return value
@@ -267,3 +270,10 @@ def device_option():
     """``--device`` of the commands that are not training runs (``train`` and ``finetune`` take
     :class:`poserefine.train.runtime.RunConfig`'s): the refiner's setting, checked while the arguments are parsed."""
     return setting_option(RefineConfig, "device", type=DEVICE)
+
+
+def symmetric_option(note: str = ""):
+    """``--symmetric`` of batch and study: the spec of :func:`poserefine.io.bop.parse_symmetric_spec` (auto: from the
+    dataset's folder name); ``note`` ends the help."""
+    return click.option("--symmetric", default="auto", show_default=True,
+                        help="ADD-S objects for the evaluation (as in `eval`)." + (f" {note}" if note else ""))

@@ -41,7 +41,7 @@ from .records import (InstanceId, InstanceRecord, count_statuses, count_usage, r
                       write_instance_log)
 from ..geometry.pose import Pose
 from ..refine import GroundTruth, RefineConfig, Refiner
-from ..settings import FingerprintHistory, compare_fingerprints, fingerprint, settings_differences
+from ..settings import FingerprintHistory, compare_fingerprints, fingerprint, setting, settings_differences
 
 __all__ = [
     "DatasetSpec", "BatchItem", "BatchSettings", "BatchPlan", "plan_batch", "shard_items", "parse_shard", "default_masks",
@@ -60,10 +60,11 @@ class DatasetSpec:
     """How to (re)open a dataset in a worker process (plain data, picklable)."""
 
     root: str
-    split: str = "test"
+    split: str = setting("test", help="Split folder of the BOP dataset.")
     symmetric_obj_ids: tuple[int, ...] = ()
     K: tuple[float, ...] | None = None
-    depth_scale: float | None = None
+    depth_scale: float | None = setting(None, min=0, min_open=True,
+                                        help="Plain folder: millimetres per depth unit (instead of camera.json).")
     model_paths: tuple[tuple[int, str], ...] = ()
 
     def open(self) -> BopDataset:
@@ -106,9 +107,9 @@ class BatchSettings:
 
     dataset: DatasetSpec
     config: RefineConfig = field(default_factory=RefineConfig)
-    decimate: int | None = None
+    decimate: int | None = setting(None, min=1, help="Simplify meshes to about this many faces first.")
     alexnet_weights: str | None = None
-    log_iterations: bool = False
+    log_iterations: bool = setting(False, help="Keep every iteration's losses (and errors with GT) in the records.")
 
     # where the AlexNet weights' file lies does not change results
     fingerprint_history: ClassVar[FingerprintHistory] = FingerprintHistory(

@@ -24,8 +24,9 @@ from typing import Sequence
 
 import numpy as np
 
-from .batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch
+from .batch import MASK_MODES, BatchItem, BatchSettings, DatasetSpec, plan_batch, run_batch
 from .parallel import WorkerSettings
+from ..settings import setting
 from .records import InstanceRecord, read_records
 from ..io.bop import BopDataset
 from ..io.bop_files import PoseEstimate, read_results_csv, write_results_csv
@@ -53,15 +54,17 @@ class StudyConfig:
         masks: the target masks (a mask mode of :func:`poserefine.runs.batch.plan_batch`).
     """
 
-    n: int = 100
+    n: int = setting(100, min=1, help="Instances (cycling over the ground-truth instances, shared among the datasets).")
     # initial poses: ground truth perturbed by exactly this much, seeded per instance
-    perturb_rot_deg: float = 15.0
-    perturb_trans_mm: float = 20.0
+    perturb_rot_deg: float = setting(15.0, min=0, help="Rotation of the initial poses from the ground truth, degrees "
+                                                       "(exactly; about a random axis, seeded per instance).")
+    perturb_trans_mm: float = setting(20.0, min=0, help="Their translation from it, mm (exactly; in a random direction "
+                                                        "with z weighted {perturb_z_weight:g}x, seeded per instance).")
     perturb_z_weight: float = 2.0
     seed: int = 0
     # what is refined
-    ablate: bool = False
-    masks: str = "mask_visib"
+    ablate: bool = setting(False, help="Also run with each loss term removed and write the ablation table.")
+    masks: str = setting("mask_visib", help=f"Target masks: {', '.join(MASK_MODES)} or a folder.")
 
 
 def loss_configs(base: RefineConfig, ablate: bool) -> dict[str, RefineConfig]:
