@@ -10,8 +10,8 @@ from poserefine.io.files import check_output_dir
 from poserefine.refine import RefineConfig
 from poserefine.runs.demo import DEMO_OBJ_ID, DEMO_ROT_DEG, DEMO_SEED, DEMO_TRANS_M, prepare_demo, refine_demo
 
-from .common import DEVICE, IterationBar, handle_errors, refinement_threads
-from .options import alexnet_option, setting_option
+from .common import IterationBar, handle_errors, refinement_threads
+from .options import alexnet_option, device_option, setting_option
 
 
 @click.command("demo")
@@ -21,7 +21,7 @@ from .options import alexnet_option, setting_option
               help="BOP root of the sample (default: samples/ycbv-real of the checkout).")
 @setting_option(RefineConfig, "iters", help="Most optimisation steps (a refinement stops once converged).")
 @alexnet_option()
-@setting_option(RefineConfig, "device", type=DEVICE)
+@device_option()
 @setting_option(RefineConfig, "objective")
 @handle_errors
 def demo_cmd(out_dir: Path, sample: Path | None, iters: int, alexnet_weights: Path | None, device: str,

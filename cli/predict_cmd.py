@@ -7,21 +7,22 @@ from pathlib import Path
 import click
 
 from poserefine.io.files import check_output_dir
-from poserefine.model.predict import predict_dataset
+from poserefine.model.predict import DetectionSettings, predict_dataset
+from poserefine.runs.batch import DatasetSpec
 
-from .common import DEVICE, handle_errors, parse_ids
+from .common import handle_errors, parse_ids
+from .options import device_option, field_option, field_options
 
 
 @click.command("predict")
 @click.argument("dataset_root", type=click.Path(path_type=Path))
 @click.option("--model", "model_path", type=click.Path(path_type=Path), required=True, help="Checkpoint from `poserefine train`.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--split", default="test", show_default=True)
+@field_option(DatasetSpec, "split")
 @click.option("--scenes", help="Scene ids, comma-separated (default: all).")
 @click.option("--objects", help="Object ids to report, comma-separated (default: all the network knows).")
-@click.option("--score-threshold", type=float, default=0.05, show_default=True, help="Minimum detection score.")
-@click.option("--max-per-object", type=click.IntRange(min=1), default=1, show_default=True, help="Detections kept per object and image.")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device (cpu, cuda).")
+@field_options(DetectionSettings, "score_threshold", "max_per_object")
+@device_option()
 @handle_errors
 def predict_cmd(dataset_root, model_path, out_dir, split, scenes, objects, score_threshold, max_per_object, device) -> None:
     """Detect objects and estimate their poses and visible masks in every image of DATASET_ROOT/SPLIT.

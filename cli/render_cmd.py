@@ -11,12 +11,13 @@ from poserefine.io.bop_files import read_results_csv, select_estimate
 from poserefine.errors import InputError
 from poserefine.io.files import atomic_write, check_output_file
 from poserefine.io.frame import load_rgb, parse_K
-from poserefine.io.mesh import load_mesh
+from poserefine.io.mesh import UNITS, load_mesh
 from poserefine.render import render_mesh
 from poserefine.runs.plausibility import check_inputs
 from poserefine.viz.overlay import PoseLayer, draw_pose_overlay, save_png
 
-from .common import DEVICE, handle_errors
+from .common import handle_errors
+from .options import device_option
 
 
 def pick_pose(path: Path, obj_id, im_id, scene_id):
@@ -26,7 +27,7 @@ def pick_pose(path: Path, obj_id, im_id, scene_id):
 
 @click.command("render")
 @click.option("--model", type=click.Path(path_type=Path), required=True, help="Mesh file (PLY/OBJ, colours or UV texture).")
-@click.option("--model-units", type=click.Choice(["mm", "m"]), default=None,
+@click.option("--model-units", type=click.Choice([u for u in UNITS if u != "auto"]), default=None,
               help="Units of the mesh file; guessed from its extent (with a warning) when not given.")
 @click.option("--K", "K_text", required=True, help="Intrinsics fx,fy,cx,cy (or 9 numbers, row-major).")
 @click.option("--width", type=click.IntRange(min=1), required=True, help="Image width, pixels.")
@@ -42,7 +43,7 @@ def pick_pose(path: Path, obj_id, im_id, scene_id):
 @click.option("--out", "out_path", type=click.Path(path_type=Path), required=True, help="Overlay PNG to write.")
 @click.option("--save-depth", type=click.Path(path_type=Path), help="Write the rendered depth (float32 H x W, metres, 0 = empty) as .npy.")
 @click.option("--save-mask", type=click.Path(path_type=Path), help="Write the rendered hard mask as an 8-bit PNG (255 = object).")
-@click.option("--device", type=DEVICE, default="cpu", show_default=True, help="Torch device to render on (cpu, cuda).")
+@device_option()
 @handle_errors
 def render_cmd(model, model_units, K_text, width, height, pose_csv, gt_csv, init_csv, obj_id, im_id, scene_id,
                rgb_path, out_path, save_depth, save_mask, device) -> None:

@@ -17,11 +17,22 @@ import torch
 from ..io.bop_files import write_mask_pred_info
 from ..io.frame import Frame
 from ..geometry.pose import Pose
+from ..settings import setting
 from .checkpoint import load_model
 from .network import Self6DNet
 from .roi import paste_masks
 
-__all__ = ["Detection", "load_model", "predict_frame", "predict_images", "predict_dataset", "write_mask_predictions"]
+__all__ = ["Detection", "DetectionSettings", "load_model", "predict_frame", "predict_images", "predict_dataset",
+           "write_mask_predictions"]
+
+
+@dataclass(frozen=True)
+class DetectionSettings:
+    """Which of the network's detections a prediction keeps (the defaults of :func:`predict_images`,
+    :func:`predict_frame` and :func:`predict_dataset`)."""
+
+    score_threshold: float = setting(0.05, help="Minimum detection score.")
+    max_per_object: int = setting(1, min=1, help="Detections kept per object and image.")
 
 
 @dataclass
@@ -38,7 +49,8 @@ class Detection:
 
 @torch.no_grad()
 def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, obj_ids: Sequence[int] | None = None,
-                   score_threshold: float = 0.05, max_per_object: int = 1, mask_threshold: float = 0.5,
+                   score_threshold: float = DetectionSettings.score_threshold,
+                   max_per_object: int = DetectionSettings.max_per_object, mask_threshold: float = 0.5,
                    full_size: tuple[int, int] | None = None) -> list[list[Detection]]:
     """Detections per image of a batch ``images`` ``(B, 3, H, W)`` RGB in [0, 1] with intrinsics ``K`` ``(B, 3, 3)``.
 
@@ -78,8 +90,9 @@ def predict_images(network: Self6DNet, images: torch.Tensor, K: torch.Tensor, ob
     return res
 
 
-def predict_frame(network: Self6DNet, frame: Frame, obj_ids: Sequence[int] | None = None, score_threshold: float = 0.05,
-                  max_per_object: int = 1) -> list[Detection]:
+def predict_frame(network: Self6DNet, frame: Frame, obj_ids: Sequence[int] | None = None,
+                  score_threshold: float = DetectionSettings.score_threshold,
+                  max_per_object: int = DetectionSettings.max_per_object) -> list[Detection]:
     """Detections (poses model-to-camera in metres, OpenCV camera; full-image masks) in one :class:`Frame`.
 
     The frame is resized to the network's training ``input_size`` when it has one (K scaled to match).
@@ -105,7 +118,8 @@ def write_mask_predictions(scene_dir: Path, masks: dict[int, list[tuple[Detectio
 
 def predict_dataset(model: Self6DNet | str | Path, root, out_dir: str | Path, split: str = "test",
                     scene_ids: Sequence[int] | None = None, obj_ids: Sequence[int] | None = None, device: str = "cpu",
-                    score_threshold: float = 0.05, max_per_object: int = 1,
+                    score_threshold: float = DetectionSettings.score_threshold,
+                    max_per_object: int = DetectionSettings.max_per_object,
                     on_image: Callable[[int, int], None] | None = None) -> dict:
     """Run the network on every image of a BOP split (``root`` a BOP root, or an opened dataset such as a
     :class:`poserefine.io.folder.FolderDataset`) and write ``out_dir/results.csv`` (BOP results: poses, scores,
