@@ -14,56 +14,53 @@ from poserefine.errors import InputError
 from poserefine.model import read_checkpoint
 from poserefine.data.datasets import PoseDataset, UnlabeledFrames
 from poserefine.runs.batch import DatasetSpec
+from poserefine.runs.parallel import WorkerSettings
 from poserefine.train.finetune import FinetuneConfig, finetune
 from poserefine.train.pseudo_labels import PseudoLabelConfig, build_pseudo_labels
 
 from .common import DEVICE, handle_errors, parse_ids
-from .options import (alexnet_option, config_from_options, loss_term_options, prefixed_refine_options, prefixed_values,
-                      settings_options, settings_values, weights_from_options)
+from .options import (alexnet_option, config_from_options, field_option, field_options, loss_term_options,
+                      prefixed_refine_options, prefixed_values, settings_values, weights_from_options)
 
 REFINE_PREFIX = "refine-"
 # only --teacher refine reads these (the refiner's options are --refine-*)
-TEACHER_ONLY = ("pseudo_labels", "refine_workers", "label_loss_quantile", "label_keep_flagged", "self_weight",
-                "overwrite_labels", "labels_only")
+TEACHER_ONLY = ("pseudo_labels", "refine_workers", "loss_quantile", "keep_flagged", "self_weight", "overwrite_labels",
+                "labels_only")
+TEACHER_REFINE = "--teacher refine: "  # the help of the options only --teacher refine reads begins so
 
 
 @click.command("finetune")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--model", "stage1", type=click.Path(path_type=Path), required=True, help="Stage-1 checkpoint (poserefine train).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--split", default="test", show_default=True, help="Split of DATASET with the unlabeled frames (labels never read).")
+@field_option(DatasetSpec, "split", note="Its frames are the unlabeled ones (labels never read).")
 @click.option("--scenes", help="Only these scenes of --split (comma-separated).")
 @click.option("--eval-dataset", type=click.Path(path_type=Path), help="BOP root with ground truth for the curves (default: DATASET).")
 @click.option("--eval-split", help="Split with ground truth evaluated before training and after every epoch.")
-@settings_options(FinetuneConfig, "max_eval_images", "epochs", "batch_size", "lr", "score_threshold", "crop_size",
+@field_options(FinetuneConfig, "max_eval_images", "epochs", "batch_size", "lr", "score_threshold", "crop_size",
                   "geom_extent", "trainable", "objective")
 @loss_term_options
 @alexnet_option()
-@settings_options(FinetuneConfig, "workers", "device", "seed", device=DEVICE)
-@click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
-@settings_options(FinetuneConfig, "teacher")
+@field_options(FinetuneConfig, "workers", "device", "seed", "resume", device=DEVICE)
+@field_options(FinetuneConfig, "teacher")
 @click.option("--pseudo-labels", type=click.Path(path_type=Path),
-              help="--teacher refine: the pseudo-label cache (default OUT/pseudo_labels); reused when its settings "
+              help=TEACHER_REFINE + "the pseudo-label cache (default OUT/pseudo_labels); reused when its settings "
                    "match, resumed when a pass was cut short.")
-@click.option("--refine-workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="--teacher refine: worker processes of the pseudo-label pass (per process under torchrun).")
-@click.option("--label-loss-quantile", type=click.FloatRange(0, 1, min_open=True),
-              help="--teacher refine: also reject refined poses whose final loss is above this quantile of the "
-                   "confident ones of their object (default: no loss rule).")
-@click.option("--label-keep-flagged", is_flag=True,
-              help="--teacher refine: do not reject refined poses the confidence flags (its thresholds assume good "
-                   "masks; with the teacher's, use --label-loss-quantile instead: docs/network.md).")
-@settings_options(FinetuneConfig, "self_weight")
+@field_option(WorkerSettings, "workers", prefix="refine-", help_prefix=TEACHER_REFINE,
+              note="Those of the pseudo-label pass (per process under torchrun).")
+@field_option(PseudoLabelConfig, "loss_quantile", help_prefix=TEACHER_REFINE)
+@field_option(PseudoLabelConfig, "keep_flagged", help_prefix=TEACHER_REFINE)
+@field_options(FinetuneConfig, "self_weight")
 @click.option("--overwrite-labels", is_flag=True,
-              help="--teacher refine: recompute a pseudo-label cache made with other settings instead of refusing it.")
+              help=TEACHER_REFINE + "recompute a pseudo-label cache made with other settings instead of refusing it.")
 @click.option("--labels-only", is_flag=True,
-              help="--teacher refine: make (or complete) the pseudo-labels and their quality table, then stop.")
+              help=TEACHER_REFINE + "make (or complete) the pseudo-labels and their quality table, then stop.")
 @prefixed_refine_options(REFINE_PREFIX, exclude=("alexnet_weights", "device"),
                          help_prefix="Pseudo-label refiner: ")
 @handle_errors
 def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_split, disable, only, alexnet_weights,
-                 resume, pseudo_labels, refine_workers, label_loss_quantile, label_keep_flagged, overwrite_labels,
-                 labels_only, **options) -> None:
+                 pseudo_labels, refine_workers, loss_quantile, keep_flagged, overwrite_labels, labels_only,
+                 **options) -> None:
     """Fine-tune the network of --model on the unlabeled RGB-D frames of DATASET/SPLIT (Self6D stage 2).
 
     --teacher direct (the paper): a frozen copy of the stage-1 network gives the boxes and visible masks M^P; the
@@ -95,7 +92,7 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
     eval_set = None
     if eval_split:
         eval_set = PoseDataset(eval_dataset or dataset, split=eval_split, obj_ids=obj_ids, size=size)
-    cfg = FinetuneConfig(out_dir=str(out_dir), resume=resume, weights=weights_from_options(disable, only),
+    cfg = FinetuneConfig(out_dir=str(out_dir), weights=weights_from_options(disable, only),
                          alexnet_weights=str(alexnet_weights) if alexnet_weights else None,
                          **settings_values(FinetuneConfig, options))
     device = cfg.device
@@ -107,8 +104,8 @@ def finetune_cmd(dataset, stage1, out_dir, split, scenes, eval_dataset, eval_spl
             PseudoLabelConfig(str(stage1), DatasetSpec(str(dataset), split, symmetric),
                               config_from_options({**prefixed_values(REFINE_PREFIX, options), "device": device}),
                               cfg.score_threshold, None if scenes is None else tuple(parse_ids(scenes, "--scenes")),
-                              alexnet_weights=cfg.alexnet_weights, loss_quantile=label_loss_quantile,
-                              keep_flagged=label_keep_flagged),
+                              alexnet_weights=cfg.alexnet_weights, loss_quantile=loss_quantile,
+                              keep_flagged=keep_flagged),
             pseudo_labels, workers=refine_workers, overwrite=overwrite_labels, log=log)
         if labels_only:
             return

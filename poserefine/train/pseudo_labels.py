@@ -78,7 +78,7 @@ from ..runs.batch import BatchItem, BatchSettings, DatasetSpec, plan_batch, run_
 from ..runs.initial import predict_initial_poses
 from ..runs.parallel import WorkerSettings
 from ..runs.records import InstanceRecord
-from ..settings import compare_fingerprints, settings_differences
+from ..settings import compare_fingerprints, setting, settings_differences
 from .runtime import setup_distributed, torchrun_env
 
 __all__ = ["PseudoLabelConfig", "PseudoLabel", "PseudoLabelSet", "ACCEPTED_STATUSES", "accept", "build_pseudo_labels",
@@ -116,8 +116,14 @@ class PseudoLabelConfig:
     scene_ids: tuple[int, ...] | None = None
     decimate: int | None = None
     alexnet_weights: str | None = None
-    loss_quantile: float | None = None
-    keep_flagged: bool = False
+    loss_quantile: float | None = setting(
+        None, min=0, max=1, min_open=True, option="label-loss-quantile",
+        help="Also reject refined poses whose final loss is above this quantile of the confident ones of their object "
+             "(default: no loss rule).")
+    keep_flagged: bool = setting(
+        False, option="label-keep-flagged",
+        help="Do not reject refined poses the confidence flags (its thresholds assume good masks; with the teacher's, "
+             "use --label-loss-quantile instead: docs/network.md).")
 
     def __post_init__(self) -> None:
         q = self.loss_quantile
