@@ -24,6 +24,7 @@ from poserefine.synth.generate import (
     generate,
     models_from_paths,
     parse_preset,
+    preset_text,
     render_scene,
     sample_light,
 )
@@ -148,6 +149,16 @@ def test_depth_noise_model():
     assert 0.4 < (edge == 0).mean() < 0.8  # edge_dropout 0.6 (+1% random dropout)
     assert (out[:, :90] == 0).mean() == pytest.approx(0.01, abs=0.005)
     assert add_depth_noise(depth, rng, DEPTH_NOISE_PRESETS["none"]) is depth
+
+
+def test_a_config_reads_back_from_its_preset_text():
+    """preset_text writes what parse_preset reads (--light and --depth-noise show their defaults with it)."""
+    assert preset_text(LIGHTING_PRESETS["flat"], LIGHTING_PRESETS) == "flat"
+    assert preset_text(DEPTH_NOISE_PRESETS["none"], DEPTH_NOISE_PRESETS) == "none"
+    for text, presets in (("harsh,ambient=0.1:0.3,specular=0", LIGHTING_PRESETS),
+                          ("kinect,dropout=0.05,sigma=0.0013", DEPTH_NOISE_PRESETS)):
+        cfg = parse_preset(text, presets, "x")
+        assert cfg not in presets.values() and parse_preset(preset_text(cfg, presets), presets, "x") == cfg
 
 
 def test_lighting_presets_and_parsing(brick_models):
