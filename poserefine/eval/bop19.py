@@ -36,7 +36,7 @@ import torch
 
 from ..geometry.symmetry import symmetry_transformations
 from ..io.mesh import Mesh
-from ..render.interpolate import fragments
+from ..render.barycentric import fragments
 from ..render.mesh_data import RenderMesh, cached_render_mesh
 from ..render.raster import DEFAULT_NEAR, rasterize
 from ..render.renderer import camera_vertices
