@@ -9,21 +9,21 @@ import click
 
 from poserefine.io.bop import BopDataset, parse_symmetric_spec
 from poserefine.io.bop_files import read_results_csv
+from poserefine.runs.batch import DatasetSpec
 from poserefine.eval.evaluation import (
     METRICS, evaluate, evaluation_paths, format_bop19, format_table, parse_metrics, summarize, write_evaluation,
 )
 
 from .common import handle_errors, parse_ids
+from .options import field_option, symmetric_option
 
 
 @click.command("eval")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.argument("results", type=click.Path(path_type=Path))
-@click.option("--split", default="test", show_default=True, help="Split folder of the BOP dataset.")
+@field_option(DatasetSpec, "split")
 @click.option("--k", "k", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True, help="ADD(-S) threshold as a fraction of the diameter.")
-@click.option("--symmetric", default="auto", show_default=True,
-              help="ADD-S objects: ids (13,21), a bop_toolkit dataset name (ycbv, lm, lmo), 'none', or 'auto' "
-                   "(dataset name from the root folder's name). models_info symmetries always count.")
+@symmetric_option()
 @click.option("--scenes", help="Only these scene ids (comma-separated).")
 @click.option("--objects", help="Only these object ids (comma-separated).")
 @click.option("--metrics", default="add", show_default=True,

@@ -273,7 +273,9 @@ def device_option():
 
 
 def symmetric_option(note: str = ""):
-    """``--symmetric`` of batch and study: the spec of :func:`poserefine.io.bop.parse_symmetric_spec` (auto: from the
-    dataset's folder name); ``note`` ends the help."""
+    """``--symmetric`` of eval, batch and study: the spec of :func:`poserefine.io.bop.parse_symmetric_spec` (auto:
+    from the dataset's folder name); ``note`` ends the help."""
     return click.option("--symmetric", default="auto", show_default=True,
-                        help="ADD-S objects for the evaluation (as in `eval`)." + (f" {note}" if note else ""))
+                        help="ADD-S objects: ids (13,21), a bop_toolkit dataset name (ycbv, lm, lmo), 'none', or 'auto' "
+                             "(dataset name from the root folder's name). models_info symmetries always count."
+                             + (f" {note}" if note else ""))
