@@ -83,13 +83,15 @@ REFINE_FINGERPRINT_HISTORY = FingerprintHistory(
                "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
     # fields added since whose default is not the earlier behaviour: the value that is
     before={"objective": "paper", "appearance": "on", "schedule": None, "coarse_crop_size": None, "hypotheses": 1,
-            "perceptual_size": None, "coarse_perceptual": True},
+            "perceptual_size": None, "coarse_perceptual": True, "turn_margin": 0.0},
     in_effect={
         # a coarse window size without a schedule is never used, so a constant-step run resumes whatever it says
         "coarse_crop_size": lambda c: c.coarse_size_used,
         # the perceptual term's settings matter only with the term (runs with its weight at 0 resume as before)
         "perceptual_size": lambda c: c.perceptual_size if c.weights.perceptual > 0 else None,
         "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
+        # only the third start on is turned
+        "turn_margin": lambda c: c.turn_margin if c.hypotheses > 2 else 0.0,
     },
     ignored=("device",),  # the same results on any device
 )
@@ -121,6 +123,8 @@ class RefineConfig(ComparisonSettings):
             (:mod:`.hypotheses`, :meth:`Refiner.refine_multistart`); 1: the initial pose alone.
         prune_every: with several hypotheses, every this many iterations the worse half of them (by the mean loss of
             their last few poses, among those in the same window) stops (status ``pruned``).
+        turn_margin: with several hypotheses, the losses of the starts turned or flipped from the initial pose count
+            ``1 + turn_margin`` times in pruning and in choosing the winner, so one wins only when clearly better.
         perceptual_size: L_perceptual compares the window's two images area-averaged to at most this many pixels a
             side (:func:`poserefine.losses.perceptual_input`); None: at the window's resolution.
         coarse_perceptual: whether the coarse window's L_self includes L_perceptual; off by default, as the coarse
@@ -167,6 +171,12 @@ class RefineConfig(ComparisonSettings):
              "flipped about the object's axes), refined together, the worse half pruned every {prune_every} "
              "iterations; the lowest loss wins. 1: the initial pose alone (faster; fails more often from starts far "
              "off; study always uses 1).")
+    # a silhouette alone does not tell some turned poses from the given one (a box turned about its axis): the given
+    # pose keeps its place unless a turned start is clearly better (docs/results.md, "Do no harm")
+    turn_margin: float = setting(
+        0.2, min=0,
+        help="With several hypotheses, a start turned or flipped from the initial pose survives pruning and wins only "
+             "if its loss is below that of the initial pose's start (or its re-centred one) divided by 1 + this.")
     # pruning every 8 iterations lost box starts that every 16 keeps (docs/results.md, "Coarse to fine")
     prune_every: int = setting(16, min=1, help="With several hypotheses, the worse half of them stops every this many "
                                                "iterations.")

@@ -48,22 +48,23 @@ class StartOutcome:
 
 
 def prune_starts(starts: list[StartState], it: int) -> None:
-    """Stop the worse half of the running hypotheses by their recent loss, within each window (losses of different
-    windows do not compare)."""
+    """Stop the worse half of the running hypotheses by their recent loss times their handicap, within each window
+    (losses of different windows do not compare)."""
     for stage in (COARSE, FINE):
-        group = sorted((h for h in starts if h.running and h.stage == stage), key=lambda h: h.recent_loss())
+        group = sorted((h for h in starts if h.running and h.stage == stage), key=lambda h: h.recent_loss() * h.handicap)
         for h in group[(len(group) + 1) // 2:]:
             h.stop("pruned", f"iteration {it}: pruned, its loss {h.recent_loss():.4f} was in the worse half of "
                              f"{len(group)} starts")
 
 
 def best_of(results: list[RefineResult], starts: list[Pose], init_pose: Pose, init_errors: dict[str, float],
-            prune_every: int) -> RefineResult:
-    """The result of the lowest loss among the starts that were not pruned (all when every one was), as the result
-    of ``init_pose``: with every start's :class:`StartOutcome`, the starts' seconds summed, and a note saying which
-    start won."""
+            prune_every: int, handicaps: list[float] | None = None) -> RefineResult:
+    """The result of the lowest loss times its start's handicap (default 1) among the starts that were not pruned
+    (all when every one was), as the result of ``init_pose``: with every start's :class:`StartOutcome`, the starts'
+    seconds summed, and a note saying which start won."""
+    factor = dict(zip(map(id, results), handicaps or [1.0] * len(results)))
     ranked = [r for r in results if r.status != "pruned" and math.isfinite(r.best_loss)] or results
-    best = min(ranked, key=lambda r: r.best_loss)
+    best = min(ranked, key=lambda r: r.best_loss * factor[id(r)])
     winner = next(i for i, r in enumerate(results) if r is best)
     notes = list(best.notes)
     if len(starts) > 1:

@@ -110,10 +110,13 @@ class Refiner:
         starts = spread_hypotheses(init_pose, k, mesh, first.init_masks[0], first.init_depths[0], target,
                                    frame.depth, frame.K)
         prepared = first if k == 1 else add_starts(first, starts[1:], [f"initial pose {j}" for j in range(k)], frame)
+        # the given pose and its re-centred start first; the turned and flipped ones must be clearly better to win
+        handicaps = [1.0 if j < 2 else 1.0 + self.config.turn_margin for j in range(k)]
         results = self._refine_prepared(frame, mesh, prepared, target, gt, on_iteration, entry,
-                                        box_masks=[first.init_masks[0]] * k, mask_source=source, prune=k > 1)
+                                        box_masks=[first.init_masks[0]] * k, mask_source=source, prune=k > 1,
+                                        handicaps=handicaps)
         init_errors = {} if gt is None else ground_truth_errors(gt, mesh)(init_pose)
-        return best_of(results, starts, init_pose, init_errors, self.config.prune_every)
+        return best_of(results, starts, init_pose, init_errors, self.config.prune_every, handicaps)
 
     def refine_hypotheses(
         self,
@@ -152,12 +155,15 @@ class Refiner:
     def _refine_prepared(self, frame: Frame, mesh: Mesh, prepared: PreparedStarts, mask: np.ndarray | None,
                          gt: GroundTruth | None, on_iteration: Callable[[int], None] | None, entry: float,
                          box_masks: list[np.ndarray] | None = None, mask_source: str = "given",
-                         prune: bool = False) -> list[RefineResult]:
+                         prune: bool = False, handicaps: list[float] | None = None) -> list[RefineResult]:
         """Set up the prepared starts (targets, notes, loss, stages), run the loop, return the results. The windows'
         boxes come from ``box_masks`` (default: each start's initial silhouette); ``mask_source`` names where a
-        given mask came from; ``prune`` stops the worse half now and then (:meth:`refine_multistart`); ``entry``
-        is when the call began (``perf_counter``), where its ``phases`` start."""
+        given mask came from; ``prune`` stops the worse half now and then, comparing losses times ``handicaps``
+        (:meth:`refine_multistart`); ``entry`` is when the call began (``perf_counter``), where its ``phases``
+        start."""
         starts = start_states(frame, mesh, prepared, mask, self.config, mask_source)
+        for s, handicap in zip(starts, handicaps or ()):
+            s.handicap = handicap
         loss, notes = self.losses.for_mesh(mesh)
         stages = build_stages(frame, mesh, starts, prepared.init_masks if box_masks is None else box_masks, loss,
                               self.losses, self.config)

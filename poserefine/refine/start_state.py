@@ -44,6 +44,7 @@ class StartState:
     window_mean: float = math.inf  # mean loss of the last full schedule window
     stage: str = FINE  # which comparison stage (.stages): COARSE first when the settings have one
     plateaus: int = 0  # schedule windows that ended without progress
+    handicap: float = 1.0  # its losses count this many times when starts are compared (RefineConfig.turn_margin)
 
     def __post_init__(self) -> None:
         if self.best_pose is None:

@@ -4,6 +4,7 @@ settings' metadata and the CLI options built from it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -33,8 +34,13 @@ def test_settings_fingerprint_as_before_they_moved():
     assert len(cases) == 29
     for case in cases:
         settings = eval(case["settings"])  # noqa: S307 (the fixture's own expressions)
-        assert settings.fingerprint() == case["fingerprint"], case["settings"]
-        compare_fingerprints(case["fingerprint"], settings.fingerprint(), "out_dir", "a run", "")  # does not raise
+        # turn_margin came later with a default that changes results: at 0, the behaviour of then, nothing changes
+        then = dataclasses.replace(settings, config=dataclasses.replace(settings.config, turn_margin=0.0))
+        assert then.fingerprint() == case["fingerprint"], case["settings"]
+        compare_fingerprints(case["fingerprint"], then.fingerprint(), "out_dir", "a run", "")  # does not raise
+        turned = settings.config.hypotheses > 2  # the margin only matters where there are turned starts
+        assert settings.fingerprint()["config"] == {**case["fingerprint"]["config"],
+                                                    **({"turn_margin": 0.2} if turned else {})}, case["settings"]
 
 
 def _batch(out: Path, *extra: str) -> list[str]:
@@ -44,13 +50,16 @@ def _batch(out: Path, *extra: str) -> list[str]:
 
 def test_a_run_written_before_the_settings_moved_resumes_and_refuses_changed_options(tmp_path, monkeypatch):
     """``batch_run_512b9c3``: ``poserefine batch samples/ycbv-real --init init_poses.csv --iters 20 --limit 2`` as git
-    512b9c3 wrote it (its batch.json and two instance records). The same command resumes it (the CLI's defaults
-    fingerprint as they did); a changed option is refused, naming the setting, in the message of then."""
+    512b9c3 wrote it (its batch.json and two instance records). The same command resumes it with ``--turn-margin 0``
+    (the behaviour of then: the CLI's other defaults fingerprint as they did), and is refused at the margin's new
+    default; a changed option is refused, naming the setting, in the message of then."""
     monkeypatch.chdir(REPO)  # the run names its dataset samples/ycbv-real
     out = tmp_path / "run"
     shutil.copytree(FIXTURES / "batch_run_512b9c3", out)
     runner = CliRunner()
-    res = runner.invoke(cli, _batch(out))
+    refused = runner.invoke(cli, _batch(out))  # the default turn margin came since and changes results
+    assert refused.exit_code == 2 and "config.turn_margin: None -> 0.2 differ" in refused.output, refused.output
+    res = runner.invoke(cli, _batch(out, "--turn-margin", "0"))
     assert res.exit_code == 0, res.output
     assert "2 instances: 2 already done, 0 refined now" in res.output
     # the messages git 512b9c3 gives on this run
@@ -61,7 +70,7 @@ def test_a_run_written_before_the_settings_moved_resumes_and_refuses_changed_opt
                         (["--geom-extent", "1.0"], "config.geom_extent: None -> 1.0"),
                         (["--disable", "perceptual"], "config.coarse_perceptual: False -> None, config.perceptual_size: "
                                                       "64 -> None, config.weights.perceptual: 0.15 -> 0.0")):
-        other = runner.invoke(cli, _batch(out, *extra))  # a repeated --iters: the last one counts
+        other = runner.invoke(cli, _batch(out, "--turn-margin", "0", *extra))  # a repeated --iters: the last counts
         assert other.exit_code == 2, other.output
         assert (f"error: --out: {out} holds a run with other settings ({diff} differ); use another output folder, or "
                 f"overwrite it to start over") in other.output
