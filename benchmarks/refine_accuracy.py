@@ -25,7 +25,7 @@ Logs written before December 22, 2026 (docs/evidence/speed/accuracy_*.log and ol
 ``full`` was ``paper_k1``, and so on); those names still run, printed under their new name.
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
-large 30-60 / 4-8. Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d,
+large 30-60 / 4-8, and peer 5-10 / 1-2 (a coarse method's estimate, as MegaPose's would be). Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d,
 median errors and the BOP19 AR (``poserefine.eval.bop19``: the mean of AR_VSD, AR_MSSD, AR_MSPD over the starts, the
 AR of a dataset holding the frame once per start; MSSD/MSPD with the sample's models_info, which has no symmetries).
 """
@@ -50,7 +50,9 @@ from poserefine.refine import RefineConfig, Refiner
 
 from objectives import CANDIDATES  # benchmarks/objectives.py
 
-LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08))}
+LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)), "large": ((30, 60), (0.04, 0.08)),
+          # a coarse method's estimate (issue 31: does refining a peer's estimates raise its BOP score as ICP does?)
+          "peer": ((5, 10), (0.01, 0.02))}
 # 200 constant steps of RAdam + Lookahead from the initial pose alone (the loop before the schedule)
 FIXED = {"optimizer": "radam_lookahead", "schedule": None, "hypotheses": 1}
 ONE_START = {"hypotheses": 1}  # the default from the initial pose alone

@@ -4,7 +4,7 @@
 # appears in the log its paragraph links to.
 #
 #   scripts/readme_evidence.sh                 # all, back to back (about 40 min on the project's 2-core CPU)
-#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy ar stay rgb speed
+#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy ar stay rgb harm speed call
 #
 # Run the timing steps (demo, speed) with nothing else busy on the machine: their logs note the load.
 set -euo pipefail
@@ -15,7 +15,7 @@ E=docs/evidence/readme
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
 STEPS=("$@")
-[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy ar stay rgb speed)
+[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy ar stay rgb harm speed call)
 
 for step in "${STEPS[@]}"; do
     case $step in
@@ -41,12 +41,20 @@ for step in "${STEPS[@]}"; do
             "${RECORD[@]}" $E/rgb_only_$objective.log -- .venv/bin/poserefine study samples/lm-rgb --n 20 \
                 --iters 200 --objective $objective --out "$TMP/rgb_$objective"
         done ;;
+    harm)  # do no harm: good starts (real frame, and each object re-rendered at its annotation), a peer's estimates
+        OMP_NUM_THREADS=1 "${RECORD[@]}" $E/good_start.log -- "$PY" benchmarks/good_start.py --n 20 --icp --hypotheses 4
+        OMP_NUM_THREADS=1 "${RECORD[@]}" $E/good_start_rendered.log -- "$PY" benchmarks/good_start.py --n 20 --icp \
+            --hypotheses 4 --frame rendered
+        OMP_NUM_THREADS=1 "${RECORD[@]}" $E/peer.log -- "$PY" benchmarks/refine_accuracy.py --n 20 --levels peer \
+            --variants default,icp ;;
     speed)  # seconds per frame in one process, refiner and ICP timed alike (a warm-up call, then the mean)
         "${RECORD[@]}" $E/speed.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default
         "${RECORD[@]}" $E/speed_perceptual.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default \
             --obj 21 --perceptual
         # a second run: the spread from one run to the next on this machine
         "${RECORD[@]}" $E/speed_run2.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default ;;
-    *) echo "unknown step $step (demo fresh accuracy ar stay rgb speed)" >&2; exit 2 ;;
+    call)  # a whole poserefine refine call in a new process, as a user makes it, against an ICP script's
+        "${RECORD[@]}" $E/cli_call.log -- "$PY" benchmarks/cli_call.py --n 5 ;;
+    *) echo "unknown step $step (demo fresh accuracy ar stay rgb harm speed call)" >&2; exit 2 ;;
     esac
 done
