@@ -53,8 +53,10 @@ for step in "${STEPS[@]}"; do
             --obj 21 --perceptual
         # a second run: the spread from one run to the next on this machine
         "${RECORD[@]}" $E/speed_run2.log -- "$PY" benchmarks/refine.py --n 10 --threads 1 --configs default ;;
-    call)  # a whole poserefine refine call in a new process, as a user makes it, against an ICP script's
-        "${RECORD[@]}" $E/cli_call.log -- "$PY" benchmarks/cli_call.py --n 5 ;;
+    call)  # a whole poserefine refine call in a new process, as a user makes it, against an ICP script's; the answers
+        # that load nothing heavy (--help, exit-2 errors)
+        "${RECORD[@]}" $E/cli_call.log -- "$PY" benchmarks/cli_call.py --n 5
+        "${RECORD[@]}" $E/startup.log -- "$PY" benchmarks/startup.py --n 5 ;;
     *) echo "unknown step $step (demo fresh accuracy ar stay rgb harm speed call)" >&2; exit 2 ;;
     esac
 done
