@@ -44,7 +44,7 @@ from ..render.renderer import camera_vertices
 __all__ = [
     "VSD_TAUS", "VSD_THRESHOLDS", "MSSD_THRESHOLDS", "MSPD_THRESHOLDS", "VSD_DELTA", "MSPD_REFERENCE_WIDTH",
     "vsd_delta", "ObjectModel", "PoseErrors", "pose_errors", "mssd", "mspd", "vsd", "vsd_from_depths",
-    "distance_image", "render_depths", "render_window", "sphere_projections_overlap",
+    "distance_image", "visible_mask", "render_depths", "render_window", "sphere_projections_overlap",
 ]
 
 # eval_bop19_pose.py's np.arange values, kept as the toolkit has them (0.15000000000000002 ...)
@@ -190,9 +190,15 @@ def distance_image(depth: np.ndarray, K: np.ndarray, x0: int = 0, y0: int = 0) -
     return np.sqrt((xs[None, :] * d) ** 2 + (ys[:, None] * d) ** 2 + d ** 2)
 
 
-def _visible(dist_test: np.ndarray, dist_model: np.ndarray, delta: float) -> np.ndarray:
+def visible_mask(dist_test: np.ndarray, dist_model: np.ndarray, delta: float = VSD_DELTA) -> np.ndarray:
     """bop19 visibility: the model is rendered, and not behind the test surface by more than ``delta`` or the test
-    depth is missing (compared in float32, as the toolkit)."""
+    depth is missing (compared in float32, as the toolkit).
+
+    Args:
+        dist_test, dist_model: :func:`distance_image` of the sensor depth and of the model's render (metres, 0 =
+            none) of one window.
+        delta: metres (:func:`vsd_delta`).
+    """
     diff = dist_model.astype(np.float32) - dist_test.astype(np.float32)
     return np.logical_and(np.logical_or(diff <= np.float32(delta), dist_test == 0), dist_model > 0)
 
@@ -204,8 +210,8 @@ def vsd_from_depths(depth_test: np.ndarray, depth_est: np.ndarray, depth_gt: np.
     top-left pixel in the image of ``K``)."""
     dist_test = distance_image(depth_test, K, x0, y0)
     dist_gt, dist_est = distance_image(depth_gt, K, x0, y0), distance_image(depth_est, K, x0, y0)
-    visib_gt = _visible(dist_test, dist_gt, delta)
-    visib_est = _visible(dist_test, dist_est, delta) | (visib_gt & (dist_est > 0))
+    visib_gt = visible_mask(dist_test, dist_gt, delta)
+    visib_est = visible_mask(dist_test, dist_est, delta) | (visib_gt & (dist_est > 0))
     inter = visib_gt & visib_est
     union_count = int((visib_gt | visib_est).sum())
     if union_count == 0:
