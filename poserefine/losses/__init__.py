@@ -18,6 +18,7 @@ _EXPORTS = {
     "sensor_clouds": "geometric",
     "mask_loss": "mask",
     "OBJECTIVES": "objective",
+    "OCCLUSION_TOLERANCE": "objective",
     "Objective": "objective",
     "make_self_loss": "objective",
     "resolve_objective": "objective",
@@ -45,8 +46,8 @@ __all__ = [
     "ab_loss", "rgb_to_ab", "SensorCloud", "sensor_clouds", "chamfer_distance", "geom_loss", "nearest_neighbors",
     "mask_loss", "ms_ssim", "ms_ssim_loss", "AlexNetFeatures", "PerceptualLoss",
     "load_alexnet", "perceptual_input", "perceptual_loss", "LOSS_TERMS", "LossInputs", "LossWeights", "SelfLoss",
-    "SensorCache", "Objective", "OBJECTIVES", "resolve_objective", "make_self_loss", "weights_class", "TERMS",
-    "LossTerm", "SensorSide", "TermInputs", "APPEARANCE_TERMS",
+    "SensorCache", "Objective", "OBJECTIVES", "OCCLUSION_TOLERANCE", "resolve_objective", "make_self_loss",
+    "weights_class", "TERMS", "LossTerm", "SensorSide", "TermInputs", "APPEARANCE_TERMS",
 ]
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -5,7 +5,8 @@ pixel outside M^P as a negative. On real frames its minimum is not at the true p
 silhouette pays, and occluded object pixels pay more (docs/results.md). ``"unbiased"`` changes exactly three
 things: the silhouette keeps its nearest contour edge only (``aggregate="nearest"``), M^P is passed through that
 same fall-off (:func:`poserefine.losses.mask.soft_target_mask`), and with depth, rendered pixels that the sensor
-shows covered by something in front leave every term (:mod:`poserefine.losses.occlusion`).
+shows covered by something in front (by more than :data:`OCCLUSION_TOLERANCE`) leave every term
+(:mod:`poserefine.losses.occlusion`).
 
 The refiner and stage-2 fine-tuning both build their loss with :func:`make_self_loss`, so an objective means the same
 thing everywhere. The loss keeps its objective (``SelfLoss.objective``), and a comparison window prepared with it
@@ -26,7 +27,14 @@ if TYPE_CHECKING:  # the objectives are settings, read without torch; the loss t
     from .perceptual import PerceptualLoss
     from .self_loss import SelfLoss
 
-__all__ = ["Objective", "OBJECTIVES", "resolve_objective", "make_self_loss"]
+__all__ = ["Objective", "OBJECTIVES", "OCCLUSION_TOLERANCE", "resolve_objective", "make_self_loss"]
+
+OCCLUSION_TOLERANCE = 0.005
+"""Metres by which the sensor must see a surface in front of the render for a rendered pixel outside M^P to count as
+hidden: a few times Kinect-type depth noise at 0.5-1.5 m, whatever the object's size. The rule before (a tenth of the
+diameter, at least 1 cm: 11 mm for the sample's box, 27 mm for a cracker box) took an occluder standing closer than
+that in front of the object for background: its hidden pixels counted as L_mask negatives, and the refined pose
+moved its silhouette off the occluder, 1-2 mm / 1 deg from where ICP ends (issue 31, docs/results.md)."""
 
 
 @dataclass(frozen=True)
@@ -39,12 +47,15 @@ class Objective:
         occlusion_aware: with depth, rendered pixels the sensor shows occluded are left out of every term.
         nearest_silhouette: the renderer's soft silhouette keeps the nearest contour edge only (the fall-off the soft
             target assumes) instead of the aggregation the caller asks for.
+        occlusion_margin: metres of the occlusion test (:data:`OCCLUSION_TOLERANCE`); None: a tenth of the object's
+            diameter, at least 1 cm (the rule before issue 31).
     """
 
     name: str
     soft_mask_target: bool
     occlusion_aware: bool
     nearest_silhouette: bool
+    occlusion_margin: float | None = OCCLUSION_TOLERANCE
 
     def silhouette_aggregate(self, requested: str) -> str:
         """The renderer's soft-silhouette aggregation under this objective, given the one asked for."""
@@ -54,7 +65,7 @@ class Objective:
         """Metres in front of the render that make a sensor pixel an occluder (None: not occlusion-aware)."""
         from .occlusion import occlusion_tolerance
 
-        return occlusion_tolerance(diameter) if self.occlusion_aware else None
+        return occlusion_tolerance(diameter, self.occlusion_margin) if self.occlusion_aware else None
 
 
 OBJECTIVES: dict[str, Objective] = {

@@ -5,7 +5,8 @@ at the occluder while the render goes on; those rendered pixels are not evidence
 as negatives (L_mask), as mismatching colours (L_ab, L_ms-ssim, L_perceptual) or as rendered surface (L_geom) makes
 a smaller or farther silhouette pay. Depth tells them apart: outside M^P, the sensor sees a surface nearer than the
 rendered one (or, beyond the rendered silhouette, nearer than the object's nearest rendered point) by more than a
-tolerance. Without depth occlusion cannot be told.
+tolerance of the depth's noise (:func:`occlusion_tolerance`): one that grows with the object misses an occluder standing
+close in front of it. Without depth occlusion cannot be told.
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ from torch import Tensor
 __all__ = ["occluded_pixels", "occlusion_tolerance"]
 
 
-def occlusion_tolerance(diameter: float) -> float:
-    """Metres by which a surface must be in front of the render to count as an occluder: a tenth of the object's
-    diameter, at least 1 cm (well above Kinect-type noise of a few mm at 1 m, well below the usual gap to an object
-    standing in front)."""
-    return max(0.01, 0.1 * float(diameter))
+def occlusion_tolerance(diameter: float, margin: float | None) -> float:
+    """Metres by which a surface must be in front of the render to count as an occluder: ``margin`` (the objectives'
+    :data:`~poserefine.losses.objective.OCCLUSION_TOLERANCE`, 5 mm: depth noise, not the object's size), or with
+    None a tenth of the object's ``diameter`` (metres), at least 1 cm (before issue 31: an occluder standing closer
+    than that in front of the object was taken for background)."""
+    return float(margin) if margin is not None else max(0.01, 0.1 * float(diameter))
 
 
 @torch.no_grad()

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 from ..errors import InputError
 from ..losses.input_sizes import MIN_INPUT_SIZE, MS_SSIM_WEIGHTS, levels_that_fit
-from ..losses.objective import OBJECTIVES, Objective, resolve_objective
+from ..losses.objective import OBJECTIVES, OCCLUSION_TOLERANCE, Objective, resolve_objective
 from ..losses.terms import APPEARANCE_TERMS
 from ..losses.weights import LossWeights
 from ..render.silhouette_params import AGGREGATES
@@ -49,6 +49,9 @@ class ComparisonSettings:
             ``"unbiased"`` (default): L_mask against M^P softened like the render, and with depth, rendered pixels the
             sensor shows occluded leave every term; ``"paper"``: Self6D's L_self exactly (hard M^P, no occlusion
             handling). See :mod:`poserefine.losses.objective`.
+        occlusion_tolerance: with depth and an occlusion-aware objective, metres by which the sensor must be in front
+            of the render for a rendered pixel outside M^P to count as hidden; None: a tenth of the object's diameter,
+            at least 1 cm (before issue 31). It replaces the objective's (:attr:`objective_in_effect`).
     """
 
     crop_size: int = setting(256, help=f"Render/compare window, pixels (MS-SSIM needs >= {_MS_SSIM_FULL_SIDE}).")
@@ -69,6 +72,17 @@ class ComparisonSettings:
         "unbiased", choices=tuple(OBJECTIVES),
         help="paper: Self6D's L_self exactly; unbiased: M^P softened like the render and, with depth, occluded "
              "rendered pixels left out (its minimum stays at the true pose on real frames).")
+    # depth noise, not the object's size: a size-scaled one missed occluders close in front (docs/results.md)
+    occlusion_tolerance: float | None = setting(
+        OCCLUSION_TOLERANCE, min=0, min_open=True, none_as="diameter", unit="metres",
+        help="With depth, a rendered pixel outside M^P counts as hidden where the sensor is this many metres in front "
+             "of the render (unbiased objective); 'diameter': a tenth of the object's diameter, at least 1 cm.")
+
+    @property
+    def objective_in_effect(self) -> Objective:
+        """The objective compared with: ``objective`` with this ``occlusion_tolerance`` when it is occlusion-aware."""
+        obj = resolve_objective(self.objective)
+        return replace(obj, occlusion_margin=self.occlusion_tolerance) if obj.occlusion_aware else obj
 
     @property
     def silhouette_aggregate(self) -> str:
@@ -83,13 +97,16 @@ REFINE_FINGERPRINT_HISTORY = FingerprintHistory(
                "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
     # fields added since whose default is not the earlier behaviour: the value that is
     before={"objective": "paper", "appearance": "on", "schedule": None, "coarse_crop_size": None, "hypotheses": 1,
-            "perceptual_size": None, "coarse_perceptual": True},
+            "perceptual_size": None, "coarse_perceptual": True, "occlusion_tolerance": None},
     in_effect={
         # a coarse window size without a schedule is never used, so a constant-step run resumes whatever it says
         "coarse_crop_size": lambda c: c.coarse_size_used,
         # the perceptual term's settings matter only with the term (runs with its weight at 0 resume as before)
         "perceptual_size": lambda c: c.perceptual_size if c.weights.perceptual > 0 else None,
         "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
+        # the occlusion tolerance only where the objective tests occlusion (paper runs resume as before)
+        "occlusion_tolerance": lambda c: (c.occlusion_tolerance if resolve_objective(c.objective).occlusion_aware
+                                          else None),
     },
     ignored=("device",),  # the same results on any device
 )
@@ -178,7 +195,7 @@ class RefineConfig(ComparisonSettings):
     coarse_perceptual: bool = setting(False, help="Whether the coarse window's L_self includes L_perceptual.")
 
     def __post_init__(self) -> None:
-        check_range(self, "hypotheses", "prune_every")
+        check_range(self, "hypotheses", "prune_every", "occlusion_tolerance")
         if self.perceptual_size is not None and self.perceptual_size < MIN_INPUT_SIZE:
             raise InputError("perceptual_size", f"must be at least {MIN_INPUT_SIZE} px (AlexNet's five layers) or "
                                                 f"None, got {self.perceptual_size}")

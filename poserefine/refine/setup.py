@@ -50,7 +50,7 @@ class RefineLosses:
 
     def _make(self, weights: LossWeights, perceptual: PerceptualLoss | None) -> SelfLoss:
         cfg = self.config
-        return make_self_loss(cfg.objective, weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance,
+        return make_self_loss(cfg.objective_in_effect, weights, perceptual, cfg.geom_max_points, cfg.geom_max_distance,
                               cfg.sigma, cfg.perceptual_size).to(cfg.device)
 
     def for_mesh(self, mesh: Mesh) -> tuple[SelfLoss, list[str]]:

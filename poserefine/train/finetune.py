@@ -404,7 +404,7 @@ def finetune(
     loss = None
     if direct or cfg.self_weight > 0:
         perceptual = PerceptualLoss(cfg.alexnet_weights) if cfg.weights.perceptual > 0 else None
-        loss = make_self_loss(cfg.objective, cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
+        loss = make_self_loss(cfg.objective_in_effect, cfg.weights, perceptual, cfg.geom_max_points).to(run.device)
     crit = None if direct else Stage1Loss.for_objects(objects).to(run.device)
     terms_logged = SELF_TERMS if direct else TEACHER_TERMS
     run.prepare(net, train_set, what)

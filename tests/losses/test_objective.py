@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from poserefine.errors import InputError
-from poserefine.losses import OBJECTIVES, LossWeights, Objective, SelfLoss, make_self_loss, resolve_objective
+from poserefine.losses import (OBJECTIVES, OCCLUSION_TOLERANCE, LossWeights, Objective, SelfLoss, make_self_loss,
+                               resolve_objective)
 from poserefine.losses.occlusion import occlusion_tolerance
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.window import ComparisonWindow, compare
@@ -22,8 +23,24 @@ def test_the_paper_objective_is_self6d_and_the_unbiased_one_changes_three_things
     assert (unbiased.soft_mask_target, unbiased.occlusion_aware, unbiased.nearest_silhouette) == (True, True, True)
     assert paper.silhouette_aggregate("product") == "product" and unbiased.silhouette_aggregate("product") == "nearest"
     assert paper.occlusion_tolerance(0.2) is None
-    assert unbiased.occlusion_tolerance(0.2) == pytest.approx(0.02) == occlusion_tolerance(0.2)
-    assert unbiased.occlusion_tolerance(0.05) == pytest.approx(0.01)  # at least 1 cm
+    # depth noise, whatever the object's size (issue 31); None: the earlier rule, a tenth of the diameter, >= 1 cm
+    assert unbiased.occlusion_tolerance(0.2) == unbiased.occlusion_tolerance(0.05) == OCCLUSION_TOLERANCE == 0.005
+    assert occlusion_tolerance(0.2, None) == pytest.approx(0.02)
+    assert occlusion_tolerance(0.05, None) == pytest.approx(0.01)
+    sized = Objective("sized", True, True, True, occlusion_margin=None)
+    assert sized.occlusion_tolerance(0.2) == pytest.approx(0.02)
+
+
+def test_the_config_sets_the_occlusion_tolerance_of_an_occlusion_aware_objective():
+    assert RefineConfig().objective_in_effect == OBJECTIVES["unbiased"]
+    before = RefineConfig(occlusion_tolerance=None).objective_in_effect
+    assert before.name == "unbiased" and before.occlusion_tolerance(0.27) == pytest.approx(0.027)
+    assert RefineConfig(occlusion_tolerance=0.02).objective_in_effect.occlusion_tolerance(0.1) == 0.02
+    assert RefineConfig(objective="paper", occlusion_tolerance=0.02).objective_in_effect is OBJECTIVES["paper"]
+    refiner = Refiner(RefineConfig(weights=LossWeights().only("mask"), occlusion_tolerance=None))
+    assert refiner.loss.occlusion_tolerance_for(0.27) == pytest.approx(0.027)
+    with pytest.raises(InputError, match="occlusion_tolerance"):
+        RefineConfig(occlusion_tolerance=0.0)
 
 
 def test_unknown_objective_names_the_input():
@@ -53,7 +70,7 @@ def test_the_loss_keeps_its_objective():
     unbiased, paper = make_self_loss("unbiased", w), make_self_loss("paper", w)
     assert unbiased.objective is OBJECTIVES["unbiased"] and paper.objective is OBJECTIVES["paper"]
     assert unbiased.silhouette_aggregate("product") == "nearest" and paper.silhouette_aggregate("product") == "product"
-    assert unbiased.occlusion_tolerance_for(0.2) == occlusion_tolerance(0.2) and paper.occlusion_tolerance_for(0.2) is None
+    assert unbiased.occlusion_tolerance_for(0.2) == OCCLUSION_TOLERANCE and paper.occlusion_tolerance_for(0.2) is None
     bare = SelfLoss(w, occlusion_tolerance=0.03)  # built directly: its own options are its objective
     assert bare.objective is None and bare.silhouette_aggregate("product") == "product"
     assert bare.occlusion_tolerance_for(0.2) == 0.03
@@ -95,4 +112,4 @@ def test_a_window_takes_aggregation_and_occlusion_from_the_loss_objective():
     assert not torch.equal(by_objective["unbiased"], compare(window, rmesh, R, t, unbiased, aggregate="product")[0])
     flat = ComparisonWindow.from_tensors(image, torch.zeros_like(depth), K, mask, 64, 1.5, make_self_loss("unbiased", w),
                                          diameter=0.2)
-    assert flat.occlusion_tolerance == occlusion_tolerance(0.2) and flat.cache.occlusion_tolerance is None  # no depth
+    assert flat.occlusion_tolerance == OCCLUSION_TOLERANCE and flat.cache.occlusion_tolerance is None  # no depth

@@ -126,10 +126,10 @@ def test_compare_is_the_refiners_evaluation(case, coarse):
     rmesh = cached_render_mesh(mesh, torch.device("cpu"))
     R = torch.as_tensor(inst.pose.R, dtype=torch.float32)[None]
     t = torch.as_tensor(inst.pose.t, dtype=torch.float32)[None]
-    # the refiner's window: M^P joined with the initial silhouette
+    # the refiner's window: M^P joined with the initial silhouette, the object's occlusion test
     window = ComparisonWindow.from_frame(frame, [mask], [_silhouette(rmesh, R, t, frame)], size, cfg.crop_scale,
                                          refiner.loss, cfg.seed, silhouette_sigma=sigma,
-                                         geom_max_points=cfg.coarse_geom_max_points)
+                                         geom_max_points=cfg.coarse_geom_max_points, diameter=mesh.diameter)
     assert window.boxes == [res.crop_box]
     timings: dict[str, float] = {}
     total, terms, out = compare(window, rmesh, R, t, refiner.loss, cfg.seed, aggregate="nearest", timings=timings)

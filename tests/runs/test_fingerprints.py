@@ -4,6 +4,7 @@ settings' metadata and the CLI options built from it."""
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -28,13 +29,18 @@ FIXTURES = Path(__file__).parent / "fixtures"
 def test_settings_fingerprint_as_before_they_moved():
     """29 settings (defaults, each option added since version 1 on and off, values that have no effect, other
     datasets): the fingerprints git 512b9c3 computed (``fingerprints_512b9c3.json``, written by that commit's
-    ``BatchSettings.fingerprint``)."""
+    ``BatchSettings.fingerprint``), given the occlusion tolerance of then (a tenth of the diameter); with today's
+    (issue 31) the occlusion-aware ones differ in that setting alone."""
     cases = json.loads((FIXTURES / "fingerprints_512b9c3.json").read_text())
     assert len(cases) == 29
+    then = {"RefineConfig": functools.partial(RefineConfig, occlusion_tolerance=None)}
     for case in cases:
-        settings = eval(case["settings"])  # noqa: S307 (the fixture's own expressions)
+        settings = eval(case["settings"], globals(), then)  # noqa: S307 (the fixture's own expressions)
         assert settings.fingerprint() == case["fingerprint"], case["settings"]
         compare_fingerprints(case["fingerprint"], settings.fingerprint(), "out_dir", "a run", "")  # does not raise
+        today = eval(case["settings"]).fingerprint()  # noqa: S307
+        changed = [] if "objective='paper'" in case["settings"] else ["config.occlusion_tolerance: None -> 0.005"]
+        assert settings_differences(case["fingerprint"], today) == changed, case["settings"]
 
 
 def _batch(out: Path, *extra: str) -> list[str]:
@@ -44,13 +50,17 @@ def _batch(out: Path, *extra: str) -> list[str]:
 
 def test_a_run_written_before_the_settings_moved_resumes_and_refuses_changed_options(tmp_path, monkeypatch):
     """``batch_run_512b9c3``: ``poserefine batch samples/ycbv-real --init init_poses.csv --iters 20 --limit 2`` as git
-    512b9c3 wrote it (its batch.json and two instance records). The same command resumes it (the CLI's defaults
-    fingerprint as they did); a changed option is refused, naming the setting, in the message of then."""
+    512b9c3 wrote it (its batch.json and two instance records). The same command with the occlusion tolerance of
+    then resumes it (the CLI's defaults fingerprint as they did); today's default tolerance (issue 31) and a changed
+    option are refused, naming the setting, in the message of then."""
     monkeypatch.chdir(REPO)  # the run names its dataset samples/ycbv-real
     out = tmp_path / "run"
     shutil.copytree(FIXTURES / "batch_run_512b9c3", out)
     runner = CliRunner()
-    res = runner.invoke(cli, _batch(out))
+    today = runner.invoke(cli, _batch(out))
+    assert today.exit_code == 2 and "(config.occlusion_tolerance: None -> 0.005 differ)" in today.output, today.output
+    then = ["--occlusion-tolerance", "diameter"]
+    res = runner.invoke(cli, _batch(out, *then))
     assert res.exit_code == 0, res.output
     assert "2 instances: 2 already done, 0 refined now" in res.output
     # the messages git 512b9c3 gives on this run
@@ -61,7 +71,7 @@ def test_a_run_written_before_the_settings_moved_resumes_and_refuses_changed_opt
                         (["--geom-extent", "1.0"], "config.geom_extent: None -> 1.0"),
                         (["--disable", "perceptual"], "config.coarse_perceptual: False -> None, config.perceptual_size: "
                                                       "64 -> None, config.weights.perceptual: 0.15 -> 0.0")):
-        other = runner.invoke(cli, _batch(out, *extra))  # a repeated --iters: the last one counts
+        other = runner.invoke(cli, _batch(out, *then, *extra))  # a repeated --iters: the last one counts
         assert other.exit_code == 2, other.output
         assert (f"error: --out: {out} holds a run with other settings ({diff} differ); use another output folder, or "
                 f"overwrite it to start over") in other.output
@@ -82,7 +92,8 @@ def test_refine_and_finetune_share_the_comparison_settings():
     """One declaration of the window, objective and weights; fine-tuning's own defaults for three of them; the
     public keywords of both."""
     shared = {f.name for f in ComparisonSettings.__dataclass_fields__.values()}
-    assert shared == {"crop_size", "crop_scale", "weights", "geom_max_points", "geom_extent", "aggregate", "objective"}
+    assert shared == {"crop_size", "crop_scale", "weights", "geom_max_points", "geom_extent", "aggregate", "objective",
+                      "occlusion_tolerance"}
     assert issubclass(RefineConfig, ComparisonSettings) and issubclass(FinetuneConfig, ComparisonSettings)
     r, f = RefineConfig(crop_size=192, geom_extent=0.5), FinetuneConfig(crop_size=192, objective="unbiased")
     assert (r.crop_size, r.geom_extent, r.objective, r.geom_max_points) == (192, 0.5, "unbiased", 2000)
