@@ -8,20 +8,25 @@ ICP (``poserefine.refine.icp``) from the same starts with the same M^P:
 - ``mug/given``: the mug (14), a fifth of it hidden by the foam brick, with the sample's ``mask_visib``;
 - ``mug/bop``: the same with M^P by the BOP visibility rule (:func:`bop_visible_mask`);
 - ``box/exact``, ``box/bop``: the gelatin box (8) behind a painted occluder: a plain green slab ``--gap`` in front
-  of the nearest point of the box it hides, over the right part of it, painted into copies of the frame's RGB and depth, with the
-  depth at its edge damaged as the real sensor's is at the mug's edge behind the brick (:func:`paint_occluder`);
-  M^P the box's render at the truth outside the slab (``exact``), or by the BOP rule against the painted depth.
+  of the nearest point of the box it hides, over the right part of it, painted into copies of the frame's RGB and
+  depth, with the depth at its edge damaged as the real sensor's is at the mug's edge behind the brick
+  (:func:`paint_occluder`); M^P the box's render at the truth outside the slab (``exact``), or by the BOP rule
+  against the painted depth.
 
 BOP visibility rule (``poserefine.eval.bop19``, as bop_toolkit's ``visib_mode="bop19"``, delta 15 mm): visible
 where the object is rendered at the truth and its distance is not behind the sensor's by more than delta, or the
 sensor depth is missing; front-most among the frame's objects (where renders overlap, the nearer one owns the pixel).
 
 Prints per case, start and method the distance from the truth (deg / mm) and from where ICP from the same start
-ends, then per case the medians. The switches measure candidate causes one at a time (``--help``).
+ends, then per case the medians, after a census of the rendered pixels outside M^P at the truth (which ones the
+occlusion test leaves out). The switches measure candidate causes one at a time (``--help``). The default gap,
+10 mm, is closer than the tolerance of the occlusion test before issue 31 (a tenth of the diameter, 11 mm for this
+box; ``--tolerance diameter``): the slab's pixels then counted as L_mask negatives and the refiner ended 1.0-1.1 mm
+from ICP's pose where it ends 0.6-0.7 mm away behind a slab 20 mm or more in front (docs/results.md).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/occluded.py [--cases mug/given,mug/bop,box/exact,box/bop]
-        [--starts 4] [--hypotheses 4,1] [--gap 0.07] [--edge 3] [--grow 0] [--mask-weight 1] [--geom-weight 100]
-        [--tolerance none] [--objective unbiased]
+        [--starts 4] [--hypotheses 4,1] [--gap 0.01] [--edge 3] [--grow 0] [--mask-weight 1] [--geom-weight 100]
+        [--tolerance default|diameter|METRES] [--sharp-occlusion-edge] [--objective unbiased]
 
 Distances in mm and degrees; poses model-to-camera, metres, OpenCV camera (x right, y down, z forward).
 """
@@ -29,7 +34,6 @@ Distances in mm and degrees; poses model-to-camera, metres, OpenCV camera (x rig
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -43,7 +47,6 @@ from poserefine.eval.bop19 import VSD_DELTA, distance_image, visible_mask
 from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.io.frame import Frame
-from poserefine.losses import Objective
 from poserefine.refine.icp import icp_refine
 from poserefine.render import render
 from poserefine.render.mesh_data import cached_render_mesh
@@ -118,7 +121,7 @@ def grow_at_occlusion(mask: np.ndarray, own: np.ndarray, others: list[np.ndarray
 
 
 def build_cases(ds: BopDataset, names: list[str], gap: float, edge: int, grow: int) -> dict:
-    """name -> (frame, obj_id, M^P) for the cases asked for."""
+    """name -> (frame, obj_id, M^P, the object's depth rendered at the truth) for the cases asked for."""
     frame = ds.load_frame(1, 1)
     insts = {i.obj_id: i for i in ds.instances(1, 1)}
     depths = {o: render_depth(ds.mesh(o), i.pose, frame.K, frame.width, frame.height) for o, i in insts.items()}
@@ -135,27 +138,33 @@ def build_cases(ds: BopDataset, names: list[str], gap: float, edge: int, grow: i
             mask = (depths[8] > 0) & ~(slab > 0)
         else:
             mask = bop_visible_mask(depths[obj], occluders, f.depth, f.K)
-        out[name] = (f, obj, grow_at_occlusion(mask, depths[obj], occluders, grow))
+        out[name] = (f, obj, grow_at_occlusion(mask, depths[obj], occluders, grow), depths[obj])
     return out
 
 
-@dataclasses.dataclass(frozen=True)
-class FixedTolerance(Objective):
-    """An objective whose occlusion tolerance is ``tolerance`` metres whatever the object's size."""
+def sharpen_occlusion_edges() -> None:
+    """Candidate: L_mask's soft target 0 (M^P's edge unblurred) where M^P's edge is an occlusion edge: outside M^P,
+    the sensor nearer than M^P's nearest pixel with depth by more than the window's occlusion tolerance.
 
-    tolerance: float = 0.01
+    A measurement switch, not the library's: ``SelfLoss.prepare`` is wrapped for the rest of the process.
+    """
+    from poserefine.losses import SelfLoss
 
-    def occlusion_tolerance(self, diameter: float) -> float | None:
-        return self.tolerance if self.occlusion_aware else None
+    prepare = SelfLoss.prepare
 
+    def wrapped(self, sensor_rgb, target_mask, sensor_depth, *args, **kwargs):
+        cache = prepare(self, sensor_rgb, target_mask, sensor_depth, *args, **kwargs)
+        soft, tol = cache["mask"], cache.occlusion_tolerance
+        if soft is None or sensor_depth is None or tol is None:
+            return cache
+        for k in range(len(soft)):
+            depth, inside = sensor_depth[k].numpy(), target_mask[k].numpy() > 0.5
+            _, (rows, cols) = distance_transform_edt(~(inside & (depth > 0)), return_indices=True)
+            edge = ~inside & (depth > 0) & (depth < depth[rows, cols] - tol)
+            soft[k][torch.from_numpy(edge)] = 0.0
+        return cache
 
-def objective_of(name: str, tolerance: float | None) -> Objective:
-    """The benchmark objective ``name``, with its occlusion tolerance fixed at ``tolerance`` metres if given."""
-    base = CANDIDATES[name]
-    if tolerance is None:
-        return base
-    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
-    return FixedTolerance(**{**fields, "name": f"{base.name}_tol{1e3 * tolerance:g}mm"}, tolerance=tolerance)
+    SelfLoss.prepare = wrapped
 
 
 def distance(a: Pose, b: Pose, axis: bool = False) -> tuple[float, float]:
@@ -163,7 +172,8 @@ def distance(a: Pose, b: Pose, axis: bool = False) -> tuple[float, float]:
     if not axis:
         return rotation_error_deg(a.R, b.R), 1e3 * translation_error(a.t, b.t)
     cos = float(np.clip((a.R @ MUG_AXIS) @ (b.R @ MUG_AXIS), -1.0, 1.0))
-    return float(np.degrees(np.arccos(cos))), 1e3 * float(np.linalg.norm(a.R @ MUG_CENTRE + a.t - b.R @ MUG_CENTRE - b.t))
+    offset = a.R @ MUG_CENTRE + a.t - b.R @ MUG_CENTRE - b.t
+    return float(np.degrees(np.arccos(cos))), 1e3 * float(np.linalg.norm(offset))
 
 
 def _errors(pose: Pose, gt: Pose, icp: Pose, axis: bool) -> np.ndarray:
@@ -177,11 +187,24 @@ def _line(e: np.ndarray) -> str:
     return text + (f" (axis {e[4]:4.2f} deg {e[5]:4.2f} mm, {e[6]:4.2f} deg {e[7]:4.2f} mm)" if len(e) > 4 else "")
 
 
+def census(name: str, frame: Frame, mask: np.ndarray, own: np.ndarray, tolerance: float) -> None:
+    """Print what the occlusion test makes, at the truth, of the rendered pixels outside M^P (full frame)."""
+    outside, depth = (own > 0) & ~mask, frame.depth
+    hidden = outside & (depth > 0) & (depth < own - tolerance)
+    nearer = outside & (depth > 0) & ~hidden & (depth < own)
+    print(f"{name:10s} at the truth {int(outside.sum())} rendered px outside M^P: {int(hidden.sum())} left out as "
+          f"hidden (sensor > {1e3 * tolerance:g} mm in front), {int(nearer.sum())} negatives with the sensor nearer "
+          f"by less, {int((outside & (depth == 0)).sum())} negatives without depth, "
+          f"{int((outside & (depth >= own)).sum())} with the sensor behind", flush=True)
+
+
 def run_case(name: str, case, ds: BopDataset, refiners: dict[str, Refiner], n_starts: int) -> None:
     """Refine and ICP every start of one case; print each result and the medians."""
-    frame, obj, mask = case
+    frame, obj, mask, own = case
     gt = next(i.pose for i in ds.instances(1, 1) if i.obj_id == obj)
     mesh = ds.mesh(obj)
+    tolerance = next(iter(refiners.values())).config.objective_in_effect.occlusion_tolerance(mesh.diameter)
+    census(name, frame, mask, own, tolerance)
     starts = [gt] + [perturb_pose(gt, np.random.default_rng(3000 + s), (1.0, 2.0), (0.002, 0.005))
                      for s in range(n_starts - 1)]
     icp = [icp_refine(frame, mesh, s, mask) for s in starts]
@@ -206,26 +229,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default=",".join(CASES), help=f"of {','.join(CASES)}")
     ap.add_argument("--starts", type=int, default=4, help="the truth and this many less one seeded starts")
     ap.add_argument("--hypotheses", default="4,1", help="refiner runs: starts derived from each initial pose")
-    ap.add_argument("--gap", type=float, default=0.07, help="slab in front of the nearest point of the box it hides, metres")
+    ap.add_argument("--gap", type=float, default=0.01,
+                    help="slab in front of the nearest point of the box it hides, metres")
     ap.add_argument("--edge", type=int, default=3, help="px of damaged depth either side of the slab's edge")
     ap.add_argument("--grow", type=int, default=0, help="candidate: M^P grown by the object's front-most rendered "
                                                          "pixels within this many px of an occluder")
     ap.add_argument("--mask-weight", type=float, default=1.0, help="candidate: L_mask's weight")
     ap.add_argument("--geom-weight", type=float, default=100.0, help="candidate: L_geom's weight")
-    ap.add_argument("--tolerance", default="none", help="candidate: occlusion tolerance, metres ('none': the "
-                                                          "objective's, a tenth of the diameter, at least 1 cm)")
+    ap.add_argument("--tolerance", default="default", help="candidate: occlusion tolerance, metres ('default': "
+                    "the refiner's; 'diameter': a tenth of the object's diameter, at least 1 cm, before issue 31)")
+    ap.add_argument("--sharp-occlusion-edge", action="store_true",
+                    help="candidate: no soft-target blur where M^P's edge is an occlusion edge")
     ap.add_argument("--objective", default="unbiased", help=f"of {','.join(CANDIDATES)}")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.sharp_occlusion_edge:
+        sharpen_occlusion_edges()
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     cases = build_cases(ds, args.cases.split(","), args.gap, args.edge, args.grow)
-    tolerance = None if args.tolerance == "none" else float(args.tolerance)
+    tolerance = {} if args.tolerance == "default" else {
+        "occlusion_tolerance": None if args.tolerance == "diameter" else float(args.tolerance)}
     weights = LossWeights(perceptual=0.0, mask=args.mask_weight, geom=args.geom_weight)
-    objective = objective_of(args.objective, tolerance)
-    refiners = {f"k{h}": Refiner(RefineConfig(weights=weights, objective=objective, hypotheses=int(h)))
-                for h in args.hypotheses.split(",")}
-    print(f"objective {objective.name}, weights mask {args.mask_weight:g} geom {args.geom_weight:g}, grow "
-          f"{args.grow} px; box: slab {1e3 * args.gap:g} mm in front, {args.edge} px damaged edge", flush=True)
+    configs = {f"k{h}": RefineConfig(weights=weights, objective=CANDIDATES[args.objective], hypotheses=int(h),
+                                     **tolerance) for h in args.hypotheses.split(",")}
+    refiners = {label: Refiner(cfg) for label, cfg in configs.items()}
+    cfg = next(iter(configs.values()))
+    print(f"objective {args.objective}, occlusion tolerance {cfg.occlusion_tolerance or 'diameter'} m, weights mask "
+          f"{args.mask_weight:g} geom {args.geom_weight:g}, grow "
+          f"{args.grow} px{', sharp occlusion edges' if args.sharp_occlusion_edge else ''}; box: slab "
+          f"{1e3 * args.gap:g} mm in front, {args.edge} px damaged edge", flush=True)
     for name, case in cases.items():
         run_case(name, case, ds, refiners, args.starts)
     return 0
