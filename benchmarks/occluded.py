@@ -26,7 +26,7 @@ from ICP's pose where it ends 0.6-0.7 mm away behind a slab 20 mm or more in fro
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/occluded.py [--cases mug/given,mug/bop,box/exact,box/bop]
         [--starts 4] [--hypotheses 4,1] [--gap 0.01] [--edge 3] [--grow 0] [--mask-weight 1] [--geom-weight 100]
-        [--tolerance default|diameter|METRES] [--sharp-occlusion-edge] [--objective unbiased]
+        [--tolerance default|diameter|METRES] [--sharp-occlusion-edge] [--census] [--objective unbiased]
 
 Distances in mm and degrees; poses model-to-camera, metres, OpenCV camera (x right, y down, z forward).
 """
@@ -48,7 +48,7 @@ from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.geometry.pose import Pose, perturb_pose
 from poserefine.io.frame import Frame
 from poserefine.refine.icp import icp_refine
-from poserefine.render import render
+from poserefine.render import DEFAULT_BAND, DIBR_SIGMA_PX2, render
 from poserefine.render.mesh_data import cached_render_mesh
 
 from objectives import CANDIDATES  # benchmarks/objectives.py
@@ -188,7 +188,10 @@ def _line(e: np.ndarray) -> str:
 
 
 def census(name: str, frame: Frame, mask: np.ndarray, own: np.ndarray, tolerance: float) -> None:
-    """Print what the occlusion test makes, at the truth, of the rendered pixels outside M^P (full frame)."""
+    """Print what the occlusion test makes, at the truth, of the pixels outside M^P (full frame): the rendered ones
+    (against the rendered depth), and those of the silhouette's soft band beyond the render (against the nearest
+    rendered point; within the renderer's band, ``DEFAULT_BAND`` x sqrt(sigma) = 11.5 window px, here about as many
+    image px), where L_mask's gradient is."""
     outside, depth = (own > 0) & ~mask, frame.depth
     hidden = outside & (depth > 0) & (depth < own - tolerance)
     nearer = outside & (depth > 0) & ~hidden & (depth < own)
@@ -196,6 +199,13 @@ def census(name: str, frame: Frame, mask: np.ndarray, own: np.ndarray, tolerance
           f"hidden (sensor > {1e3 * tolerance:g} mm in front), {int(nearer.sum())} negatives with the sensor nearer "
           f"by less, {int((outside & (depth == 0)).sum())} negatives without depth, "
           f"{int((outside & (depth >= own)).sum())} with the sensor behind", flush=True)
+    nearest = float(own[own > 0].min())
+    band = (own == 0) & ~mask & (distance_transform_edt(own == 0) <= DEFAULT_BAND * np.sqrt(DIBR_SIGMA_PX2))
+    hidden = band & (depth > 0) & (depth < nearest - tolerance)
+    print(f"{name:10s} at the truth {int(band.sum())} px of the soft band outside M^P: {int(hidden.sum())} left out, "
+          f"{int((band & (depth > 0) & ~hidden & (depth < nearest)).sum())} negatives with the sensor nearer than the "
+          f"nearest rendered point by less, {int((band & (depth == 0)).sum())} without depth, "
+          f"{int((band & (depth >= nearest)).sum())} behind", flush=True)
 
 
 def run_case(name: str, case, ds: BopDataset, refiners: dict[str, Refiner], n_starts: int) -> None:
@@ -240,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
                     "the refiner's; 'diameter': a tenth of the object's diameter, at least 1 cm, before issue 31)")
     ap.add_argument("--sharp-occlusion-edge", action="store_true",
                     help="candidate: no soft-target blur where M^P's edge is an occlusion edge")
+    ap.add_argument("--census", action="store_true", help="print the census at the truth only (no refinement)")
     ap.add_argument("--objective", default="unbiased", help=f"of {','.join(CANDIDATES)}")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -259,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.grow} px{', sharp occlusion edges' if args.sharp_occlusion_edge else ''}; box: slab "
           f"{1e3 * args.gap:g} mm in front, {args.edge} px damaged edge", flush=True)
     for name, case in cases.items():
+        if args.census:
+            frame, obj, mask, own = case
+            census(name, frame, mask, own, cfg.objective_in_effect.occlusion_tolerance(ds.mesh(obj).diameter))
+            continue
         run_case(name, case, ds, refiners, args.starts)
     return 0
 
