@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import shutil
+import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -125,3 +128,13 @@ def make_folder(tmp_path: Path, with_camera: bool = True, with_models: bool = Tr
         (root / "models").mkdir()
         shutil.copy(YCBV / "models" / f"obj_{FOAM_BRICK:06d}.ply", root / "models")
     return root
+
+
+@contextmanager
+def benchmark_module(name: str):
+    """A module of ``benchmarks/`` (they import each other by name, so the folder is on the path while it is used)."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        yield importlib.import_module(name)
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))

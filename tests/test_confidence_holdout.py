@@ -3,21 +3,15 @@ the committed result JSONs at the thresholds of poserefine/refine/confidence.py;
 
 from __future__ import annotations
 
-import importlib
-import sys
-
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import benchmark_module
 
 
 @pytest.fixture(scope="module")
 def holdout():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        yield importlib.import_module("confidence_holdout")
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
+    with benchmark_module("confidence_holdout") as module:
+        yield module
 
 
 def test_committed_log_is_reproduced(holdout):

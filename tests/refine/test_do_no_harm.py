@@ -3,9 +3,6 @@ pose (benchmarks/good_start.py ``--frame rendered``), starts within 2 deg / 5 mm
 
 from __future__ import annotations
 
-import importlib
-import sys
-
 import numpy as np
 import pytest
 
@@ -13,16 +10,13 @@ from poserefine.eval.metrics import rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
 from poserefine.losses import LossWeights
 from poserefine.refine import RefineConfig, Refiner
-from tests.conftest import REPO
+from tests.conftest import benchmark_module
 
 
 @pytest.fixture(scope="module")
 def good_start():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        yield importlib.import_module("good_start")
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
+    with benchmark_module("good_start") as module:
+        yield module
 
 
 def test_good_starts_of_an_exactly_known_pose_are_not_made_worse(ycbv, good_start):
