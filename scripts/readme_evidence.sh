@@ -4,7 +4,7 @@
 # appears in the log its paragraph links to.
 #
 #   scripts/readme_evidence.sh                 # all, back to back (about 40 min on the project's 2-core CPU)
-#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy ar stay rgb harm speed call
+#   scripts/readme_evidence.sh demo speed      # some: demo fresh accuracy stay rgb harm speed call
 #
 # Run the timing steps (demo, speed) with nothing else busy on the machine: their logs note the load.
 set -euo pipefail
@@ -15,7 +15,7 @@ E=docs/evidence/readme
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
 STEPS=("$@")
-[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy ar stay rgb harm speed call)
+[ ${#STEPS[@]} -gt 0 ] || STEPS=(demo fresh accuracy stay rgb harm speed call)
 
 for step in "${STEPS[@]}"; do
     case $step in
@@ -27,12 +27,9 @@ for step in "${STEPS[@]}"; do
         (cd "$TMP/clone" && ./scripts/setup.sh >/dev/null \
             && .venv/bin/python scripts/record.py log -- .venv/bin/poserefine demo --out out/demo)
         cp "$TMP/clone/log" $E/demo_fresh_clone.log ;;
-    accuracy)  # precision from small starts, the basin from large ones, against ICP from the same starts
+    accuracy)  # precision and AR from small starts, the basin from large ones, against ICP from the same starts
         OMP_NUM_THREADS=1 "${RECORD[@]}" $E/accuracy.log -- "$PY" benchmarks/refine_accuracy.py --n 20 \
             --levels small,medium,large --variants default,paper,k1,icp --out $E/accuracy.json ;;
-    ar)  # the BOP19 AR of the small starts, initial and refined (and ICP's), from the same starts as accuracy
-        OMP_NUM_THREADS=1 "${RECORD[@]}" $E/accuracy_ar.log -- "$PY" benchmarks/refine_accuracy.py --n 20 \
-            --levels small --variants default,icp ;;
     stay)  # started at the truth: where each objective's minimum lies, and where ICP's does
         OMP_NUM_THREADS=1 "${RECORD[@]}" $E/stay_at_truth.log -- "$PY" benchmarks/stay_at_truth.py \
             --only mask,geom,full --objectives paper,unbiased --icp ;;
@@ -57,6 +54,6 @@ for step in "${STEPS[@]}"; do
         # that load nothing heavy (--help, exit-2 errors)
         "${RECORD[@]}" $E/cli_call.log -- "$PY" benchmarks/cli_call.py --n 5
         "${RECORD[@]}" $E/startup.log -- "$PY" benchmarks/startup.py --n 5 ;;
-    *) echo "unknown step $step (demo fresh accuracy ar stay rgb harm speed call)" >&2; exit 2 ;;
+    *) echo "unknown step $step (demo fresh accuracy stay rgb harm speed call)" >&2; exit 2 ;;
     esac
 done
