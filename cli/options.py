@@ -172,13 +172,6 @@ def config_from_options(values: dict) -> RefineConfig:
     return RefineConfig(**fields, weights=weights_from_options(values.get("disable", ()), values.get("only", ())))
 
 
-def settings_options(cls: type, *names: str, **types):
-    """A decorator adding the options of the fields ``names`` of ``cls`` (in that order); ``types``: the CLI's own
-    type of a field, by name."""
-    return functools.partial(_apply, [setting_option(cls, n, **({"type": types[n]} if n in types else {}))
-                                      for n in names])
-
-
 def settings_values(cls: type, values: dict) -> dict:
     """The values of ``cls``'s options among a command's ``values``, as its fields' values by name."""
     return {n: setting_of(cls, n).value(v) for n, v in values.items() if has_setting(cls, n)}

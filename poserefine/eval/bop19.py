@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..geometry.camera import crop_camera
 from ..geometry.symmetry import symmetry_transformations
 from ..io.mesh import Mesh
 from ..render.barycentric import fragments
@@ -44,7 +45,7 @@ from ..render.renderer import camera_vertices
 __all__ = [
     "VSD_TAUS", "VSD_THRESHOLDS", "MSSD_THRESHOLDS", "MSPD_THRESHOLDS", "VSD_DELTA", "MSPD_REFERENCE_WIDTH",
     "vsd_delta", "ObjectModel", "PoseErrors", "pose_errors", "mssd", "mspd", "vsd", "vsd_from_depths",
-    "distance_image", "visible_mask", "render_depths", "render_window", "sphere_projections_overlap",
+    "distance_image", "visible_mask", "render_depths", "sphere_projections_overlap",
 ]
 
 # eval_bop19_pose.py's np.arange values, kept as the toolkit has them (0.15000000000000002 ...)
@@ -221,7 +222,7 @@ def vsd_from_depths(depth_test: np.ndarray, depth_est: np.ndarray, depth_gt: np.
     return (costs + (union_count - int(inter.sum()))) / float(union_count)
 
 
-def render_window(xy: np.ndarray, z: np.ndarray, width: int, height: int, near: float = DEFAULT_NEAR
+def _covering_window(xy: np.ndarray, z: np.ndarray, width: int, height: int, near: float = DEFAULT_NEAR
                   ) -> tuple[int, int, int, int]:
     """``(x0, y0, w, h)``: the pixels whose centres can fall inside the projected vertices ``xy (..., 2)`` (every
     rendered pixel), clipped to the image; the whole image when a vertex is not in front of the camera."""
@@ -237,7 +238,7 @@ def render_depths(rmesh: RenderMesh, R: np.ndarray, t: np.ndarray, K: np.ndarray
                   backend: str = "auto") -> tuple[np.ndarray, tuple[int, int, int, int]]:
     """Depth (z, metres, 0 = background) of the mesh at model-to-camera poses ``R (B, 3, 3)``, ``t (B, 3)`` (metres;
     OpenCV camera) in the window of the
-    ``width x height`` image of ``K`` that covers every pose (:func:`render_window`), and that window.
+    ``width x height`` image of ``K`` that covers every pose, and that window.
 
     A z-buffer of the nearest face at each pixel centre, back faces included as in BOP's renderers
     (``cull_face=False``); ``backend`` as :func:`~poserefine.render.raster.rasterize` (``"open3d"``: ray casting).
@@ -247,12 +248,10 @@ def render_depths(rmesh: RenderMesh, R: np.ndarray, t: np.ndarray, K: np.ndarray
         tt = torch.as_tensor(np.asarray(t), dtype=torch.float32)
         Kt = torch.as_tensor(np.asarray(K), dtype=torch.float32).expand(len(Rt), 3, 3).contiguous()
         cam, z, xy = camera_vertices(Rt, tt, Kt, rmesh.vertices)
-        x0, y0, w, h = render_window(xy.numpy(), z.numpy(), width, height)
+        x0, y0, w, h = _covering_window(xy.numpy(), z.numpy(), width, height)
         if w == 0 or h == 0:
             return np.zeros((len(Rt), h, w), np.float32), (x0, y0, w, h)
-        Kw = Kt.clone()
-        Kw[:, 0, 2] -= x0  # a crop at whole pixels is a shift of the principal point
-        Kw[:, 1, 2] -= y0
+        Kw = crop_camera(Kt, (x0, y0, w, h), (w, h))  # at whole pixels and scale 1: a shift of the principal point
         xy = xy - torch.tensor([x0, y0], dtype=xy.dtype)
         face = rasterize(rmesh.vertices, rmesh.faces, Rt, tt, Kw, w, h, backend=backend, cull_backfaces=False,
                          raycaster=rmesh.raycaster() if backend == "open3d" else None, projected=(cam, z, xy))

@@ -62,9 +62,9 @@ def best_of(results: list[RefineResult], starts: list[Pose], init_pose: Pose, in
     """The result of the lowest loss times its start's handicap (default 1) among the starts that were not pruned
     (all when every one was), as the result of ``init_pose``: with every start's :class:`StartOutcome`, the starts'
     seconds summed, and a note saying which start won."""
-    factor = dict(zip(map(id, results), handicaps or [1.0] * len(results)))
-    ranked = [r for r in results if r.status != "pruned" and math.isfinite(r.best_loss)] or results
-    best = min(ranked, key=lambda r: r.best_loss * factor[id(r)])
+    weighted = list(zip(results, handicaps or [1.0] * len(results)))
+    ranked = [(r, h) for r, h in weighted if r.status != "pruned" and math.isfinite(r.best_loss)] or weighted
+    best = min(ranked, key=lambda rh: rh[0].best_loss * rh[1])[0]
     winner = next(i for i, r in enumerate(results) if r is best)
     notes = list(best.notes)
     if len(starts) > 1:
