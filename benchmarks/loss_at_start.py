@@ -23,7 +23,7 @@ for obj in (8, 14, 21):
         loss, _ = ref.losses.for_mesh(mesh)
         win = build_stages(frame, mesh, st, prep.init_masks, loss, ref.losses, ref.config)[0].window
         R, t = pose_tensors([start, r.pose, gt], prep.rmesh.device)
-        win3 = win.select([0, 0, 0]) if hasattr(win, "select") else None
+        win3 = win.select([0, 0, 0])  # the one window, once per pose compared
         vals = []
         for seed in range(6):
             with torch.no_grad():
