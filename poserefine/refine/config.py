@@ -15,11 +15,12 @@ from ..settings import FingerprintHistory, check_range, fingerprint, setting, se
 from .schedule import StepSchedule
 
 __all__ = ["ComparisonSettings", "RefineConfig", "APPEARANCE_MODES", "APPEARANCE_TERMS", "COARSE_MIN_GEOM_POINTS",
-           "OPTIMIZER_NAMES", "MAX_HYPOTHESES", "TURN_DEG",
+           "OPTIMIZER_NAMES", "FINE_STEPS", "MAX_HYPOTHESES", "TURN_DEG",
            "REFINE_FINGERPRINT_HISTORY"]
 
 APPEARANCE_MODES = ("auto", "on")
 OPTIMIZER_NAMES = ("adam", "adam_lookahead", "radam_lookahead", "radam")  # :data:`.optim.OPTIMIZERS` builds them
+FINE_STEPS = ("optimizer", "gauss_newton")  # how the full-size stage steps (:mod:`.gauss_newton`)
 MAX_HYPOTHESES = 11  # the starts :func:`.hypotheses.spread_hypotheses` derives: the initial pose, re-centred, 6 turns, 3 flips
 TURN_DEG = 45.0  # its turns about the camera axes
 # The coarse window samples L_geom's clouds as densely (points per window pixel) as the full-size one: its cap is
@@ -97,7 +98,8 @@ REFINE_FINGERPRINT_HISTORY = FingerprintHistory(
                "geom_max_distance", "seed", "sigma", "aggregate", "max_grad_norm"),
     # fields added since whose default is not the earlier behaviour: the value that is
     before={"objective": "paper", "appearance": "on", "schedule": None, "coarse_crop_size": None, "hypotheses": 1,
-            "perceptual_size": None, "coarse_perceptual": True, "turn_margin": 0.0, "occlusion_tolerance": None},
+            "perceptual_size": None, "coarse_perceptual": True, "turn_margin": 0.0, "occlusion_tolerance": None,
+            "fine_step": "optimizer"},
     in_effect={
         # a coarse window size without a schedule is never used, so a constant-step run resumes whatever it says
         "coarse_crop_size": lambda c: c.coarse_size_used,
@@ -106,6 +108,8 @@ REFINE_FINGERPRINT_HISTORY = FingerprintHistory(
         "coarse_perceptual": lambda c: c.coarse_perceptual if c.weights.perceptual > 0 and c.coarse_size_used else True,
         # only the third start on is turned
         "turn_margin": lambda c: c.turn_margin if c.hypotheses > 2 else 0.0,
+        # the second-order step only after a coarse stage (runs without one resume as before)
+        "fine_step": lambda c: c.fine_step if c.coarse_size_used else "optimizer",
         # the occlusion tolerance only where the objective tests occlusion (paper runs resume as before)
         "occlusion_tolerance": lambda c: (c.occlusion_tolerance if resolve_objective(c.objective).occlusion_aware
                                           else None),
@@ -144,6 +148,11 @@ class RefineConfig(ComparisonSettings):
             ``1 + turn_margin`` times in pruning and in choosing the winner, so one wins only when clearly better.
         perceptual_size: L_perceptual compares the window's two images area-averaged to at most this many pixels a
             side (:func:`poserefine.losses.perceptual_input`); None: at the window's resolution.
+        fine_step: how a start steps in the full-size window after a coarse stage: ``"gauss_newton"``
+            (Levenberg-Marquardt with L_geom's Gauss-Newton matrix and the whole loss's gradient,
+            :mod:`.gauss_newton`; where there is depth and L_geom is on, else the optimizer's) or ``"optimizer"``
+            (the ``optimizer``'s steps, shrunk by the schedule). The coarse stage, and a run without one, always
+            step with the optimizer.
         coarse_perceptual: whether the coarse window's L_self includes L_perceptual; off by default, as the coarse
             window only finds the basin (it also caps L_geom's points) and AlexNet took most of its time. The
             full-size window, whose loss picks the returned pose, always has every active term.
@@ -203,6 +212,12 @@ class RefineConfig(ComparisonSettings):
         help="L_perceptual compares both images averaged down to this many pixels a side, in the full-size window "
              "only (AlexNet's time grows with the side); 0: at the window's resolution.")
     coarse_perceptual: bool = setting(False, help="Whether the coarse window's L_self includes L_perceptual.")
+    # as accurate in a quarter of the full-size steps (docs/results.md, "Second-order steps")
+    fine_step: str = setting(
+        "gauss_newton", choices=FINE_STEPS,
+        help="With depth, how a start steps in the {crop_size} px window after its coarse stage: gauss_newton "
+             "(Levenberg-Marquardt on L_geom's Gauss-Newton matrix with the whole loss's gradient; fewer steps) or "
+             "optimizer (the optimizer's steps, shrunk at plateaus).")
 
     def __post_init__(self) -> None:
         check_range(self, "hypotheses", "prune_every", "occlusion_tolerance")

@@ -157,19 +157,22 @@ def scale_last_step(opt: torch.optim.Optimizer | PoseAdam, param: torch.Tensor, 
 
 
 def backward_capped(opt: torch.optim.Optimizer | PoseAdam, params: tuple[torch.Tensor, ...], loss: torch.Tensor,
-                    keep: torch.Tensor, max_norm: float) -> list[bool]:
+                    keep: torch.Tensor, max_norm: float) -> tuple[list[bool], list[torch.Tensor]]:
     """Backward the rows of ``loss`` ``(B,)`` that ``keep`` ``(B,)`` (bool) marks, into ``params`` (each ``(B, D)``),
     and cap each row's gradient norm at ``max_norm``; non-finite gradients become 0. Returns, per row, whether all
-    its gradients were finite (a row that is not is diverging)."""
+    its gradients were finite (a row that is not is diverging), and the gradients before the cap (a second-order
+    step needs their size)."""
     opt.zero_grad()
     torch.where(torch.isfinite(loss), loss, torch.zeros_like(loss)).mul(keep.to(loss.dtype)).sum().backward()
     with torch.no_grad():
         finite = torch.stack([torch.isfinite(p.grad).all(dim=1) for p in params]).all(dim=0).tolist()
+        raw = []
         for p in params:
             p.grad.nan_to_num_(0.0)
+            raw.append(p.grad.clone())
             norm = p.grad.norm(dim=1, keepdim=True)
             p.grad.mul_((max_norm / norm.clamp(min=1e-12)).clamp(max=1.0))
-    return finite
+    return finite, raw
 
 
 @torch.no_grad()

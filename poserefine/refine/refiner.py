@@ -12,6 +12,10 @@ same window resampled to fewer pixels (128 x 128 by default), with the silhouett
 in the image, and moves to the full-size window at its first plateau (``StepSchedule.coarse_plateaus``); the far
 part of the descent is then cheaper per step, and the pose is finished, and chosen, at full size.
 
+Second-order steps (``RefineConfig.fine_step``): with depth, a start that has left the coarse window goes on from
+its best coarse pose by Levenberg-Marquardt steps (:mod:`.gauss_newton`: L_geom's Gauss-Newton matrix, the whole
+loss's gradient), which decide when it has converged; the optimizer's normalised steps circle the optimum there.
+
 Parametrisation: ``R = exp([w]_x) R_0`` with the increment ``w`` (axis-angle, radians, camera frame, starting at 0) and
 ``t`` in metres. The increment is a minimal, unconstrained chart centred on the initial pose, where its gradient is
 that of SO(3) itself; a quaternion would add a fourth, gauge direction (its norm) that the optimiser must drift
@@ -25,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from ..geometry import rotvec_to_matrix
 from ..geometry.pose import Pose
@@ -32,7 +37,9 @@ from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import PerceptualLoss, SelfLoss
 from ..render import RenderMesh
+from ..render.renderer import RenderOutput
 from .confidence import Confidence, assess
+from .gauss_newton import LevenbergMarquardt, face_normals, geom_gauss_newton
 from .config import RefineConfig
 from .hypotheses import spread_hypotheses
 from .multistart import best_of, prune_starts
@@ -40,7 +47,7 @@ from .optim import backward_capped, make_pose_optimizer, scaled_step
 from .result import GroundTruth, RefineResult, ground_truth_errors
 from .setup import (PreparedStarts, RefineLosses, add_starts, build_stages, pose_tensors, prepare_starts,
                     start_states, target_mask)
-from .stages import COARSE, Stage, StagedComparison
+from .stages import COARSE, FINE, Stage, StagedComparison
 from .start_state import StartState, record_losses
 from .window import ComparisonWindow, render_window
 
@@ -201,6 +208,7 @@ class Refiner:
                                   cfg.optimizer)
         timings: dict[str, float] = {}
         comparison = StagedComparison(starts, stages, rmesh, cfg.seed)
+        lm = self._levenberg_marquardt(starts, stages, rmesh)
         first_done = None
         for it in range(cfg.iters + 1):
             if it == 1:
@@ -232,17 +240,73 @@ class Refiner:
             if it == cfg.iters or not any(s.running for s in starts):
                 break  # the last pose is evaluated, not stepped from
             # update: each running start's capped gradient, its own step size; stopped ones stay where they are
-            t0 = time.perf_counter()
-            keep = torch.tensor([s.running for s in starts], dtype=torch.bool, device=total.device)
-            finite = backward_capped(opt, (w, t), total, keep, cfg.max_grad_norm)
-            t0 = _tick(timings, "backward", t0)
-            for s, ok in zip(starts, finite):
-                if s.running and not ok:
-                    s.stop("diverged", f"iteration {it}: non-finite gradient")
-            ramp = 1.0 if cfg.schedule is None else cfg.schedule.warmup_factor(it)
-            scaled_step(opt, (w, t), [ramp * s.step_scale if s.running else 0.0 for s in starts])
-            _tick(timings, "optimizer", t0)
+            self._update(opt, lm, starts, comparison, R, R0, w, t, total, it, timings)
         return timings, time.perf_counter() if first_done is None else first_done
+
+    def _update(self, opt, lm: LevenbergMarquardt | None, starts: list[StartState], comparison: StagedComparison,
+                R: Tensor, R0: Tensor, w: Tensor, t: Tensor, total: Tensor, it: int, timings: dict[str, float]) -> None:
+        """The loop's update: the gradients (a non-finite one stops its start), the optimizer's step scaled per start
+        (0 for stopped ones and for those the second-order step drives), then that step."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        keep = torch.tensor([s.running for s in starts], dtype=torch.bool, device=total.device)
+        finite, raw = backward_capped(opt, (w, t), total, keep, cfg.max_grad_norm)
+        t0 = _tick(timings, "backward", t0)
+        for s, ok in zip(starts, finite):
+            if s.running and not ok:
+                s.stop("diverged", f"iteration {it}: non-finite gradient")
+        ramp = 1.0 if cfg.schedule is None else cfg.schedule.warmup_factor(it)
+        second = [s.running and s.second_order and s.stage == FINE for s in starts]
+        scaled_step(opt, (w, t), [ramp * s.step_scale if s.running and not so else 0.0 for s, so in zip(starts, second)])
+        t0 = _tick(timings, "optimizer", t0)
+        if any(second):
+            self._second_order_step(lm, [k for k, so in enumerate(second) if so], starts, comparison, R, R0, w, t, raw,
+                                    total, it)
+            _tick(timings, "gauss_newton", t0)
+
+    def _levenberg_marquardt(self, starts: list[StartState], stages: list[Stage],
+                             rmesh: RenderMesh) -> LevenbergMarquardt | None:
+        """The second-order stepper of the full-size stage (``config.fine_step``), marking the starts it drives;
+        None where it does not apply: no coarse stage first (no schedule, or none asked for: the steps from far off
+        are the optimizer's), no depth, L_geom off."""
+        fine = stages[0]
+        if (self.config.fine_step != "gauss_newton" or len(stages) < 2 or fine.window.sensor_depth is None
+                or fine.window.cache["geom"] is None):
+            return None
+        for s in starts:
+            s.second_order = True
+        self._normals = face_normals(rmesh)
+        return LevenbergMarquardt()
+
+    @torch.no_grad()
+    def _second_order_step(self, lm: LevenbergMarquardt, rows: list[int], starts: list[StartState],
+                           comparison: StagedComparison, R: Tensor, R0: Tensor, w: Tensor, t: Tensor,
+                           raw: list[Tensor], total: Tensor, it: int) -> None:
+        """Step ``rows`` (running, in the full-size window) by Levenberg-Marquardt; the rotation increment ``w`` of
+        each is kept at 0 (the chart's origin ``R0`` follows the pose), so that its gradient is the left one."""
+        fresh = [k for k in rows if starts[k].log[-1].stage != FINE]
+        for k in fresh:  # just moved: go on from the coarse window's best pose (Adam's last one circles it)
+            best = starts[k].best_pose
+            R0[k] = torch.as_tensor(best.R, dtype=R0.dtype, device=R0.device)
+            t[k] = torch.as_tensor(best.t, dtype=t.dtype, device=t.device)
+            w[k] = 0.0
+        stepping = [k for k in rows if k not in fresh]
+        if not stepping:
+            return
+        fine_rows, window, out = comparison.last[FINE]
+        where = {k: i for i, k in enumerate(fine_rows)}
+        clouds = window.cache["geom"]
+        idx = [where[k] for k in stepping]
+        sub = RenderOutput(*(x[idx] for x in (out.rgb, out.depth, out.soft_mask, out.hard_mask, out.face_index, out.K)))
+        H = geom_gauss_newton(sub, window.target_mask[idx], window.sensor_depth[idx], [clouds[i].tree for i in idx],
+                              [clouds[i].keys for i in idx], R[stepping], t[stepping], self._normals,
+                              comparison.stages[0].loss.weights.geom)
+        for j, k in enumerate(stepping):
+            grad = torch.cat([raw[0][k], raw[1][k]])
+            step = lm.step(k, R[k].detach(), t[k].detach(), float(total[k]), grad, H[j])
+            R0[k], t[k], w[k] = step.R.to(R0.dtype), step.t.to(t.dtype), 0.0
+            if step.converged:
+                starts[k].stop("converged", f"at iteration {it} no Gauss-Newton step lowered the loss further")
 
     def _confidences(self, starts: list[StartState], window: ComparisonWindow, rmesh: RenderMesh,
                      mesh: Mesh) -> list[Confidence | None]:

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from ..losses import SelfLoss
 from ..render import RenderMesh
+from ..render.renderer import RenderOutput
 from .window import ComparisonWindow, compare
 
 if TYPE_CHECKING:  # a start records the name of its stage: start_state imports this module
@@ -59,6 +60,8 @@ class StagedComparison:
     def __init__(self, starts: list[StartState], stages: list[Stage], rmesh: RenderMesh, seed: int):
         self.starts, self.stages, self.rmesh, self.seed = starts, stages, rmesh, seed
         self._selected: dict[str, tuple[list[int], ComparisonWindow, Tensor]] = {}
+        # per stage, the rows, windows and render of the last comparison (a second-order step reads the render)
+        self.last: dict[str, tuple[list[int], ComparisonWindow, RenderOutput]] = {}
 
     def _window(self, stage: Stage, rows: list[int]) -> tuple[ComparisonWindow, Tensor]:
         """The stage's windows of ``rows`` and their index (kept while the rows stay the same)."""
@@ -84,6 +87,7 @@ class StagedComparison:
             # normalised steps followed the noise near the optimum
             part, part_terms, out = compare(window, self.rmesh, R if full else R[idx], t if full else t[idx],
                                             stage.loss, self.seed, timings=timings)
+            self.last[stage.name] = rows, window, out
             for k, c in zip(rows, out.hard_mask.flatten(1).any(1).tolist()):
                 covered[k] = c
             if full:

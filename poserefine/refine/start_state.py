@@ -45,6 +45,7 @@ class StartState:
     stage: str = FINE  # which comparison stage (.stages): COARSE first when the settings have one
     plateaus: int = 0  # schedule windows that ended without progress
     handicap: float = 1.0  # its losses count this many times when starts are compared (RefineConfig.turn_margin)
+    second_order: bool = False  # steps by .gauss_newton in the full-size window, which decides when it converged
 
     def __post_init__(self) -> None:
         if self.best_pose is None:
@@ -70,7 +71,7 @@ class StartState:
         """At the end of each window: shrink the step after a plateau; stop (or keep the smallest step) once
         converged."""
         n = schedule.patience
-        if not self.running or len(self.log) % n:
+        if not self.running or len(self.log) % n or (self.second_order and self.stage == FINE):
             return
         mean = sum(e.total for e in self.log[-n:]) / n
         previous, self.window_mean = self.window_mean, mean

@@ -29,17 +29,21 @@ FIXTURES = Path(__file__).parent / "fixtures"
 def test_settings_fingerprint_as_before_they_moved():
     """29 settings (defaults, each option added since version 1 on and off, values that have no effect, other
     datasets): the fingerprints git 512b9c3 computed (``fingerprints_512b9c3.json``, written by that commit's
-    ``BatchSettings.fingerprint``), given the occlusion tolerance (a tenth of the diameter) and the turn margin (none) of then; with today's
-    (issue 31) the occlusion-aware ones differ in the first, those with turned starts in the second."""
+    ``BatchSettings.fingerprint``), given the occlusion tolerance (a tenth of the diameter), the turn margin (none) and
+    the full-size stage's steps (the optimizer's) of then; with today's (issues 29 and 31) the occlusion-aware ones
+    differ in the first, those with turned starts in the second, those with a coarse stage in the third."""
     cases = json.loads((FIXTURES / "fingerprints_512b9c3.json").read_text())
     assert len(cases) == 29
-    then = {"RefineConfig": functools.partial(RefineConfig, occlusion_tolerance=None, turn_margin=0.0)}
+    then = {"RefineConfig": functools.partial(RefineConfig, occlusion_tolerance=None, turn_margin=0.0,
+                                              fine_step="optimizer")}
     for case in cases:
         settings = eval(case["settings"], globals(), then)  # noqa: S307 (the fixture's own expressions)
         assert settings.fingerprint() == case["fingerprint"], case["settings"]
         compare_fingerprints(case["fingerprint"], settings.fingerprint(), "out_dir", "a run", "")  # does not raise
         today = eval(case["settings"])  # noqa: S307
         changed = [] if "objective='paper'" in case["settings"] else ["config.occlusion_tolerance: None -> 0.005"]
+        if today.config.coarse_size_used:  # the second-order steps follow a coarse stage
+            changed.insert(0, "config.fine_step: None -> gauss_newton")
         if today.config.hypotheses > 2:  # the turn margin matters only where there are turned starts
             changed.append("config.turn_margin: None -> 0.2")
         assert settings_differences(case["fingerprint"], today.fingerprint()) == changed, case["settings"]
@@ -61,9 +65,9 @@ def test_a_run_written_before_the_settings_moved_resumes_and_refuses_changed_opt
     runner = CliRunner()
     today = runner.invoke(cli, _batch(out))
     assert today.exit_code == 2, today.output
-    assert ("(config.occlusion_tolerance: None -> 0.005, config.turn_margin: None -> 0.2 differ)" in today.output), \
-        today.output
-    then = ["--occlusion-tolerance", "diameter", "--turn-margin", "0"]
+    assert ("(config.fine_step: None -> gauss_newton, config.occlusion_tolerance: None -> 0.005, config.turn_margin: "
+            "None -> 0.2 differ)" in today.output), today.output
+    then = ["--occlusion-tolerance", "diameter", "--turn-margin", "0", "--fine-step", "optimizer"]
     res = runner.invoke(cli, _batch(out, *then))
     assert res.exit_code == 0, res.output
     assert "2 instances: 2 already done, 0 refined now" in res.output

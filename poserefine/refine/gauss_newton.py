@@ -1,0 +1,145 @@
+"""Second-order steps for the full-size stage: Levenberg-Marquardt on (R, t), with L_geom's Gauss-Newton matrix as
+the curvature and the whole L_self's gradient as the direction (issue 29: how ICP converges in about ten steps).
+
+Near the optimum, where the coarse stage leaves a start, L_geom dominates the loss and is a sum of point distances
+whose curvature is known in closed form; Adam's normalised steps, of the same size whatever the curvature, circle
+the optimum there until the schedule has shrunk them. The step here solves
+
+    (H + lambda (diag(H) + mu I)) delta = -g
+
+with ``g`` the gradient of the whole loss (every term, so the minimum is L_self's, not L_geom's) and ``H`` the
+iteratively reweighted point-to-plane Gauss-Newton matrix of ``eta L_geom`` (:func:`geom_gauss_newton`): per
+rendered point seen in M^P, ``J = [(X - t) x n, n]`` (a turn ``delta_w`` about the camera origin and a shift
+``delta_t`` move the surface at ``X``, normal ``n``, by ``n . (delta_w x (X - t) + delta_t)``), weighted by one over
+its distance to the observed surface (the chamfer distance is a mean of distances, not of squares: this majorises
+it). A step whose loss is higher is taken back and tried again with more damping (:class:`LevenbergMarquardt`);
+the terms without a curvature here (the mask, the appearance terms) act through ``g`` and the damping. Poses are
+model-to-camera, metres, OpenCV camera; rotation steps are rotation vectors (radians) in the camera frame, applied on
+the left (``R' = exp([delta_w]_x) R``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..geometry import backproject_depth, rotvec_to_matrix
+from ..losses.geometric import sample_pixels
+from ..render import RenderMesh
+from ..render.renderer import RenderOutput
+
+__all__ = ["face_normals", "geom_gauss_newton", "LevenbergMarquardt", "LMOutcome"]
+
+
+def face_normals(rmesh: RenderMesh) -> Tensor:
+    """``(F, 3)`` unit normals of the mesh's faces, model frame (0 for degenerate faces; the sign does not matter
+    here)."""
+    v = rmesh.vertices.detach()
+    f = rmesh.faces
+    n = torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]], dim=1)
+    return n / n.norm(dim=1, keepdim=True).clamp(min=1e-20)
+
+
+@torch.no_grad()
+def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tensor, trees: list, keys: list,
+                      R: Tensor, t: Tensor, normals: Tensor, weight: float, max_points: int = 500,
+                      floor: float = 5e-4) -> Tensor:
+    """``(B, 6, 6)`` float64 Gauss-Newton matrix of ``weight * L_geom`` in ``(delta_w, delta_t)`` (module doc).
+
+    Args:
+        out: the render of the ``B`` poses in their windows (depth, hard mask, face index, K).
+        target_mask: ``(B, S, S)`` M^P; sensor_depth: ``(B, S, S)`` metres (0: none).
+        trees: per row, the KD-tree of the observed cloud (``SensorCloud.tree``) or None; keys: per row, the
+            window's pixel keys (``SensorCloud.keys``), which pick the same pixels as L_geom's sample.
+        R: ``(B, 3, 3)``, t: ``(B, 3)`` the rendered poses.
+        normals: :func:`face_normals` of the rendered mesh.
+        weight: L_geom's weight in the loss.
+        max_points: rendered points per row (the matrix needs far fewer than the loss).
+        floor: metres; distances below it count as it (the reweighting's 1 / d would grow without bound).
+
+    Rows with no rendered point seen in M^P get a zero matrix.
+    """
+    B = out.depth.shape[0]
+    H = torch.zeros(B, 6, 6, dtype=torch.float64, device=out.depth.device)
+    for b in range(B):
+        seen = out.hard_mask[b] & (out.depth[b] > 0) & (target_mask[b] > 0.5) & (sensor_depth[b] > 0)
+        if trees[b] is None or not bool(seen.any()):
+            continue
+        seen = sample_pixels(seen, max_points, keys=keys[b])
+        X = backproject_depth(out.depth[b].detach(), out.K[b], seen).double()
+        faces = out.face_index[b][seen]
+        n = normals[faces].double() @ R[b].detach().double().T
+        dist, _ = trees[b].query(X.cpu().numpy(), k=1)
+        w = 1.0 / torch.as_tensor(dist, dtype=torch.float64, device=X.device).clamp(min=floor)
+        J = torch.cat([torch.linalg.cross(X - t[b].detach().double(), n, dim=1), n], dim=1)
+        # both directions of the chamfer distance see the same surfaces: twice one direction's curvature
+        H[b] = 2.0 * weight * (J.T * w) @ J / len(X)
+    return H
+
+
+@dataclass
+class LMOutcome:
+    """One row's step: the pose to evaluate next, whether the last evaluated pose was accepted, and whether the row
+    has converged (its step is below the tolerance, or no damping makes the loss fall; the pose is then the accepted
+    one)."""
+
+    R: Tensor
+    t: Tensor
+    accepted: bool
+    converged: bool
+
+
+@dataclass
+class _Accepted:
+    R: Tensor
+    t: Tensor
+    loss: float
+    grad: Tensor
+    H: Tensor
+
+
+class LevenbergMarquardt:
+    """Per-row Levenberg-Marquardt on poses: accept a pose whose loss is not higher than the last accepted one (and
+    shrink the damping), else go back to that one (and grow it); step from the accepted pose (module doc).
+
+    Args:
+        damping: the first ``lambda``; up, down: its factors after a rejected and an accepted pose.
+        max_damping: a row whose damping grows past this has converged (no step lowers its loss).
+        mu: the damping's floor for directions ``H`` does not constrain (the mask alone decides them).
+        max_rot, max_trans: a step is scaled down to at most this turn (radians) and shift (metres).
+        tol_rot, tol_trans: an accepted pose whose next step is below both has converged.
+    """
+
+    def __init__(self, damping: float = 1e-2, up: float = 10.0, down: float = 3.0, max_damping: float = 1e4,
+                 mu: float = 1.0, max_rot: float = 0.01, max_trans: float = 0.002, tol_rot: float = 1e-4,
+                 tol_trans: float = 1e-5):
+        self.damping0, self.up, self.down, self.max_damping, self.mu = damping, up, down, max_damping, mu
+        self.max_rot, self.max_trans, self.tol_rot, self.tol_trans = max_rot, max_trans, tol_rot, tol_trans
+        self._accepted: dict[int, _Accepted] = {}
+        self._damping: dict[int, float] = {}
+
+    def step(self, row: int, R: Tensor, t: Tensor, loss: float, grad: Tensor, H: Tensor) -> LMOutcome:
+        """The next pose of ``row`` from its evaluated pose ``R`` ``(3, 3)``, ``t`` ``(3,)``, its loss, the loss's
+        gradient ``(6,)`` in ``(delta_w, delta_t)`` and ``H`` ``(6, 6)`` there."""
+        acc = self._accepted.get(row)
+        accepted = acc is None or (math.isfinite(loss) and loss <= acc.loss)
+        if accepted:
+            lam = self.damping0 if acc is None else self._damping[row] / self.down
+            acc = self._accepted[row] = _Accepted(R.double(), t.double(), loss, grad.double(), H.double())
+        else:
+            lam = self._damping[row] * self.up
+            if lam > self.max_damping:
+                return LMOutcome(acc.R, acc.t, False, True)
+        self._damping[row] = lam
+        eye = torch.eye(6, dtype=torch.float64, device=acc.H.device)
+        A = acc.H + lam * (torch.diag(torch.diagonal(acc.H)) + self.mu * eye)
+        delta = torch.linalg.solve(A, -acc.grad)
+        dw, dt = delta[:3], delta[3:]
+        scale = min(1.0, self.max_rot / max(float(dw.norm()), 1e-30), self.max_trans / max(float(dt.norm()), 1e-30))
+        dw, dt = dw * scale, dt * scale
+        if accepted and float(dw.norm()) < self.tol_rot and float(dt.norm()) < self.tol_trans:
+            return LMOutcome(acc.R, acc.t, True, True)
+        return LMOutcome(rotvec_to_matrix(dw) @ acc.R, acc.t + dt, accepted, False)
