@@ -7,8 +7,9 @@ On each of the sample's three objects (the foam brick's mesh has 16k faces) from
 (10-20 deg, 1-3 cm), one frame at a time, it times:
 
 - ``default``: ``Refiner`` at its defaults (4 starts per initial pose, Adam, the converge schedule with its coarse
-  128 px stage; ``--iters`` is the cap);
-- ``gauss_newton``: the default with Levenberg-Marquardt steps in the full-size window (``fine_step``);
+  128 px stage, then Levenberg-Marquardt steps at full size; ``--iters`` is the cap);
+- ``optimizer_fine``: the default with the optimizer's steps in the full-size window too (``fine_step``; the default
+  before the Levenberg-Marquardt steps);
 - ``one``: the same from the initial pose alone (``hypotheses=1``);
 - ``single``: that in the full-size 256 px window throughout (no coarse stage: the default before it);
 - ``fixed``: exactly ``--iters`` constant steps of RAdam + Lookahead (the loop before the schedule);
@@ -40,10 +41,10 @@ from poserefine.losses import AlexNetFeatures, LossWeights, PerceptualLoss
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.icp import icp_refine
 
-from refine_accuracy import FIXED, LEVELS, ONE_START, SECOND_ORDER, SINGLE, scores  # benchmarks/refine_accuracy.py
+from refine_accuracy import FIXED, LEVELS, ONE_START, OPTIMIZER_FINE, SINGLE, scores  # benchmarks/refine_accuracy.py
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
-CONFIGS = {"default": {}, "gauss_newton": SECOND_ORDER, "one": ONE_START, "single": SINGLE, "fixed": FIXED}
+CONFIGS = {"default": {}, "optimizer_fine": OPTIMIZER_FINE, "one": ONE_START, "single": SINGLE, "fixed": FIXED}
 
 
 def random_alexnet() -> PerceptualLoss:

@@ -9,9 +9,11 @@ appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``app
 as the cap:
 
 - ``default``: ``Refiner`` at its defaults (the unbiased objective, Adam + the converge schedule with its coarse
-  128 px stage, 4 starts derived from each initial pose refined together, the lowest loss wins);
+  128 px stage, then Levenberg-Marquardt steps at full size, 4 starts derived from each initial pose refined
+  together, the lowest loss wins);
 - ``paper``: the same with Self6D's objective (``objective="paper"``);
-- ``gauss_newton``: ``default`` with Levenberg-Marquardt steps in the full-size window (``fine_step``);
+- ``optimizer_fine``: ``default`` with the optimizer's steps in the full-size window too (the default before the
+  Levenberg-Marquardt steps, ``fine_step``);
 - ``k1``: ``default`` from the initial pose alone (``hypotheses=1``); ``paper_k1``: ``paper`` from it alone;
 - ``fixed``: the unbiased objective from the initial pose alone with RAdam + Lookahead for exactly ``--iters``
   constant steps (the refiner's loop before the converge schedule);
@@ -57,13 +59,13 @@ LEVELS = {"small": ((10, 20), (0.01, 0.03)), "medium": ((20, 40), (0.03, 0.05)),
 # 200 constant steps of RAdam + Lookahead from the initial pose alone (the loop before the schedule)
 FIXED = {"optimizer": "radam_lookahead", "schedule": None, "hypotheses": 1}
 ONE_START = {"hypotheses": 1}  # the default from the initial pose alone
-SINGLE = {"coarse_crop_size": None, "hypotheses": 1}
-SECOND_ORDER = {"fine_step": "gauss_newton"}  # Levenberg-Marquardt steps in the full-size window  # that in the full-size window throughout (no coarse stage)
+SINGLE = {"coarse_crop_size": None, "hypotheses": 1}  # that in the full-size window throughout (no coarse stage)
+OPTIMIZER_FINE = {"fine_step": "optimizer"}  # the optimizer's steps in the full-size window too
 VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields]); the name says what differs from the defaults
     "default": (LossWeights(perceptual=0.0), "unbiased"),
     "paper": (LossWeights(perceptual=0.0), "paper"),
     "k1": (LossWeights(perceptual=0.0), "unbiased", ONE_START),
-    "gauss_newton": (LossWeights(perceptual=0.0), "unbiased", SECOND_ORDER),
+    "optimizer_fine": (LossWeights(perceptual=0.0), "unbiased", OPTIMIZER_FINE),
     "paper_k1": (LossWeights(perceptual=0.0), "paper", ONE_START),
     "fixed": (LossWeights(perceptual=0.0), "unbiased", FIXED),
     "k1_single": (LossWeights(perceptual=0.0), "unbiased", SINGLE),
