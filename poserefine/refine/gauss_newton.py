@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import backproject_depth, rotvec_to_matrix
-from ..losses.geometric import sample_pixels
+from ..losses.geometric import SensorCloud, nearest_neighbors, sample_pixels
 from ..render import RenderMesh
 from ..render.renderer import RenderOutput
 
@@ -44,7 +44,7 @@ def face_normals(rmesh: RenderMesh) -> Tensor:
 
 
 @torch.no_grad()
-def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tensor, trees: list, keys: list,
+def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tensor, clouds: list[SensorCloud],
                       R: Tensor, t: Tensor, normals: Tensor, weight: float, max_points: int = 500,
                       floor: float = 5e-4) -> Tensor:
     """``(B, 6, 6)`` float64 Gauss-Newton matrix of ``weight * L_geom`` in ``(delta_w, delta_t)`` (module doc).
@@ -52,8 +52,8 @@ def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tens
     Args:
         out: the render of the ``B`` poses in their windows (depth, hard mask, face index, K).
         target_mask: ``(B, S, S)`` M^P; sensor_depth: ``(B, S, S)`` metres (0: none).
-        trees: per row, the KD-tree of the observed cloud (``SensorCloud.tree``) or None; keys: per row, the
-            window's pixel keys (``SensorCloud.keys``), which pick the same pixels as L_geom's sample.
+        clouds: per row, L_geom's observed cloud (:class:`~poserefine.losses.SensorCloud`: its points, its KD-tree
+            on the CPU, and the window's pixel keys, which pick the same pixels as L_geom's sample).
         R: ``(B, 3, 3)``, t: ``(B, 3)`` the rendered poses.
         normals: :func:`face_normals` of the rendered mesh.
         weight: L_geom's weight in the loss.
@@ -66,14 +66,15 @@ def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tens
     H = torch.zeros(B, 6, 6, dtype=torch.float64, device=out.depth.device)
     for b in range(B):
         seen = out.hard_mask[b] & (out.depth[b] > 0) & (target_mask[b] > 0.5) & (sensor_depth[b] > 0)
-        if trees[b] is None or not bool(seen.any()):
+        cloud = clouds[b]
+        if len(cloud.points) == 0 or not bool(seen.any()):
             continue
-        seen = sample_pixels(seen, max_points, keys=keys[b])
-        X = backproject_depth(out.depth[b].detach(), out.K[b], seen).double()
-        faces = out.face_index[b][seen]
-        n = normals[faces].double() @ R[b].detach().double().T
-        dist, _ = trees[b].query(X.cpu().numpy(), k=1)
-        w = 1.0 / torch.as_tensor(dist, dtype=torch.float64, device=X.device).clamp(min=floor)
+        seen = sample_pixels(seen, max_points, keys=cloud.keys)
+        X = backproject_depth(out.depth[b].detach(), out.K[b], seen)
+        nearest = cloud.points[nearest_neighbors(X, cloud.points, tree=cloud.tree).to(X.device)]
+        X = X.double()
+        n = normals[out.face_index[b][seen]].double() @ R[b].detach().double().T
+        w = 1.0 / (X - nearest.double()).norm(dim=1).clamp(min=floor)
         J = torch.cat([torch.linalg.cross(X - t[b].detach().double(), n, dim=1), n], dim=1)
         # both directions of the chamfer distance see the same surfaces: twice one direction's curvature
         H[b] = 2.0 * weight * (J.T * w) @ J / len(X)

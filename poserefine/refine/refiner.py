@@ -298,9 +298,8 @@ class Refiner:
         clouds = window.cache["geom"]
         idx = [where[k] for k in stepping]
         sub = RenderOutput(*(x[idx] for x in (out.rgb, out.depth, out.soft_mask, out.hard_mask, out.face_index, out.K)))
-        H = geom_gauss_newton(sub, window.target_mask[idx], window.sensor_depth[idx], [clouds[i].tree for i in idx],
-                              [clouds[i].keys for i in idx], R[stepping], t[stepping], self._normals,
-                              comparison.stages[0].loss.weights.geom)
+        H = geom_gauss_newton(sub, window.target_mask[idx], window.sensor_depth[idx], [clouds[i] for i in idx],
+                              R[stepping], t[stepping], self._normals, comparison.stages[0].loss.weights.geom)
         for j, k in enumerate(stepping):
             grad = torch.cat([raw[0][k], raw[1][k]])
             step = lm.step(k, R[k].detach(), t[k].detach(), float(total[k]), grad, H[j])

@@ -13,7 +13,7 @@ from poserefine.geometry import backproject_depth, matrix_to_rotvec, rotvec_to_m
 from poserefine.geometry.pose import perturb_pose
 from poserefine.io.mesh import Mesh
 from poserefine.losses import LossWeights
-from poserefine.losses.geometric import pixel_keys
+from poserefine.losses.geometric import SensorCloud, pixel_keys
 from poserefine.refine import RefineConfig, Refiner
 from poserefine.refine.gauss_newton import LevenbergMarquardt, face_normals, geom_gauss_newton
 from poserefine.render import RenderMesh, render
@@ -43,9 +43,14 @@ def test_gauss_newton_matrix_of_a_plane_matches_its_integrals():
     out = render(plane, R, t, K, S, S, cull_backfaces=False)
     seen = out.hard_mask[0]
     sensor = torch.where(seen, out.depth[0] + d, torch.zeros_like(out.depth[0]))
-    tree = cKDTree(backproject_depth(sensor, K).double().numpy())
-    H = geom_gauss_newton(out, seen[None].float(), sensor[None], [tree], [pixel_keys(S, S)], R, t,
-                          face_normals(plane), w, max_points=S * S)[0].numpy()
+    points = backproject_depth(sensor, K)
+    cloud = SensorCloud(points, cKDTree(points.double().numpy()), pixel_keys(S, S))
+    H = geom_gauss_newton(out, seen[None].float(), sensor[None], [cloud], R, t, face_normals(plane), w,
+                          max_points=S * S)[0].numpy()
+    # without the KD-tree (other devices): the same nearest points by cdist
+    H_cdist = geom_gauss_newton(out, seen[None].float(), sensor[None], [SensorCloud(points, None, pixel_keys(S, S))],
+                                R, t, face_normals(plane), w, max_points=S * S)[0].numpy()
+    np.testing.assert_allclose(H_cdist, H, rtol=1e-6, atol=1e-9)
     scale = 2 * w / d
     assert H[5, 5] == pytest.approx(scale, rel=0.01)
     assert H[0, 0] == pytest.approx(scale * h**2 / 3, rel=0.03) and H[1, 1] == pytest.approx(scale * h**2 / 3, rel=0.03)
