@@ -13,7 +13,9 @@ rendered point seen in M^P, ``J = [(X - t) x n, n]`` (a turn ``delta_w`` about t
 ``delta_t`` move the surface at ``X``, normal ``n``, by ``n . (delta_w x (X - t) + delta_t)``), weighted by one over
 its distance to the observed surface (the chamfer distance is a mean of distances, not of squares: this majorises
 it). A step whose loss is higher is taken back and tried again with more damping (:class:`LevenbergMarquardt`);
-the terms without a curvature here (the mask, the appearance terms) act through ``g`` and the damping. Poses are
+the terms without a curvature here (the mask, the appearance terms) act through ``g`` and the damping. Where no
+damping lowers the loss though the model promises a clear decrease (a kink: the nearest neighbours, the silhouette's
+edge or the occlusion test switching), the start is stuck and goes back to the optimizer's steps. Poses are
 model-to-camera, metres, OpenCV camera; rotation steps are rotation vectors (radians) in the camera frame, applied on
 the left (``R' = exp([delta_w]_x) R``).
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -31,7 +34,7 @@ from ..losses.geometric import SensorCloud, nearest_neighbors, sample_pixels
 from ..render import RenderMesh
 from ..render.renderer import RenderOutput
 
-__all__ = ["face_normals", "geom_gauss_newton", "LevenbergMarquardt", "LMOutcome"]
+__all__ = ["face_normals", "geom_gauss_newton", "LevenbergMarquardt", "LMOutcome", "LMStatus"]
 
 
 def face_normals(rmesh: RenderMesh) -> Tensor:
@@ -81,16 +84,21 @@ def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tens
     return H
 
 
+LMStatus = Literal["stepping", "converged", "stuck"]
+"""A row after a step: it goes on; it has converged (no step lowers its loss, and the undamped step would lower it by
+little: it sits at a minimum); it is stuck (no step lowers its loss, though the quadratic model says one far off
+would: a kink of the loss, where the optimizer's fixed-size steps should take over)."""
+
+
 @dataclass
 class LMOutcome:
-    """One row's step: the pose to evaluate next, whether the last evaluated pose was accepted, and whether the row
-    has converged (its step is below the tolerance, or no damping makes the loss fall; the pose is then the accepted
-    one)."""
+    """One row's step: the pose to evaluate next (the accepted one once the row has stopped), whether the last
+    evaluated pose was accepted, and the row's :data:`LMStatus`."""
 
     R: Tensor
     t: Tensor
     accepted: bool
-    converged: bool
+    status: LMStatus
 
 
 @dataclass
@@ -107,20 +115,27 @@ class LevenbergMarquardt:
     shrink the damping), else go back to that one (and grow it); step from the accepted pose (module doc).
 
     Args:
-        damping: the first ``lambda``; up, down: its factors after a rejected and an accepted pose.
-        max_damping: a row whose damping grows past this has converged (no step lowers its loss).
+        damping: the first ``lambda`` and its floor; up, down: its factors after a rejected and an accepted pose.
+        max_damping: a row whose damping grows past this has stopped: converged, or stuck (:data:`LMStatus`).
         mu: the damping's floor for directions ``H`` does not constrain (the mask alone decides them).
         max_rot, max_trans: a step is scaled down to at most this turn (radians) and shift (metres).
         tol_rot, tol_trans: an accepted pose whose next step is below both has converged.
+        min_decrease: a row that stops whose undamped step promises to lower the loss by less than this fraction of
+            it has converged; else it is stuck.
     """
 
-    def __init__(self, damping: float = 1e-2, up: float = 10.0, down: float = 3.0, max_damping: float = 1e4,
+    def __init__(self, damping: float = 1e-2, up: float = 10.0, down: float = 3.0, max_damping: float = 1e2,
                  mu: float = 1.0, max_rot: float = 0.01, max_trans: float = 0.002, tol_rot: float = 1e-4,
-                 tol_trans: float = 1e-5):
+                 tol_trans: float = 1e-5, min_decrease: float = 2e-3):
         self.damping0, self.up, self.down, self.max_damping, self.mu = damping, up, down, max_damping, mu
         self.max_rot, self.max_trans, self.tol_rot, self.tol_trans = max_rot, max_trans, tol_rot, tol_trans
+        self.min_decrease = min_decrease
         self._accepted: dict[int, _Accepted] = {}
         self._damping: dict[int, float] = {}
+
+    def _delta(self, acc: _Accepted, lam: float) -> Tensor:
+        eye = torch.eye(6, dtype=torch.float64, device=acc.H.device)
+        return torch.linalg.solve(acc.H + lam * (torch.diag(torch.diagonal(acc.H)) + self.mu * eye), -acc.grad)
 
     def step(self, row: int, R: Tensor, t: Tensor, loss: float, grad: Tensor, H: Tensor) -> LMOutcome:
         """The next pose of ``row`` from its evaluated pose ``R`` ``(3, 3)``, ``t`` ``(3,)``, its loss, the loss's
@@ -128,19 +143,20 @@ class LevenbergMarquardt:
         acc = self._accepted.get(row)
         accepted = acc is None or (math.isfinite(loss) and loss <= acc.loss)
         if accepted:
-            lam = self.damping0 if acc is None else self._damping[row] / self.down
+            lam = self.damping0 if acc is None else max(self.damping0, self._damping[row] / self.down)
             acc = self._accepted[row] = _Accepted(R.double(), t.double(), loss, grad.double(), H.double())
         else:
             lam = self._damping[row] * self.up
             if lam > self.max_damping:
-                return LMOutcome(acc.R, acc.t, False, True)
+                # the quadratic model's own decrease for the undamped step: small at a minimum, large at a kink
+                promised = -0.5 * float(acc.grad @ self._delta(acc, self.damping0))
+                stopped = "converged" if promised < self.min_decrease * abs(acc.loss) else "stuck"
+                return LMOutcome(acc.R, acc.t, False, stopped)
         self._damping[row] = lam
-        eye = torch.eye(6, dtype=torch.float64, device=acc.H.device)
-        A = acc.H + lam * (torch.diag(torch.diagonal(acc.H)) + self.mu * eye)
-        delta = torch.linalg.solve(A, -acc.grad)
+        delta = self._delta(acc, lam)
         dw, dt = delta[:3], delta[3:]
         scale = min(1.0, self.max_rot / max(float(dw.norm()), 1e-30), self.max_trans / max(float(dt.norm()), 1e-30))
         dw, dt = dw * scale, dt * scale
         if accepted and float(dw.norm()) < self.tol_rot and float(dt.norm()) < self.tol_trans:
-            return LMOutcome(acc.R, acc.t, True, True)
-        return LMOutcome(rotvec_to_matrix(dw) @ acc.R, acc.t + dt, accepted, False)
+            return LMOutcome(acc.R, acc.t, True, "converged")
+        return LMOutcome(rotvec_to_matrix(dw) @ acc.R, acc.t + dt, accepted, "stepping")

@@ -304,8 +304,10 @@ class Refiner:
             grad = torch.cat([raw[0][k], raw[1][k]])
             step = lm.step(k, R[k].detach(), t[k].detach(), float(total[k]), grad, H[j])
             R0[k], t[k], w[k] = step.R.to(R0.dtype), step.t.to(t.dtype), 0.0
-            if step.converged:
+            if step.status == "converged":
                 starts[k].stop("converged", f"at iteration {it} no Gauss-Newton step lowered the loss further")
+            elif step.status == "stuck":  # a kink: the optimizer's steps, shrunk by the schedule, from here on
+                starts[k].second_order = False
 
     def _confidences(self, starts: list[StartState], window: ComparisonWindow, rmesh: RenderMesh,
                      mesh: Mesh) -> list[Confidence | None]:

@@ -75,10 +75,10 @@ def test_levenberg_marquardt_converges_on_a_quadratic_and_takes_back_a_worse_ste
     for steps in range(1, 30):
         loss, grad, H = _quadratic(R, t, R_star, t_star)
         step = lm.step(0, R, t, loss, grad, H)
-        if step.converged:
+        if step.status != "stepping":
             break
         R, t = step.R, step.t
-    assert step.converged and steps < 10, steps
+    assert step.status == "converged" and steps < 10, steps
     assert float(matrix_to_rotvec(R[None])[0].norm()) < 1e-4 and float((t - t_star).norm()) < 1e-5
     # a pose whose loss is higher than the accepted one's is taken back: the next step starts from the accepted pose
     # again, shorter (more damping)
@@ -86,7 +86,7 @@ def test_levenberg_marquardt_converges_on_a_quadratic_and_takes_back_a_worse_ste
     R0, t0 = rotvec_to_matrix(torch.tensor([0.004, 0.0, 0.0], dtype=torch.float64)), t_star.clone()
     first = lm.step(0, R0, t0, *_quadratic(R0, t0, R_star, t_star))
     again = lm.step(0, first.R, first.t, 1e9, *_quadratic(first.R, first.t, R_star, t_star)[1:])
-    assert first.accepted and not again.accepted and not again.converged
+    assert first.accepted and not again.accepted and again.status == "stepping"
     turn = lambda A: float(matrix_to_rotvec((A @ R0.T)[None])[0].norm())  # noqa: E731
     assert 0 < turn(again.R) < turn(first.R)
 
@@ -113,3 +113,20 @@ def test_second_order_steps_reach_the_truth_in_fewer_full_size_steps(ycbv, good_
     (rot_a, trans_a, fine_a, _), (rot_g, trans_g, fine_g, status) = runs["optimizer"], runs["gauss_newton"]
     assert status == "converged" and fine_g < fine_a / 2, runs
     assert rot_g <= max(rot_a, 0.1) and trans_g <= max(trans_a, 1e-4), runs
+
+
+def test_a_row_that_no_damping_helps_has_converged_at_a_minimum_and_is_stuck_at_a_kink():
+    """Every pose after the first evaluates worse: the row stops at the first pose once its damping passes the cap,
+    converged where the undamped step promises a decrease under 0.2 % of the loss, stuck where it promises more."""
+    R, t = torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+    H = torch.diag(torch.tensor([10.0] * 3 + [1e4] * 3, dtype=torch.float64))
+    for g_t, expected in ((1.0, "converged"), (10.0, "stuck")):  # promises 0.5 g^2 / H: 5e-5 and 5e-3 of a loss of 1
+        lm = LevenbergMarquardt()
+        grad = torch.tensor([0.0, 0.0, 0.0, g_t, 0.0, 0.0], dtype=torch.float64)
+        step = lm.step(0, R, t, 1.0, grad, H)
+        for _ in range(10):
+            if step.status != "stepping":
+                break
+            step = lm.step(0, step.R, step.t, 2.0, grad, H)
+        assert step.status == expected and not step.accepted
+        assert torch.equal(step.R, R) and torch.equal(step.t, t)  # back at the accepted pose

@@ -18,7 +18,8 @@ def test_short_run_lowers_loss_and_pose_error(case):
     init = perturb_pose(inst.pose, np.random.default_rng(5), (12, 12), (0.02, 0.02))
     res = Refiner(RefineConfig(hypotheses=1, iters=40, weights=FAST)).refine(frame, mesh, init, mask, GroundTruth(inst.pose, True))
     first, best = res.iterations[0], res.iterations[res.best_iter]
-    assert res.status == "completed" and len(res.iterations) == 41
+    # the full-size stage's Gauss-Newton steps may converge before the cap
+    assert (res.status, len(res.iterations) == 41) in {("completed", True), ("converged", False)}
     assert best.total < 0.8 * first.total
     assert best.trans_err_mm < 0.6 * first.trans_err_mm
     assert set(res.active_terms) == {"mask", "ab", "ms_ssim", "geom"}
