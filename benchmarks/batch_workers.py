@@ -1,9 +1,10 @@
 """Throughput of `poserefine batch` with 1 and 2 worker processes, and the start-up cost of a worker.
 
-Usage: python benchmarks/batch_workers.py [--n 12] [--iters 50]
+Usage: python benchmarks/batch_workers.py [--n 12] [--iters 200] [--schedule converge|constant]
 
-Refines ``--n`` perturbed ground-truth instances of the bundled sample (15 deg / 20 mm, the study's starts) with
-``--workers 1`` and with ``--workers 2`` (one torch thread each), and prints wall seconds, instances per second and
+Refines ``--n`` perturbed ground-truth instances of the bundled sample (15 deg / 20 mm, the study's starts) at the
+refiner's defaults (``--iters`` the cap; ``--schedule constant``: exactly ``--iters`` steps, as the logs before
+December 22, 2026 afternoon ran it) with ``--workers 1`` and with ``--workers 2`` (one torch thread each), and prints wall seconds, instances per second and
 the 2 / 1 ratio; then the seconds a fresh interpreter takes to import the batch code (what each spawned worker pays
 first). Last, the ceiling of this machine: the same instances split in two halves, each refined by its own
 ``--workers 1`` process, both at once: no pool, no scheduling, only two busy processes. When those two together are
@@ -28,15 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "ycbv-real"
 
 
-def _batch_command(init_csv: Path, workers: int, iters: int, out: Path) -> list[str]:
+def _batch_command(init_csv: Path, workers: int, iters: int, schedule: str, out: Path) -> list[str]:
     return [sys.executable, "-m", "poserefine.cli.main", "batch", str(SAMPLE), "--init", str(init_csv), "--workers",
-            str(workers), "--threads", "1", "--iters", str(iters), "--schedule", "constant", "--max-per-object",
+            str(workers), "--threads", "1", "--iters", str(iters), "--schedule", schedule, "--max-per-object",
             "1000", "--out", str(out)]
 
 
-def batch_seconds(init_csv: Path, workers: int, iters: int, out: Path) -> float:
+def batch_seconds(init_csv: Path, workers: int, iters: int, schedule: str, out: Path) -> float:
     start = time.perf_counter()
-    subprocess.run(_batch_command(init_csv, workers, iters, out), check=True, capture_output=True)
+    subprocess.run(_batch_command(init_csv, workers, iters, schedule, out), check=True, capture_output=True)
     return time.perf_counter() - start
 
 
@@ -48,10 +49,10 @@ def item_seconds(out: Path) -> list[float]:
         return [float(row["seconds"]) for row in csv.DictReader(f)]
 
 
-def two_halves_seconds(halves: list[Path], iters: int, out: Path) -> float:
+def two_halves_seconds(halves: list[Path], iters: int, schedule: str, out: Path) -> float:
     """Wall seconds of two ``--workers 1`` batches, one per half of the instances, run at the same time."""
     start = time.perf_counter()
-    procs = [subprocess.Popen(_batch_command(csv, 1, iters, out / f"half{k}"), stdout=subprocess.DEVNULL,
+    procs = [subprocess.Popen(_batch_command(csv, 1, iters, schedule, out / f"half{k}"), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL) for k, csv in enumerate(halves)]
     if any(p.wait() != 0 for p in procs):
         raise RuntimeError("a half batch failed")
@@ -61,7 +62,8 @@ def two_halves_seconds(halves: list[Path], iters: int, out: Path) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=12)
-    ap.add_argument("--iters", type=int, default=50)
+    ap.add_argument("--iters", type=int, default=200)
+    ap.add_argument("--schedule", choices=("converge", "constant"), default="converge")
     args = ap.parse_args(argv)
     from poserefine.io.bop import BopDataset
     from poserefine.io.bop_files import write_results_csv
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         rates = {}
         for workers in (1, 2):
             load = os.getloadavg()[0]
-            seconds = batch_seconds(init_csv, workers, args.iters, Path(tmp) / f"w{workers}")
+            seconds = batch_seconds(init_csv, workers, args.iters, args.schedule, Path(tmp) / f"w{workers}")
             rates[workers] = args.n / seconds
             print(f"--workers {workers}: {seconds:6.1f} s, {rates[workers]:.3f} instances/s (load average before {load:.2f})",
                   flush=True)
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"median item: {medians[1]:.2f} s with 1 worker, {medians[2]:.2f} s with 2 (each worker's first item: "
               f"start-up); a long batch: {2 * medians[1] / medians[2]:.2f}x with 2 workers")
         load = os.getloadavg()[0]
-        seconds = two_halves_seconds(halves, args.iters, Path(tmp))
+        seconds = two_halves_seconds(halves, args.iters, args.schedule, Path(tmp))
         print(f"ceiling, two --workers 1 processes with half the instances each, at once: {seconds:6.1f} s, "
               f"{args.n / seconds / rates[1]:.2f}x of 1 worker (load average before {load:.2f})", flush=True)
     return 0
