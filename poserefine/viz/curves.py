@@ -73,5 +73,8 @@ def plot_refine_curves(path: str | Path, iterations: list[dict], title: str = ""
         ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    # fixed margins: tight_layout measured every label's extent, about as long as drawing the figure (on the
+    # critical path of every refine call)
+    fig.subplots_adjust(left=0.06 if has_gt else 0.14, right=0.99, bottom=0.13, top=0.9 if title else 0.96,
+                        wspace=0.22)
     return save_figure(fig, path, dpi=100)
