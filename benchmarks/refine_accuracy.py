@@ -2,7 +2,12 @@
 
 Usage: python benchmarks/refine_accuracy.py [--n 20] [--iters 200] [--levels small,medium,large]
        [--variants default,paper,k1,paper_k1,fixed,k1_single,occlusion_only_k1,soft_target_only_k1,
-                   paper_k1_no_geom,paper_k1_mask_geom,icp] [--obj 8,14,21]
+                   paper_k1_no_geom,paper_k1_mask_geom,icp] [--obj 8,14,21] [--set KEY=VALUE ...]
+
+``--set KEY=VALUE`` (repeatable) overrides a ``RefineConfig`` field for every refiner variant, after the variant's
+own settings (``--set prune_every=8``); ``schedule.FIELD=VALUE`` overrides a field of its ``StepSchedule``
+(``--set schedule.patience=6``; ignored by a variant without a schedule, such as ``fixed``). Values are Python
+literals (``0.01``, ``None``, ``True``); anything else is taken as a string.
 
 Each variant is named by its settings; all use every term but the perceptual one (no ImageNet weights here;
 appearance terms off on the geometry-only meshes 8 and 14 by the refiner's ``appearance="auto"``) and ``--iters``
@@ -29,13 +34,17 @@ Logs written before December 22, 2026 (docs/evidence/speed/accuracy_*.log and ol
 
 Perturbation levels (rotation deg, translation cm, z weighted x2): small 10-20 / 1-3, medium 20-40 / 3-5,
 large 30-60 / 4-8, and peer 5-10 / 1-2 (a coarse method's estimate, as MegaPose's would be). Prints, per level, object and method, ADD(-S) recall at 0.1 / 0.05 / 0.02 d, strict-ADD recall at 0.1 d,
-median errors and the BOP19 AR (``poserefine.eval.bop19``: the mean of AR_VSD, AR_MSSD, AR_MSPD over the starts, the
-AR of a dataset holding the frame once per start; MSSD/MSPD with the sample's models_info, which has no symmetries).
+median errors, the BOP19 AR (``poserefine.eval.bop19``: the mean of AR_VSD, AR_MSSD, AR_MSPD over the starts, the
+AR of a dataset holding the frame once per start; MSSD/MSPD with the sample's models_info, which has no symmetries),
+and for the refiner's variants the mean poses evaluated per initial pose over all its starts
+(``poses/frame``) and the mean (and median) ``RefineResult.seconds``.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import time
 import warnings
@@ -50,6 +59,7 @@ from poserefine.eval.bop19 import ObjectModel, pose_errors
 from poserefine.eval.metrics import add_error, adds_error, rotation_error_deg, translation_error
 from poserefine.geometry.pose import perturb_pose
 from poserefine.refine import RefineConfig, Refiner
+from poserefine.refine.schedule import StepSchedule
 
 from objectives import CANDIDATES  # benchmarks/objectives.py
 
@@ -79,6 +89,34 @@ OLD_NAMES = {"full": "paper_k1", "unbiased": "k1", "occlusion_only": "occlusion_
              "soft_target_only": "soft_target_only_k1", "unbiased_fixed": "fixed", "unbiased_single": "k1_single",
              "no_geom": "paper_k1_no_geom", "mask_geom": "paper_k1_mask_geom"}
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
+
+
+def parse_overrides(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` strings as a dict, each value a Python literal where it parses as one, else the string."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value.strip()
+    return out
+
+
+def with_overrides(config: RefineConfig, overrides: dict[str, object]) -> RefineConfig:
+    """``config`` with ``overrides`` (``field`` or ``schedule.field``) replaced, validated as the dataclasses do."""
+    fields = {k: v for k, v in overrides.items() if not k.startswith("schedule.")}
+    schedule = {k.removeprefix("schedule."): v for k, v in overrides.items() if k.startswith("schedule.")}
+    unknown = set(fields) - {f.name for f in dataclasses.fields(RefineConfig)}
+    unknown |= {f"schedule.{k}" for k in set(schedule) - {f.name for f in dataclasses.fields(StepSchedule)}}
+    if unknown:
+        raise SystemExit(f"--set: no such setting {', '.join(sorted(unknown))}")
+    config = dataclasses.replace(config, **fields)
+    if schedule and config.schedule is not None:
+        config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, **schedule))
+    return config
 
 
 def ar_of(ds: BopDataset, frame, obj_id: int, gt):
@@ -114,12 +152,19 @@ def main() -> None:
     ap.add_argument("--lr-rot", type=float, default=RefineConfig.lr_rot)
     ap.add_argument("--lr-trans", type=float, default=RefineConfig.lr_trans)
     ap.add_argument("--out", type=Path, default=None, help="Write the results as JSON here.")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="Override a RefineConfig field (or schedule.FIELD) for every refiner variant; repeatable.")
     args = ap.parse_args()
+    args.overrides = parse_overrides(args.set)
+    with_overrides(RefineConfig(), args.overrides)  # a bad key or value fails now, not after the first variant
     warnings.simplefilter("ignore")
     ds = BopDataset(SAMPLE, symmetric_obj_ids=(14, 21))
     frame = ds.load_frame(1, 1)
     print("levels (rotation deg, translation m): " + "; ".join(f"{k} {r[0]}-{r[1]} / {t[0]}-{t[1]}"
                                                               for k, (r, t) in LEVELS.items()), flush=True)
+    if args.overrides:
+        print("overrides (every refiner variant): " + ", ".join(f"{k}={v!r}" for k, v in args.overrides.items()),
+              flush=True)
     report = {}
     for level in args.levels.split(","):
         for obj_id in (int(v) for v in args.obj.split(",")):
@@ -143,24 +188,33 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
             poses = [icp_refine(frame, mesh, p, mask) for p in inits]
         elif variant != "init":
             weights, objective, *extra = VARIANTS[variant]
-            refiner = Refiner(RefineConfig(iters=args.iters, weights=weights, objective=objective, lr_rot=args.lr_rot,
-                                           lr_trans=args.lr_trans, **(extra[0] if extra else {})))
+            refiner = Refiner(with_overrides(RefineConfig(iters=args.iters, weights=weights, objective=objective,
+                                                          lr_rot=args.lr_rot, lr_trans=args.lr_trans,
+                                                          **(extra[0] if extra else {})), args.overrides))
             if refiner.config.hypotheses > 1:  # each initial pose with the starts derived from it, as `refine` does
                 results = [refiner.refine(frame, mesh, p, mask=mask) for p in inits]
             else:  # one start each: refined side by side, the same results as one at a time (tests/refine)
                 results = refiner.refine_hypotheses(frame, mesh, inits, mask=mask)
             poses = [r.pose for r in results]
             steps = float(np.mean([len(r.iterations) - 1 for r in results]))
+            # poses evaluated per initial pose, over all its starts (pruned ones included)
+            poses_per_frame = float(np.mean([sum(h.iterations + 1 for h in r.hypotheses) if r.hypotheses
+                                             else len(r.iterations) for r in results]))
+            seconds = [r.seconds for r in results]  # the first frame of a process pays the loops' first calls
         if variant != "init":
             out[variant] = {**scores(poses, inst.pose, pts, mesh.diameter, sym, ar),
                             "seconds_per_pose": (time.perf_counter() - start) / len(inits)}
             if variant != "icp":
-                out[variant]["mean_steps"] = steps
+                out[variant].update(mean_steps=steps, poses_per_frame=poses_per_frame,
+                                    seconds_per_frame=float(np.mean(seconds)),
+                                    median_seconds_per_frame=float(np.median(seconds)))
         row = out[variant]
         print(f"[{level}] obj {obj_id:2d} {variant:18s} ADD(-S)<0.1/0.05/0.02d {row['add_s_recall_0.1d']:5.0%} "
               f"{row['add_s_recall_0.05d']:5.0%} {row['add_s_recall_0.02d']:5.0%}  median rot {row['median_rot_deg']:5.2f} deg "
               f"trans {row['median_trans_mm']:6.2f} mm  AR {100 * row['ar']:5.1f} %"
-              + (f"  {row['mean_steps']:.0f} steps" if "mean_steps" in row else ""),
+              + (f"  {row['mean_steps']:.0f} steps  {row['poses_per_frame']:5.1f} poses/frame  "
+                 f"{row['seconds_per_frame']:.2f} s/frame (median {row['median_seconds_per_frame']:.2f})"
+                 if "mean_steps" in row else ""),
               flush=True)
     return out
 
