@@ -178,7 +178,8 @@ def test_the_figure_check_catches_a_figure_the_log_does_not_hold(tmp_path):
 
 
 RESULTS = REPO / "docs" / "results.md"
-CHECKED_RESULTS_SECTIONS = ("Every README figure rerun, ICP timed like the refiner",)
+CHECKED_RESULTS_SECTIONS = ("Every README figure rerun, ICP timed like the refiner",
+                            "Second-order steps at full size, the schedule's candidates, a batch at the defaults")
 """Sections of docs/results.md written since the logs carry their provenance: checked number by number."""
 
 
