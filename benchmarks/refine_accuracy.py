@@ -17,6 +17,7 @@ as the cap:
   128 px stage, then Levenberg-Marquardt steps at full size, 4 starts derived from each initial pose refined
   together, the lowest loss wins);
 - ``paper``: the same with Self6D's objective (``objective="paper"``);
+- ``icp_default``: ``default`` from ICP's pose (ICP from each start first, then the refiner);
 - ``optimizer_fine``: ``default`` with the optimizer's steps in the full-size window too (the default before the
   Levenberg-Marquardt steps, ``fine_step``);
 - ``k1``: ``default`` from the initial pose alone (``hypotheses=1``); ``paper_k1``: ``paper`` from it alone;
@@ -76,6 +77,7 @@ VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields]); the n
     "paper": (LossWeights(perceptual=0.0), "paper"),
     "k1": (LossWeights(perceptual=0.0), "unbiased", ONE_START),
     "optimizer_fine": (LossWeights(perceptual=0.0), "unbiased", OPTIMIZER_FINE),
+    "icp_default": (LossWeights(perceptual=0.0), "unbiased"),  # from ICP's pose (ICP_FIRST)
     "paper_k1": (LossWeights(perceptual=0.0), "paper", ONE_START),
     "fixed": (LossWeights(perceptual=0.0), "unbiased", FIXED),
     "k1_single": (LossWeights(perceptual=0.0), "unbiased", SINGLE),
@@ -88,6 +90,7 @@ VARIANTS = {  # name -> (weights, objective[, other RefineConfig fields]); the n
 OLD_NAMES = {"full": "paper_k1", "unbiased": "k1", "occlusion_only": "occlusion_only_k1",
              "soft_target_only": "soft_target_only_k1", "unbiased_fixed": "fixed", "unbiased_single": "k1_single",
              "no_geom": "paper_k1_no_geom", "mask_geom": "paper_k1_mask_geom"}
+ICP_FIRST = ("icp_default",)  # variants that refine ICP's pose from each start rather than the start
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "ycbv-real"
 
 
@@ -191,10 +194,11 @@ def run_object(args, ds: BopDataset, frame, level: str, obj_id: int) -> dict:
             refiner = Refiner(with_overrides(RefineConfig(iters=args.iters, weights=weights, objective=objective,
                                                           lr_rot=args.lr_rot, lr_trans=args.lr_trans,
                                                           **(extra[0] if extra else {})), args.overrides))
+            starts = [icp_refine(frame, mesh, p, mask) for p in inits] if variant in ICP_FIRST else inits
             if refiner.config.hypotheses > 1:  # each initial pose with the starts derived from it, as `refine` does
-                results = [refiner.refine(frame, mesh, p, mask=mask) for p in inits]
+                results = [refiner.refine(frame, mesh, p, mask=mask) for p in starts]
             else:  # one start each: refined side by side, the same results as one at a time (tests/refine)
-                results = refiner.refine_hypotheses(frame, mesh, inits, mask=mask)
+                results = refiner.refine_hypotheses(frame, mesh, starts, mask=mask)
             poses = [r.pose for r in results]
             steps = float(np.mean([len(r.iterations) - 1 for r in results]))
             # poses evaluated per initial pose, over all its starts (pruned ones included)
