@@ -15,7 +15,8 @@ its distance to the observed surface (the chamfer distance is a mean of distance
 it). A step whose loss is higher is taken back and tried again with more damping (:class:`LevenbergMarquardt`);
 the terms without a curvature here (the mask, the appearance terms) act through ``g`` and the damping. Where no
 damping lowers the loss though the model promises a clear decrease (a kink: the nearest neighbours, the silhouette's
-edge or the occlusion test switching), the start is stuck and goes back to the optimizer's steps. Poses are
+edge or the occlusion test switching) while the loss was still falling, the start is stuck and goes back to the
+optimizer's steps. Poses are
 model-to-camera, metres, OpenCV camera; rotation steps are rotation vectors (radians) in the camera frame, applied on
 the left (``R' = exp([delta_w]_x) R``).
 """
@@ -121,17 +122,20 @@ class LevenbergMarquardt:
         max_rot, max_trans: a step is scaled down to at most this turn (radians) and shift (metres).
         tol_rot, tol_trans: an accepted pose whose next step is below both has converged.
         min_decrease: a row that stops whose undamped step promises to lower the loss by less than this fraction of
-            it has converged; else it is stuck.
+            it has converged; else it is stuck, unless:
+        window, min_progress: a row that stops whose accepted loss fell by less than ``min_progress`` of it over its
+            last ``window`` evaluations has converged too (it had levelled off, as the schedule's plateau test asks).
     """
 
     def __init__(self, damping: float = 1e-2, up: float = 10.0, down: float = 3.0, max_damping: float = 1e2,
                  mu: float = 1.0, max_rot: float = 0.01, max_trans: float = 0.002, tol_rot: float = 1e-4,
-                 tol_trans: float = 1e-5, min_decrease: float = 2e-3):
+                 tol_trans: float = 1e-5, min_decrease: float = 2e-3, window: int = 8, min_progress: float = 0.01):
         self.damping0, self.up, self.down, self.max_damping, self.mu = damping, up, down, max_damping, mu
         self.max_rot, self.max_trans, self.tol_rot, self.tol_trans = max_rot, max_trans, tol_rot, tol_trans
-        self.min_decrease = min_decrease
+        self.min_decrease, self.window, self.min_progress = min_decrease, window, min_progress
         self._accepted: dict[int, _Accepted] = {}
         self._damping: dict[int, float] = {}
+        self._history: dict[int, list[float]] = {}  # per row, the accepted loss after each evaluation
 
     def _delta(self, acc: _Accepted, lam: float) -> Tensor:
         eye = torch.eye(6, dtype=torch.float64, device=acc.H.device)
@@ -145,12 +149,17 @@ class LevenbergMarquardt:
         if accepted:
             lam = self.damping0 if acc is None else max(self.damping0, self._damping[row] / self.down)
             acc = self._accepted[row] = _Accepted(R.double(), t.double(), loss, grad.double(), H.double())
-        else:
+        history = self._history.setdefault(row, [])
+        history.append(acc.loss)
+        if not accepted:
             lam = self._damping[row] * self.up
             if lam > self.max_damping:
-                # the quadratic model's own decrease for the undamped step: small at a minimum, large at a kink
+                # the quadratic model's own decrease for the undamped step: small at a minimum, large at a kink;
+                # a loss that had levelled off is at a minimum whatever the model (terms it has no curvature of)
                 promised = -0.5 * float(acc.grad @ self._delta(acc, self.damping0))
-                stopped = "converged" if promised < self.min_decrease * abs(acc.loss) else "stuck"
+                before = history[max(0, len(history) - 1 - self.window)]
+                levelled = before - acc.loss < self.min_progress * abs(before)
+                stopped = "converged" if promised < self.min_decrease * abs(acc.loss) or levelled else "stuck"
                 return LMOutcome(acc.R, acc.t, False, stopped)
         self._damping[row] = lam
         delta = self._delta(acc, lam)

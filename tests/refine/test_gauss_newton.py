@@ -117,12 +117,17 @@ def test_second_order_steps_reach_the_truth_in_fewer_full_size_steps(ycbv, good_
 
 def test_a_row_that_no_damping_helps_has_converged_at_a_minimum_and_is_stuck_at_a_kink():
     """Every pose after the first evaluates worse: the row stops at the first pose once its damping passes the cap,
-    converged where the undamped step promises a decrease under 0.2 % of the loss, stuck where it promises more."""
+    converged where the undamped step promises a decrease under 0.2 % of the loss, stuck where it promises more
+    while its loss was still falling (eight accepted poses' loss falling by 5 %; the rejected evaluations count in the
+    last 8), converged again where it had levelled off (0.5 %)."""
     R, t = torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
     H = torch.diag(torch.tensor([10.0] * 3 + [1e4] * 3, dtype=torch.float64))
-    for g_t, expected in ((1.0, "converged"), (10.0, "stuck")):  # promises 0.5 g^2 / H: 5e-5 and 5e-3 of a loss of 1
+    # promises 0.5 g^2 / H: 5e-5 and 5e-3 of a loss of 1
+    for g_t, fallen, expected in ((1.0, 0.05, "converged"), (10.0, 0.05, "stuck"), (10.0, 0.005, "converged")):
         lm = LevenbergMarquardt()
         grad = torch.tensor([0.0, 0.0, 0.0, g_t, 0.0, 0.0], dtype=torch.float64)
+        for k in range(8):  # accepted poses, the loss falling by `fallen` over them
+            lm.step(0, R, t, 1.0 + fallen * (8 - k) / 8, grad, H)
         step = lm.step(0, R, t, 1.0, grad, H)
         for _ in range(10):
             if step.status != "stepping":
