@@ -97,9 +97,8 @@ WEIGHT_OPTIONS = {
 ALEXNET_OPTION = dict(type=click.Path(path_type=Path), help="ImageNet AlexNet state dict for the perceptual term.")
 # the refinement loop's options in --help order: RefineConfig's fields and the two above
 REFINE_OPTIONS = ("iters", "schedule", "coarse_crop_size", "fine_step", "hypotheses", "turn_margin", "seed", "optimizer",
-                  "disable",
-                  "only", "aggregate", "objective", "occlusion_tolerance", "appearance", "geom_extent", "alexnet_weights",
-                  "perceptual_size", "device")
+                  "disable", "only", "aggregate", "objective", "occlusion_tolerance", "appearance", "geom_extent",
+                  "alexnet_weights", "perceptual_size", "device")
 REFINE_FIELDS = tuple(n for n in REFINE_OPTIONS if n not in WEIGHT_OPTIONS and n != "alexnet_weights")
 _TYPES = {"device": DEVICE}  # the CLI's own types (the device's lists what torch can use)
 

@@ -24,51 +24,45 @@ the left (``R' = exp([delta_w]_x) R``).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Sequence
 
 import torch
 from torch import Tensor
 
 from ..geometry import backproject_depth, rotvec_to_matrix
 from ..losses.geometric import SensorCloud, nearest_neighbors, sample_pixels
-from ..render import RenderMesh
 from ..render.renderer import RenderOutput
 
-__all__ = ["face_normals", "geom_gauss_newton", "LevenbergMarquardt", "LMOutcome", "LMStatus"]
-
-
-def face_normals(rmesh: RenderMesh) -> Tensor:
-    """``(F, 3)`` unit normals of the mesh's faces, model frame (0 for degenerate faces; the sign does not matter
-    here)."""
-    v = rmesh.vertices.detach()
-    f = rmesh.faces
-    n = torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]], dim=1)
-    return n / n.norm(dim=1, keepdim=True).clamp(min=1e-20)
+__all__ = ["geom_gauss_newton", "LevenbergMarquardt", "LMOutcome", "LMStatus"]
 
 
 @torch.no_grad()
 def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tensor, clouds: list[SensorCloud],
-                      R: Tensor, t: Tensor, normals: Tensor, weight: float, max_points: int = 500,
-                      floor: float = 5e-4) -> Tensor:
-    """``(B, 6, 6)`` float64 Gauss-Newton matrix of ``weight * L_geom`` in ``(delta_w, delta_t)`` (module doc).
+                      R: Tensor, t: Tensor, normals: Tensor, weight: float, rows: Sequence[int] | None = None,
+                      max_points: int = 500, floor: float = 5e-4) -> Tensor:
+    """``(N, 6, 6)`` float64 Gauss-Newton matrix of ``weight * L_geom`` in ``(delta_w, delta_t)`` (module doc), for
+    the ``N`` images ``rows`` of a batch of ``B`` (default: all).
 
     Args:
-        out: the render of the ``B`` poses in their windows (depth, hard mask, face index, K).
+        out: the render of the ``B`` poses in their windows (its depth, hard mask, face index and K are read).
         target_mask: ``(B, S, S)`` M^P; sensor_depth: ``(B, S, S)`` metres (0: none).
-        clouds: per row, L_geom's observed cloud (:class:`~poserefine.losses.SensorCloud`: its points, its KD-tree
+        clouds: per image, L_geom's observed cloud (:class:`~poserefine.losses.SensorCloud`: its points, its KD-tree
             on the CPU, and the window's pixel keys, which pick the same pixels as L_geom's sample).
         R: ``(B, 3, 3)``, t: ``(B, 3)`` the rendered poses.
-        normals: :func:`face_normals` of the rendered mesh.
+        normals: ``(F, 3)`` model-frame face normals of the rendered mesh, of any length
+            (:meth:`~poserefine.render.RenderMesh.face_planes`'s; the sign does not matter).
         weight: L_geom's weight in the loss.
-        max_points: rendered points per row (the matrix needs far fewer than the loss).
+        rows: the images to compute, in the order returned.
+        max_points: rendered points per image (the matrix needs far fewer than the loss).
         floor: metres; distances below it count as it (the reweighting's 1 / d would grow without bound).
 
-    Rows with no rendered point seen in M^P get a zero matrix.
+    Images with no rendered point seen in M^P get a zero matrix.
     """
-    B = out.depth.shape[0]
-    H = torch.zeros(B, 6, 6, dtype=torch.float64, device=out.depth.device)
-    for b in range(B):
+    rows = range(out.depth.shape[0]) if rows is None else rows
+    H = torch.zeros(len(rows), 6, 6, dtype=torch.float64, device=out.depth.device)
+    for i, b in enumerate(rows):
         seen = out.hard_mask[b] & (out.depth[b] > 0) & (target_mask[b] > 0.5) & (sensor_depth[b] > 0)
         cloud = clouds[b]
         if len(cloud.points) == 0 or not bool(seen.any()):
@@ -77,11 +71,12 @@ def geom_gauss_newton(out: RenderOutput, target_mask: Tensor, sensor_depth: Tens
         X = backproject_depth(out.depth[b].detach(), out.K[b], seen)
         nearest = cloud.points[nearest_neighbors(X, cloud.points, tree=cloud.tree).to(X.device)]
         X = X.double()
-        n = normals[out.face_index[b][seen]].double() @ R[b].detach().double().T
+        n = normals[out.face_index[b][seen]]
+        n = (n / n.norm(dim=1, keepdim=True).clamp(min=1e-20)).double() @ R[b].detach().double().T
         w = 1.0 / (X - nearest.double()).norm(dim=1).clamp(min=floor)
         J = torch.cat([torch.linalg.cross(X - t[b].detach().double(), n, dim=1), n], dim=1)
         # both directions of the chamfer distance see the same surfaces: twice one direction's curvature
-        H[b] = 2.0 * weight * (J.T * w) @ J / len(X)
+        H[i] = 2.0 * weight * (J.T * w) @ J / len(X)
     return H
 
 
@@ -135,7 +130,7 @@ class LevenbergMarquardt:
         self.min_decrease, self.window, self.min_progress = min_decrease, window, min_progress
         self._accepted: dict[int, _Accepted] = {}
         self._damping: dict[int, float] = {}
-        self._history: dict[int, list[float]] = {}  # per row, the accepted loss after each evaluation
+        self._history: dict[int, deque[float]] = {}  # per row, the accepted loss after its last evaluations
 
     def _delta(self, acc: _Accepted, lam: float) -> Tensor:
         eye = torch.eye(6, dtype=torch.float64, device=acc.H.device)
@@ -149,7 +144,7 @@ class LevenbergMarquardt:
         if accepted:
             lam = self.damping0 if acc is None else max(self.damping0, self._damping[row] / self.down)
             acc = self._accepted[row] = _Accepted(R.double(), t.double(), loss, grad.double(), H.double())
-        history = self._history.setdefault(row, [])
+        history = self._history.setdefault(row, deque(maxlen=self.window + 1))
         history.append(acc.loss)
         if not accepted:
             lam = self._damping[row] * self.up
@@ -157,7 +152,7 @@ class LevenbergMarquardt:
                 # the quadratic model's own decrease for the undamped step: small at a minimum, large at a kink;
                 # a loss that had levelled off is at a minimum whatever the model (terms it has no curvature of)
                 promised = -0.5 * float(acc.grad @ self._delta(acc, self.damping0))
-                before = history[max(0, len(history) - 1 - self.window)]
+                before = history[0]  # the accepted loss `window` evaluations ago (or the first)
                 levelled = before - acc.loss < self.min_progress * abs(before)
                 stopped = "converged" if promised < self.min_decrease * abs(acc.loss) or levelled else "stuck"
                 return LMOutcome(acc.R, acc.t, False, stopped)

@@ -37,9 +37,8 @@ from ..io.frame import Frame
 from ..io.mesh import Mesh
 from ..losses import PerceptualLoss, SelfLoss
 from ..render import RenderMesh
-from ..render.renderer import RenderOutput
 from .confidence import Confidence, assess
-from .gauss_newton import LevenbergMarquardt, face_normals, geom_gauss_newton
+from .gauss_newton import LevenbergMarquardt, geom_gauss_newton
 from .config import RefineConfig
 from .hypotheses import spread_hypotheses
 from .multistart import best_of, prune_starts
@@ -208,7 +207,7 @@ class Refiner:
                                   cfg.optimizer)
         timings: dict[str, float] = {}
         comparison = StagedComparison(starts, stages, rmesh, cfg.seed)
-        lm = self._levenberg_marquardt(starts, stages, rmesh)
+        lm = self._levenberg_marquardt(starts, stages)
         first_done = None
         for it in range(cfg.iters + 1):
             if it == 1:
@@ -264,8 +263,7 @@ class Refiner:
                                     total, it)
             _tick(timings, "gauss_newton", t0)
 
-    def _levenberg_marquardt(self, starts: list[StartState], stages: list[Stage],
-                             rmesh: RenderMesh) -> LevenbergMarquardt | None:
+    def _levenberg_marquardt(self, starts: list[StartState], stages: list[Stage]) -> LevenbergMarquardt | None:
         """The second-order stepper of the full-size stage (``config.fine_step``), marking the starts it drives;
         None where it does not apply: no coarse stage first (no schedule, or none asked for: the steps from far off
         are the optimizer's), no depth, L_geom off."""
@@ -275,7 +273,6 @@ class Refiner:
             return None
         for s in starts:
             s.second_order = True
-        self._normals = face_normals(rmesh)
         return LevenbergMarquardt()
 
     @torch.no_grad()
@@ -293,13 +290,11 @@ class Refiner:
         stepping = [k for k in rows if k not in fresh]
         if not stepping:
             return
-        fine_rows, window, out = comparison.last[FINE]
+        fine_rows, window, out = comparison.last[FINE]  # the render the loss just compared, rows fine_rows
         where = {k: i for i, k in enumerate(fine_rows)}
-        clouds = window.cache["geom"]
-        idx = [where[k] for k in stepping]
-        sub = RenderOutput(*(x[idx] for x in (out.rgb, out.depth, out.soft_mask, out.hard_mask, out.face_index, out.K)))
-        H = geom_gauss_newton(sub, window.target_mask[idx], window.sensor_depth[idx], [clouds[i] for i in idx],
-                              R[stepping], t[stepping], self._normals, comparison.stages[0].loss.weights.geom)
+        H = geom_gauss_newton(out, window.target_mask, window.sensor_depth, window.cache["geom"], R[fine_rows],
+                              t[fine_rows], comparison.rmesh.face_planes()[0], comparison.stages[0].loss.weights.geom,
+                              rows=[where[k] for k in stepping])
         for j, k in enumerate(stepping):
             grad = torch.cat([raw[0][k], raw[1][k]])
             step = lm.step(k, R[k].detach(), t[k].detach(), float(total[k]), grad, H[j])

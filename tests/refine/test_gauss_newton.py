@@ -15,19 +15,9 @@ from poserefine.io.mesh import Mesh
 from poserefine.losses import LossWeights
 from poserefine.losses.geometric import SensorCloud, pixel_keys
 from poserefine.refine import RefineConfig, Refiner
-from poserefine.refine.gauss_newton import LevenbergMarquardt, face_normals, geom_gauss_newton
+from poserefine.refine.gauss_newton import LevenbergMarquardt, geom_gauss_newton
 from poserefine.render import RenderMesh, render
 from tests.conftest import benchmark_module
-from tests.toy import cube_mesh
-
-
-def test_face_normals_are_unit_and_perpendicular_to_the_edges():
-    rmesh = RenderMesh.from_mesh(cube_mesh(0.06))
-    n = face_normals(rmesh)
-    v, f = rmesh.vertices, rmesh.faces
-    assert torch.allclose(n.norm(dim=1), torch.ones(len(f)), atol=1e-6)
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        assert (n * (v[f[:, b]] - v[f[:, a]])).sum(1).abs().max() < 1e-7
 
 
 def test_gauss_newton_matrix_of_a_plane_matches_its_integrals():
@@ -45,12 +35,18 @@ def test_gauss_newton_matrix_of_a_plane_matches_its_integrals():
     sensor = torch.where(seen, out.depth[0] + d, torch.zeros_like(out.depth[0]))
     points = backproject_depth(sensor, K)
     cloud = SensorCloud(points, cKDTree(points.double().numpy()), pixel_keys(S, S))
-    H = geom_gauss_newton(out, seen[None].float(), sensor[None], [cloud], R, t, face_normals(plane), w,
-                          max_points=S * S)[0].numpy()
-    # without the KD-tree (other devices): the same nearest points by cdist
+    normals = plane.face_planes()[0]  # not of unit length: the matrix normalises the ones it reads
+    assert not torch.allclose(normals.norm(dim=1), torch.ones(2))
+    H = geom_gauss_newton(out, seen[None].float(), sensor[None], [cloud], R, t, normals, w, max_points=S * S)[0].numpy()
+    # without the KD-tree (other devices): the same nearest points by cdist; the normals' length does not count
     H_cdist = geom_gauss_newton(out, seen[None].float(), sensor[None], [SensorCloud(points, None, pixel_keys(S, S))],
-                                R, t, face_normals(plane), w, max_points=S * S)[0].numpy()
+                                R, t, 7.0 * normals, w, max_points=S * S)[0].numpy()
     np.testing.assert_allclose(H_cdist, H, rtol=1e-6, atol=1e-9)
+    # rows: the images asked for, in that order (here the one image twice)
+    both = geom_gauss_newton(out, seen[None].float(), sensor[None], [cloud], R, t, normals, w, rows=[0, 0],
+                             max_points=S * S).numpy()
+    np.testing.assert_array_equal(both[0], H)
+    np.testing.assert_array_equal(both[1], H)
     scale = 2 * w / d
     assert H[5, 5] == pytest.approx(scale, rel=0.01)
     assert H[0, 0] == pytest.approx(scale * h**2 / 3, rel=0.03) and H[1, 1] == pytest.approx(scale * h**2 / 3, rel=0.03)
